@@ -1,0 +1,410 @@
+"""BEV sources: the raster (privileged, simulated perception) source and the common interface.
+
+The raster BEV is a PRIVILEGED, SIMULATED perception output: it is drawn from the ground-truth
+vector map and GT boxes of the PRESENT frame, passed through a perception-noise model
+(`PerceptionNoiseConfig`). It stands in for BEVFormer features, which cannot be had here;
+every report that uses it must say so. Camera-based (LSS-style) and precomputed (e.g. a
+BEVFormer export) sources implement the same `BEVSource` interface.
+
+Grid convention (the ONLY place it is defined; `xy_to_cell` / `cell_to_xy` implement it)
+-----------------------------------------------------------------------------------------
+The ego frame is x forward, y left (metres). The BEV image reads like a map with forward up:
+
+- row 0 is the front edge (x = +x_extent), rows grow backwards (decreasing x);
+- col 0 is the left edge (y = +y_extent), cols grow to the right (decreasing y).
+
+Continuous cell coordinates put cell (i, j)'s CENTRE at (row, col) = (i, j); the cell spans
+[i - 0.5, i + 0.5) x [j - 0.5, j + 0.5). So
+
+    row = (x_extent - x) / resolution - 0.5        col = (y_extent - y) / resolution - 0.5
+
+and the integer cell holding a point is ``floor(row + 0.5), floor(col + 0.5)``. With the
+defaults (±51.2 m, 0.512 m) the point (x, y) = (51.2 - 0.256, 51.2 - 0.256) is cell (0, 0)'s
+centre and the ego origin (0, 0) is the corner shared by cells (99, 99) and (100, 100).
+
+Rasterization rule: a polygon (or 1 px line) fills every cell whose square its vertices' cell
+span covers — vertices are snapped to their integer cell first, then PIL fills inclusively.
+For axis-aligned boxes this is exactly "every cell the footprint overlaps"; small objects
+(pedestrians, cones) thus always occupy at least one cell.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from ..constants import DETECTION_CLASSES, VISIBILITY_LEVELS
+from ..frames import box_corners_2d, wrap_angle
+from ..types import Boxes, MapElement, VectorMap
+
+# --- Channel layout of `RasterBEVSource` (index = channel) -------------------------------------
+MAP_CHANNELS = (
+    "drivable_area",  # polygons, filled
+    "lane",  # lane centre lines, ~1 px
+    "lane_divider",  # polylines, 1 px (segments may be dropped by the noise model)
+    "road_divider",  # polylines, 1 px
+    "ped_crossing",  # polygons, filled
+    "walkway",  # polygons, filled
+    "stop_line",  # polygons, filled
+)
+OCCUPANCY_CHANNELS = tuple(f"occ_{name}" for name in DETECTION_CLASSES)  # box footprints, one per class
+VELOCITY_SCALE_MPS = 10.0  # vx, vy channels hold velocity / 10 (m/s)
+HEIGHT_SCALE_M = 4.0  # height channel holds (box top z) / 4 (m)
+ATTRIBUTE_CHANNELS = (
+    "vx",  # ego-frame vx / VELOCITY_SCALE_MPS in the box's cells, 0 elsewhere
+    "vy",  # ego-frame vy / VELOCITY_SCALE_MPS
+    "heading_sin",  # sin(yaw) in the box's cells
+    "heading_cos",  # cos(yaw) in the box's cells (0 outside boxes, so unoccupied cells read (0, 0))
+    "height",  # (centre z + height / 2) / HEIGHT_SCALE_M in the box's cells
+)
+CHANNELS = MAP_CHANNELS + OCCUPANCY_CHANNELS + ATTRIBUTE_CHANNELS  # 7 + 10 + 5 = 22 channels
+CHANNEL_INDEX = {name: i for i, name in enumerate(CHANNELS)}
+
+# Classes a false positive may take, with a typical (length, width, height) in metres.
+FALSE_POSITIVE_SIZES = {
+    "car": (4.6, 1.9, 1.7),
+    "truck": (7.0, 2.5, 3.0),
+    "bus": (11.0, 2.9, 3.5),
+    "pedestrian": (0.7, 0.7, 1.75),
+    "motorcycle": (2.1, 0.8, 1.5),
+    "bicycle": (1.8, 0.6, 1.3),
+}
+
+
+@dataclass(frozen=True)
+class BEVGridConfig:
+    """The BEV grid in the ego frame (see the module docstring for the row/col convention).
+
+    x_extent_m: half-extent along x (forward/back), metres; rows cover [-x_extent, +x_extent].
+    y_extent_m: half-extent along y (left/right), metres; cols cover [-y_extent, +y_extent].
+    resolution_m: cell size, metres. 2 * extent / resolution must be an integer.
+    """
+
+    x_extent_m: float = 51.2
+    y_extent_m: float = 51.2
+    resolution_m: float = 0.512
+
+    def __post_init__(self) -> None:
+        if not self.resolution_m > 0:
+            raise ValueError(f"BEVGridConfig: {self.resolution_m=} must be > 0")
+        for name, ext in (("x_extent_m", self.x_extent_m), ("y_extent_m", self.y_extent_m)):
+            if not ext > 0:
+                raise ValueError(f"BEVGridConfig: {name}={ext} must be > 0")
+            cells = 2.0 * ext / self.resolution_m
+            if abs(cells - round(cells)) > 1e-6:
+                raise ValueError(
+                    f"BEVGridConfig: 2 * {name}={ext} / {self.resolution_m=} = {cells} is not an integer"
+                )
+
+    @property
+    def height(self) -> int:
+        """H: number of rows (along x)."""
+        return int(round(2.0 * self.x_extent_m / self.resolution_m))
+
+    @property
+    def width(self) -> int:
+        """W: number of cols (along y)."""
+        return int(round(2.0 * self.y_extent_m / self.resolution_m))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.height, self.width
+
+
+def xy_to_cell(xy: np.ndarray, grid: BEVGridConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Ego-frame points (..., 2) (x forward, y left; m) -> continuous (row, col), each (...,) float64.
+
+    Cell (i, j)'s centre is at (row, col) = (i, j); the integer cell is floor(row + 0.5), floor(col + 0.5).
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    row = (grid.x_extent_m - xy[..., 0]) / grid.resolution_m - 0.5
+    col = (grid.y_extent_m - xy[..., 1]) / grid.resolution_m - 0.5
+    return row, col
+
+
+def cell_to_xy(row: np.ndarray | float, col: np.ndarray | float, grid: BEVGridConfig) -> np.ndarray:
+    """Continuous (row, col) (...,) -> ego-frame points (..., 2); the exact inverse of `xy_to_cell`."""
+    row, col = np.broadcast_arrays(np.asarray(row, dtype=np.float64), np.asarray(col, dtype=np.float64))
+    x = grid.x_extent_m - (row + 0.5) * grid.resolution_m
+    y = grid.y_extent_m - (col + 0.5) * grid.resolution_m
+    return np.stack([x, y], axis=-1)
+
+
+def _pil_points(xy: np.ndarray, grid: BEVGridConfig) -> np.ndarray:
+    """(..., 2) ego xy -> (..., 2) int64 PIL (col, row) vertices: the integer cells holding the points."""
+    row, col = xy_to_cell(xy, grid)
+    # keep far-away vertices within int32 for PIL; clipping far outside the image changes nothing visible
+    lim = 4 * max(grid.height, grid.width)
+    cr = np.stack([np.floor(col + 0.5), np.floor(row + 0.5)], axis=-1)
+    return np.clip(cr, -lim, lim).astype(np.int64)
+
+
+class BEVSource(abc.ABC):
+    """A BEV feature source: present-frame map + boxes (ego frame) -> (C, H, W) float32 features."""
+
+    @property
+    @abc.abstractmethod
+    def channel_names(self) -> tuple[str, ...]:
+        """C names, in channel order."""
+
+    @abc.abstractmethod
+    def render(self, vector_map: VectorMap, boxes: Boxes, rng: np.random.Generator) -> np.ndarray:
+        """BEV features of ONE frame.
+
+        vector_map, boxes: the current frame, in the current ego frame.
+        rng: the only source of randomness (perception noise).
+        Returns (C, H, W) float32, C = len(channel_names).
+        """
+
+
+@dataclass(frozen=True)
+class PerceptionNoiseConfig:
+    """Perception-noise model of the raster BEV (on by default).
+
+    Missed detections: box i is dropped with probability
+        p_miss = clip(miss_prob_by_visibility[vis_i] + miss_prob_per_m * max(0, d_i - miss_free_range_m),
+                      0, 1)
+    with vis_i the nuScenes visibility level (0 = unknown, 1 = 0-40 %, ..., 4 = 80-100 %) and d_i the
+    box centre's xy distance from the ego origin (m).
+
+    enabled: False -> the raster is the exact GT (and ignores the rng).
+    miss_prob_by_visibility: base miss probability for visibility levels 0..4.
+    miss_prob_per_m: extra miss probability per metre beyond miss_free_range_m.
+    miss_free_range_m: distance (m) up to which only the visibility term applies.
+    false_positive_rate: Poisson mean of spurious boxes per frame; placed in random drivable-area cells
+        (anywhere in the grid when the crop has none), class uniform over FALSE_POSITIVE_SIZES, random yaw.
+    position_std_m: Gaussian jitter of box centre x, y (m).
+    heading_std_rad: Gaussian jitter of yaw (rad).
+    velocity_std_mps: Gaussian jitter of vx, vy (m/s).
+    size_rel_std: relative Gaussian jitter of (length, width, height) (factor clipped to >= 0.5).
+    feature_noise_std: std of Gaussian noise added to every channel of every cell.
+    lane_divider_dropout_prob: probability of erasing each lane-divider segment (between two points).
+    """
+
+    enabled: bool = True
+    miss_prob_by_visibility: tuple[float, float, float, float, float] = (0.10, 0.40, 0.20, 0.08, 0.03)
+    miss_prob_per_m: float = 0.006
+    miss_free_range_m: float = 30.0
+    false_positive_rate: float = 1.0
+    position_std_m: float = 0.25
+    heading_std_rad: float = 0.05
+    velocity_std_mps: float = 0.3
+    size_rel_std: float = 0.05
+    feature_noise_std: float = 0.02
+    lane_divider_dropout_prob: float = 0.05
+
+    def __post_init__(self) -> None:
+        if len(self.miss_prob_by_visibility) != 1 + len(VISIBILITY_LEVELS):
+            raise ValueError(
+                f"PerceptionNoiseConfig: {self.miss_prob_by_visibility=} needs one value per visibility level 0..4"
+            )
+        for p in (*self.miss_prob_by_visibility, self.lane_divider_dropout_prob):
+            if not 0.0 <= p <= 1.0:
+                raise ValueError(
+                    f"PerceptionNoiseConfig: probability {p} not in [0, 1] "
+                    f"({self.miss_prob_by_visibility=}, {self.lane_divider_dropout_prob=})"
+                )
+        for name in (
+            "miss_prob_per_m", "miss_free_range_m", "false_positive_rate", "position_std_m", "heading_std_rad",
+            "velocity_std_mps", "size_rel_std", "feature_noise_std",
+        ):
+            if getattr(self, name) < 0:
+                raise ValueError(f"PerceptionNoiseConfig: {name}={getattr(self, name)} must be >= 0")
+
+    def miss_probability(self, boxes: Boxes) -> np.ndarray:
+        """(M,) miss probability of each box (formula in the class docstring)."""
+        base = np.asarray(self.miss_prob_by_visibility, dtype=np.float64)
+        vis = np.clip(boxes.visibility.astype(np.int64), 0, len(base) - 1)
+        dist = np.linalg.norm(boxes.center[:, :2], axis=1)
+        p = base[vis] + self.miss_prob_per_m * np.maximum(0.0, dist - self.miss_free_range_m)
+        return np.clip(p, 0.0, 1.0)
+
+
+def simulate_detections(
+    boxes: Boxes, noise: PerceptionNoiseConfig, rng: np.random.Generator, fp_anchor_xy: np.ndarray | None = None,
+    fp_anchor_cell_m: float = 0.0,
+) -> Boxes:
+    """The boxes a noisy perception stack would report: misses, jitter, false positives.
+
+    boxes: GT boxes, ego frame. fp_anchor_xy: (K, 2) ego-frame candidate centres for false positives
+    (e.g. drivable-area cell centres), each jittered uniformly by ±fp_anchor_cell_m / 2; None or
+    empty -> no false positives. Returns new Boxes (ego frame); false positives have instance token
+    'false_positive' and visibility 0. With ``noise.enabled`` False, returns ``boxes`` unchanged.
+    """
+    if not noise.enabled:
+        return boxes
+    kept = boxes.select(rng.random(len(boxes)) >= noise.miss_probability(boxes))
+    m = len(kept)
+    center = kept.center.copy()
+    center[:, :2] += rng.normal(0.0, noise.position_std_m, (m, 2))
+    size = kept.size * np.clip(1.0 + rng.normal(0.0, noise.size_rel_std, (m, 3)), 0.5, None)
+    yaw = np.asarray(wrap_angle(kept.yaw + rng.normal(0.0, noise.heading_std_rad, m)), dtype=np.float64)
+    velocity = kept.velocity + rng.normal(0.0, noise.velocity_std_mps, (m, 2))
+    out = Boxes(
+        center, size, yaw, velocity, kept.class_index, kept.visibility, kept.num_lidar_pts,
+        list(kept.instance_tokens), list(kept.attributes),
+    )
+    n_fp = int(rng.poisson(noise.false_positive_rate)) if noise.false_positive_rate > 0 else 0
+    if n_fp == 0 or fp_anchor_xy is None or len(fp_anchor_xy) == 0:
+        return out
+    names = list(FALSE_POSITIVE_SIZES)
+    cls_names = [names[i] for i in rng.integers(0, len(names), n_fp)]
+    fp_size = np.array([FALSE_POSITIVE_SIZES[n] for n in cls_names], dtype=np.float64)
+    fp_xy = np.asarray(fp_anchor_xy, dtype=np.float64)[rng.integers(0, len(fp_anchor_xy), n_fp)]
+    fp_xy = fp_xy + rng.uniform(-0.5, 0.5, (n_fp, 2)) * fp_anchor_cell_m
+    fp = Boxes(
+        np.column_stack([fp_xy, fp_size[:, 2] / 2.0]),
+        fp_size,
+        rng.uniform(-np.pi, np.pi, n_fp),
+        rng.normal(0.0, 1.0, (n_fp, 2)),
+        np.array([DETECTION_CLASSES.index(n) for n in cls_names], dtype=np.int64),
+        np.zeros(n_fp, dtype=np.int64),
+        np.zeros(n_fp, dtype=np.int64),
+        ["false_positive"] * n_fp,
+        [""] * n_fp,
+    )
+    return _concat_boxes(out, fp)
+
+
+def _concat_boxes(a: Boxes, b: Boxes) -> Boxes:
+    return Boxes(
+        np.concatenate([a.center, b.center]), np.concatenate([a.size, b.size]), np.concatenate([a.yaw, b.yaw]),
+        np.concatenate([a.velocity, b.velocity]),
+        np.concatenate([a.class_index, b.class_index]).astype(np.int64),
+        np.concatenate([a.visibility, b.visibility]).astype(np.int64),
+        np.concatenate([a.num_lidar_pts, b.num_lidar_pts]).astype(np.int64),
+        a.instance_tokens + b.instance_tokens, a.attributes + b.attributes,
+    )
+
+
+@dataclass
+class RasterBEVSource(BEVSource):
+    """Privileged raster BEV (simulated perception): GT map + GT boxes of the present frame + noise.
+
+    Channel layout: `CHANNELS` (map layers, per-class occupancy, vx, vy, heading sin/cos, height).
+    Map layers and occupancy are {0, 1} before feature noise; attribute channels hold the value of
+    the last-drawn box covering the cell (boxes rarely overlap) and 0 elsewhere.
+    """
+
+    grid: BEVGridConfig = field(default_factory=BEVGridConfig)
+    noise: PerceptionNoiseConfig = field(default_factory=PerceptionNoiseConfig)
+
+    @property
+    def channel_names(self) -> tuple[str, ...]:
+        return CHANNELS
+
+    def render(self, vector_map: VectorMap, boxes: Boxes, rng: np.random.Generator) -> np.ndarray:
+        """(C=22, H, W) float32 raster of the present frame; inputs in the current ego frame."""
+        grid, noise = self.grid, self.noise
+        h, w = grid.shape
+        out = np.zeros((len(CHANNELS), h, w), dtype=np.float32)  # (C, H, W)
+
+        # --- static map layers ---
+        for name in MAP_CHANNELS:
+            if name == "lane":
+                elements = [MapElement(e.token, e.points[:, :2]) for e in vector_map.lanes]
+            else:
+                elements = getattr(vector_map, name)
+            drop = noise.lane_divider_dropout_prob if (noise.enabled and name == "lane_divider") else 0.0
+            filled = name in VectorMap.POLYGON_LAYERS
+            out[CHANNEL_INDEX[name]] = self._draw_layer(elements, filled, drop, rng)
+
+        # --- dynamic agents (after the noise model) ---
+        fp_anchor = None
+        if noise.enabled and noise.false_positive_rate > 0:
+            rows, cols = np.nonzero(out[CHANNEL_INDEX["drivable_area"]])
+            if len(rows) == 0:
+                rows, cols = np.divmod(np.arange(h * w), w)
+            fp_anchor = cell_to_xy(rows, cols, grid)  # (K, 2) ego frame
+        seen = simulate_detections(boxes, noise, rng, fp_anchor, grid.resolution_m)
+        self._draw_boxes(seen, out)
+
+        if noise.enabled and noise.feature_noise_std > 0:
+            out += rng.standard_normal(out.shape, dtype=np.float32) * np.float32(noise.feature_noise_std)
+        return out
+
+    def _draw_layer(
+        self, elements: list[MapElement], filled: bool, drop_prob: float, rng: np.random.Generator
+    ) -> np.ndarray:
+        """One map layer (H, W) float32 in {0, 1}: polygons filled or polylines 1 px wide."""
+        h, w = self.grid.shape
+        img = Image.new("L", (w, h), 0)
+        draw = ImageDraw.Draw(img)
+        for el in elements:
+            pts = np.asarray(el.points, dtype=np.float64)[:, :2]
+            if len(pts) == 0:
+                continue
+            if filled:
+                if len(pts) >= 3:
+                    draw.polygon(_pil_points(pts, self.grid).ravel().tolist(), fill=1)
+                continue
+            if drop_prob > 0 and len(pts) >= 2:
+                keep = rng.random(len(pts) - 1) >= drop_prob  # per segment i: pts[i] -> pts[i + 1]
+                flat = _pil_points(pts, self.grid).ravel().tolist()
+                for start, stop in _runs(keep):
+                    draw.line(flat[2 * start : 2 * stop + 2], fill=1, width=1)
+            elif len(pts) >= 2:
+                draw.line(_pil_points(pts, self.grid).ravel().tolist(), fill=1, width=1)
+        return np.asarray(img, dtype=np.float32)
+
+    def _draw_boxes(self, boxes: Boxes, out: np.ndarray) -> None:
+        """Fill per-class occupancy and attribute channels of ``out`` (C, H, W) in place."""
+        m = len(boxes)
+        if m == 0:
+            return
+        h, w = self.grid.shape
+        corners = box_corners_2d(
+            boxes.center[:, 0], boxes.center[:, 1], boxes.size[:, 0], boxes.size[:, 1], boxes.yaw
+        )  # (M, 4, 2)
+        # cull boxes entirely outside the grid
+        rows, cols = xy_to_cell(corners, self.grid)  # (M, 4) each
+        inside = (rows.max(1) >= -0.5) & (rows.min(1) < h - 0.5) & (cols.max(1) >= -0.5) & (cols.min(1) < w - 0.5)
+        flat = _pil_points(corners, self.grid).reshape(m, 8).tolist()  # per box: c0, r0, ..., c3, r3
+        ids = Image.new("I", (w, h), 0)  # box index + 1 per cell, 0 = empty
+        id_draw = ImageDraw.Draw(ids)
+        class_imgs: dict[int, tuple[Image.Image, ImageDraw.ImageDraw]] = {}
+        for i in np.flatnonzero(inside):
+            pts = flat[i]
+            k = int(boxes.class_index[i])
+            if k not in class_imgs:
+                im = Image.new("L", (w, h), 0)
+                class_imgs[k] = (im, ImageDraw.Draw(im))
+            class_imgs[k][1].polygon(pts, fill=1)
+            id_draw.polygon(pts, fill=int(i) + 1)
+        for k, (im, _) in class_imgs.items():
+            out[len(MAP_CHANNELS) + k] = np.asarray(im, dtype=np.float32)
+        id_map = np.asarray(ids)  # (H, W) int32
+        table = np.zeros((len(ATTRIBUTE_CHANNELS), m + 1), dtype=np.float32)  # column 0 = empty cell
+        table[0, 1:] = boxes.velocity[:, 0] / VELOCITY_SCALE_MPS
+        table[1, 1:] = boxes.velocity[:, 1] / VELOCITY_SCALE_MPS
+        table[2, 1:] = np.sin(boxes.yaw)
+        table[3, 1:] = np.cos(boxes.yaw)
+        table[4, 1:] = (boxes.center[:, 2] + boxes.size[:, 2] / 2.0) / HEIGHT_SCALE_M
+        out[len(MAP_CHANNELS) + len(OCCUPANCY_CHANNELS) :] = table[:, id_map]
+
+
+def _runs(keep: np.ndarray) -> list[tuple[int, int]]:
+    """Maximal runs of True in a 1D bool array as (first, last + 1) index pairs (segment -> point indices)."""
+    if not keep.any():
+        return []
+    padded = np.concatenate([[False], keep, [False]])
+    edges = np.flatnonzero(padded[1:] != padded[:-1])
+    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
+
+
+def occupancy_fraction(bev: np.ndarray, threshold: float = 0.5) -> tuple[float, float]:
+    """(fraction of cells in any map layer, fraction of cells in any occupancy channel) of a (C, H, W) raster."""
+    m = len(MAP_CHANNELS)
+    map_any = (bev[:m] > threshold).any(axis=0)
+    occ_any = (bev[m : m + len(OCCUPANCY_CHANNELS)] > threshold).any(axis=0)
+    return float(map_any.mean()), float(occ_any.mean())
+
+
+__all__ = [
+    "ATTRIBUTE_CHANNELS", "BEVGridConfig", "BEVSource", "CHANNELS", "CHANNEL_INDEX", "FALSE_POSITIVE_SIZES",
+    "HEIGHT_SCALE_M", "MAP_CHANNELS", "OCCUPANCY_CHANNELS", "PerceptionNoiseConfig", "RasterBEVSource",
+    "VELOCITY_SCALE_MPS", "cell_to_xy", "occupancy_fraction", "simulate_detections", "xy_to_cell",
+]

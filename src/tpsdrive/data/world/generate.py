@@ -1,0 +1,108 @@
+"""`tpsdrive generate`: simulate N scenes and write them as a nuScenes-format dataroot.
+
+Deterministic from the seed: scene i uses seeds (seed, i, attempt) whatever the number of
+worker processes. Scenes are split into synthetic_train / synthetic_val (every
+`val_every`-th scene is val) plus synthetic_all.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+
+from ...constants import KEYFRAME_HZ
+from .capture import CaptureConfig, KeyframeCapture, capture_keyframe, ground_raster
+from .layout import LayoutConfig
+from .scenario import Scenario, ScenarioConfig, build_scenario
+from .sensors import camera_rig
+from .writer import light_state_changes, scene_start_us, scene_tables, static_tables, write_dataset_files, TABLES
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Everything that defines a generated dataset (besides the seed and the scene count)."""
+
+    layout: LayoutConfig = field(default_factory=LayoutConfig)
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    capture: CaptureConfig = field(default_factory=CaptureConfig)
+    val_every: int = 5  # scene i is in synthetic_val when i % val_every == val_every - 1
+    jpeg_quality: int = 92
+
+    def __post_init__(self) -> None:
+        if self.val_every < 2:
+            raise ValueError(f"{self.val_every=} must be >= 2 (else synthetic_train is empty)")
+        if not 50 <= self.jpeg_quality <= 100:
+            raise ValueError(f"{self.jpeg_quality=} outside [50, 100]")
+
+
+@dataclass
+class SceneResult:
+    """One generated scene: the simulation, its captures (the generator's own ground truth) and its rows."""
+
+    index: int
+    scenario: Scenario
+    captures: list[KeyframeCapture]
+    tables: dict[str, list[dict]]
+    seconds: float
+
+
+def scene_name(index: int) -> str:
+    return f"scene-{index + 1:04d}"
+
+
+def generate_scene(dataroot: str, index: int, seed: int, cfg: WorldConfig, keep_images: bool = False) -> SceneResult:
+    """Simulate, capture and write scene `index`. Captures keep images only if asked (memory)."""
+    t = time.perf_counter()
+    scenario = build_scenario(scene_name(index), seed * 100_003 + index, cfg.layout, cfg.scenario,
+                              turn=("left", "straight", "right")[index % 3])
+    rig = camera_rig(cfg.capture.cameras)
+    ground = ground_raster(scenario, cfg.capture.ground_resolution_m)
+    n_keyframes = int(round(cfg.scenario.duration_s * KEYFRAME_HZ))
+    captures = [capture_keyframe(scenario, k, cfg.capture, ground, rig) for k in range(n_keyframes)]
+    tables = scene_tables(scenario, index, captures, rig, cfg.capture.lidar, dataroot, cfg.jpeg_quality)
+    if not keep_images:
+        for cap in captures:
+            cap.images, cap.instance_masks, cap.lidar_points = {}, {}, cap.lidar_points[:0]
+    return SceneResult(index, scenario, captures, tables, time.perf_counter() - t)
+
+
+def _worker(args) -> SceneResult:
+    return generate_scene(*args)
+
+
+def generate(dataroot: str, n_scenes: int, seed: int = 0, cfg: WorldConfig | None = None, workers: int | None = None,
+             progress: bool = False) -> list[SceneResult]:
+    """Generate a dataset; returns the per-scene results (simulations and ground truth kept in memory)."""
+    if n_scenes < 1:
+        raise ValueError(f"{n_scenes=} must be >= 1")
+    cfg = cfg or WorldConfig()
+    workers = workers or min(n_scenes, os.cpu_count() or 1, 4)
+    os.makedirs(dataroot, exist_ok=True)
+    jobs = [(dataroot, i, seed, cfg) for i in range(n_scenes)]
+    if workers > 1:
+        with ProcessPoolExecutor(workers) as pool:
+            results = []
+            for res in pool.map(_worker, jobs):
+                results.append(res)
+                if progress:
+                    print(f"  {res.scenario.name}: {res.scenario.description()} ({res.seconds:.1f} s)", flush=True)
+    else:
+        results = []
+        for job in jobs:
+            results.append(_worker(job))
+            if progress:
+                print(f"  {results[-1].scenario.name}: {results[-1].scenario.description()} ({results[-1].seconds:.1f} s)", flush=True)
+    tables = static_tables()
+    for name in TABLES:
+        tables.setdefault(name, [])
+    for res in results:
+        for name, rows in res.tables.items():
+            tables[name].extend(rows)
+    names = [scene_name(i) for i in range(n_scenes)]
+    val = [n for i, n in enumerate(names) if i % cfg.val_every == cfg.val_every - 1]
+    splits = {"synthetic_train": [n for n in names if n not in val], "synthetic_val": val, "synthetic_all": names}
+    lights = {res.scenario.name: light_state_changes(res.scenario, scene_start_us(res.index)) for res in results}
+    write_dataset_files(dataroot, tables, splits, lights)
+    return results

@@ -1,0 +1,56 @@
+"""Ego-frame boxes -> the nuScenes detection results format (global frame), for any keyframe.
+
+The one place where predicted (or generator ground-truth) boxes become the devkit's results
+JSON: `size` is (width, length, height), rotation a (w, x, y, z) quaternion about z,
+velocity (vx, vy) in the global frame, plus detection name, score and attribute.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from ..frames import Pose, yaw_to_quaternion
+from ..types import Boxes
+
+# The devkit's default attribute per class, used when a prediction carries none.
+DEFAULT_ATTRIBUTE = {
+    "car": "vehicle.parked", "truck": "vehicle.parked", "bus": "vehicle.moving", "trailer": "vehicle.parked",
+    "construction_vehicle": "vehicle.parked", "pedestrian": "pedestrian.moving", "motorcycle": "cycle.without_rider",
+    "bicycle": "cycle.without_rider", "traffic_cone": "", "barrier": "",
+}
+
+
+def boxes_to_results(boxes: Boxes, ego_pose: Pose, sample_token: str, scores: np.ndarray | None = None) -> list[dict]:
+    """Results records of one keyframe. boxes: ego frame of that keyframe; ego_pose: its ego -> global."""
+    g = boxes.transformed(ego_pose)
+    scores = np.ones(len(g)) if scores is None else np.asarray(scores, dtype=np.float64)
+    if scores.shape != (len(g),):
+        raise ValueError(f"scores has shape {scores.shape}, expected ({len(g)},)")
+    out = []
+    for i, name in enumerate(g.class_names):
+        length, width, height = g.size[i]
+        out.append({
+            "sample_token": sample_token,
+            "translation": [float(v) for v in g.center[i]],
+            "size": [float(width), float(length), float(height)],
+            "rotation": yaw_to_quaternion(float(g.yaw[i])),
+            "velocity": [float(g.velocity[i, 0]), float(g.velocity[i, 1])],
+            "detection_name": name,
+            "detection_score": float(scores[i]),
+            "attribute_name": g.attributes[i] or DEFAULT_ATTRIBUTE[name],
+        })
+    return out
+
+
+def write_results(path: str, results: dict[str, list[dict]], modality: str = "camera") -> None:
+    """The results JSON the devkit's DetectionEval reads (atomic write). results: sample token -> records."""
+    meta = {"use_camera": modality == "camera", "use_lidar": modality == "lidar", "use_radar": False,
+            "use_map": False, "use_external": modality == "privileged"}
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump({"meta": meta, "results": results}, f)
+    os.replace(tmp, path)
