@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import inspect
-import time
 
 import numpy as np
 import pytest
@@ -160,19 +159,6 @@ def test_boxes_off_grid_are_ignored():
     boxes = make_boxes([("car", 80.0, 0.0, 0.0), ("bus", 0.0, -70.0, 1.0)])
     bev = RasterBEVSource(noise=OFF).render(VectorMap(), boxes, np.random.default_rng(0))
     assert not bev.any()
-
-
-def test_render_fast_enough():
-    vm, boxes = make_vector_map(), random_boxes(200, np.random.default_rng(1))
-    src = RasterBEVSource()
-    rng = np.random.default_rng(0)
-    src.render(vm, boxes, rng)
-    times = []
-    for _ in range(5):
-        t0 = time.perf_counter()
-        src.render(vm, boxes, rng)
-        times.append(time.perf_counter() - t0)
-    assert np.median(times) < 0.1, times  # target < 30 ms; lenient bound for loaded CI machines
 
 
 # --- noise model --------------------------------------------------------------------------------

@@ -1,0 +1,103 @@
+"""`tpsdrive` command line: generate | viz sample | demo.
+
+Every command fails on bad input with one line naming the bad value (exit code 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .config import ConfigError, load_config
+
+
+def _cmd_generate(args) -> int:
+    from .data.world.generate import generate
+
+    cfg = load_config(args.config, args.set)
+    print(f"generating {args.scenes} scenes (seed {args.seed}) into {args.out}")
+    results = generate(args.out, args.scenes, seed=args.seed, cfg=cfg.world, workers=args.workers or cfg.data.workers,
+                       progress=True)
+    n_kf = sum(len(r.captures) for r in results)
+    print(f"wrote {len(results)} scenes, {n_kf} keyframes: {args.out}/v1.0-synthetic")
+    return 0
+
+
+def _reader(dataroot: str, version: str, split: str | None, cfg):
+    from .data.bev import RasterBEVSource
+    from .data.nuscenes import NuScenesReader
+
+    bev = RasterBEVSource(grid=cfg.bev.grid, noise=cfg.bev.noise)
+    return NuScenesReader(dataroot, version, split=split, bev_source=bev, seed=cfg.data.seed)
+
+
+def _cmd_viz_sample(args) -> int:
+    from .data.bev import CHANNELS
+    from .viz.sample import draw_sample
+
+    cfg = load_config(args.config, args.set)
+    reader = _reader(args.dataroot, args.version, args.split, cfg)
+    if not -len(reader) <= args.index < len(reader):
+        raise ConfigError(f"--index {args.index} out of range: the split has {len(reader)} keyframes")
+    sample, targets = reader[args.index]
+    out = draw_sample(sample, targets, args.out, bev_channel_names=CHANNELS, grid=cfg.bev.grid)
+    print(f"wrote {out}")
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    cfg = load_config(args.config, args.set)
+    run_demo(cfg, Path(args.out))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="tpsdrive", description="TPS-Drive: Think in Purified Space")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def common(q):
+        q.add_argument("--config", default=None, help="YAML preset (see configs/)")
+        q.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+
+    g = sub.add_parser("generate", help="write the synthetic world as a nuScenes-format dataroot")
+    g.add_argument("--out", required=True)
+    g.add_argument("--scenes", type=int, default=10)
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--workers", type=int, default=None)
+    common(g)
+    g.set_defaults(func=_cmd_generate)
+
+    v = sub.add_parser("viz", help="pictures of the data")
+    vsub = v.add_subparsers(dest="what", required=True)
+    vs = vsub.add_parser("sample", help="six cameras, the BEV raster, GT boxes and the future trajectory")
+    vs.add_argument("--dataroot", required=True)
+    vs.add_argument("--version", default="v1.0-synthetic")
+    vs.add_argument("--split", default=None, help="split name (default: all keyframes)")
+    vs.add_argument("--index", type=int, default=0)
+    vs.add_argument("--out", required=True)
+    common(vs)
+    vs.set_defaults(func=_cmd_viz_sample)
+
+    d = sub.add_parser("demo", help="the full method on the synthetic world (CPU, minutes)")
+    d.add_argument("--out", default="runs/demo")
+    common(d)
+    d.set_defaults(func=_cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from .data.nuscenes import DatasetError
+
+    try:
+        return args.func(args)
+    except (ConfigError, DatasetError, FileNotFoundError) as e:
+        print(f"tpsdrive: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

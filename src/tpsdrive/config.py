@@ -1,0 +1,160 @@
+"""Typed configuration: dataclasses are the single source of truth; YAML presets override them.
+
+    cfg = load_config("configs/demo.yaml", overrides=["data.n_scenes=4"])
+
+Unknown keys, wrong types and bad values fail with one line naming the dotted key, the bad
+value and what was expected. Tuples are written as YAML lists. `to_dict(cfg)` gives the
+resolved config (saved next to every output).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from .data.bev import BEVGridConfig, PerceptionNoiseConfig
+from .data.world.generate import WorldConfig
+
+
+class ConfigError(ValueError):
+    """A bad config file, key or value (the message is one line)."""
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where the dataset lives and, for the synthetic world, how to make it."""
+
+    dataroot: str = "runs/demo/data"  # nuScenes-format dataroot (synthetic, or a real nuScenes copy)
+    version: str = "v1.0-synthetic"  # e.g. v1.0-mini / v1.0-trainval for real nuScenes
+    train_split: str = "synthetic_train"
+    val_split: str = "synthetic_val"
+    n_scenes: int = 10  # synthetic world only
+    seed: int = 0
+    workers: int = 2  # generator processes
+
+    def __post_init__(self) -> None:
+        if self.n_scenes < 1:
+            raise ValueError(f"{self.n_scenes=} must be >= 1")
+        if self.workers < 1:
+            raise ValueError(f"{self.workers=} must be >= 1")
+
+
+@dataclass(frozen=True)
+class BEVConfig:
+    """The raster BEV source (privileged, simulated perception)."""
+
+    grid: BEVGridConfig = field(default_factory=BEVGridConfig)
+    noise: PerceptionNoiseConfig = field(default_factory=PerceptionNoiseConfig)
+
+
+@dataclass(frozen=True)
+class TPSDriveConfig:
+    """The whole project's configuration."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
+    bev: BEVConfig = field(default_factory=BEVConfig)
+
+
+def _convert(tp, value, key: str):
+    """Build a value of type `tp` from plain YAML data, recursing into dataclasses."""
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key or '<root>'}: expected a mapping for {tp.__name__}, got {value!r}")
+        return build(tp, value, key)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        return _convert(args[0], value, key)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, f"{key}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ConfigError(f"{key}: expected {len(args)} values, got {value!r}")
+        return tuple(_convert(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true/false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def build(cls, values: dict, prefix: str = ""):
+    """Instantiate dataclass `cls` from a (nested) dict; unknown keys are errors."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        where = f"{prefix}." if prefix else ""
+        raise ConfigError(f"unknown config key {where}{unknown[0]!s}; expected one of: {', '.join(sorted(names))}")
+    kwargs = {k: _convert(hints[k], v, f"{prefix}.{k}" if prefix else k) for k, v in values.items()}
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as e:
+        raise ConfigError(f"{prefix or cls.__name__}: {e}") from None
+
+
+def to_dict(cfg) -> dict:
+    """The resolved config as plain data (tuples become lists)."""
+
+    def plain(v):
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return v
+
+    return plain(dataclasses.asdict(cfg))
+
+
+def _set_dotted(tree: dict, dotted: str, raw: str) -> None:
+    keys = dotted.split(".")
+    node = tree
+    for k in keys[:-1]:
+        node = node.setdefault(k, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"override {dotted}: {k} is not a section")
+    node[keys[-1]] = yaml.safe_load(raw)
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None, cls=TPSDriveConfig):
+    """Defaults <- YAML file <- `key.sub=value` overrides (values parsed as YAML)."""
+    tree: dict = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file {p} does not exist")
+        try:
+            tree = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as e:
+            raise ConfigError(f"config file {p} is not valid YAML: {str(e).splitlines()[0]}") from None
+        if not isinstance(tree, dict):
+            raise ConfigError(f"config file {p}: expected a mapping at the top level, got {type(tree).__name__}")
+    for item in overrides or []:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r}: expected key.sub=value")
+        key, raw = item.split("=", 1)
+        _set_dotted(tree, key.strip(), raw)
+    return build(cls, tree)
