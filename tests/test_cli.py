@@ -1,0 +1,49 @@
+"""The CLI, run in-process: generate, viz sample, and its one-line errors."""
+
+import json
+import os
+
+import pytest
+from PIL import Image
+
+from tpsdrive.cli import main
+
+TINY = ["--set", "world.scenario.duration_s=5", "--set", "world.capture.cameras.image_width=64",
+        "--set", "world.capture.cameras.image_height=36", "--set", "world.capture.lidar.num_azimuth=64"]
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory):
+    root = str(tmp_path_factory.mktemp("tiny"))
+    assert main(["generate", "--out", root, "--scenes", "2", "--seed", "3", "--workers", "1", *TINY]) == 0
+    return root
+
+
+def test_generate_writes_a_loadable_dataset(tiny_root):
+    from nuscenes.nuscenes import NuScenes
+
+    nusc = NuScenes(version="v1.0-synthetic", dataroot=tiny_root, verbose=False)
+    assert len(nusc.scene) == 2 and len(nusc.sample) == 20  # 5 s at 2 Hz per scene
+    splits = json.load(open(os.path.join(tiny_root, "v1.0-synthetic", "splits.json")))
+    assert set(splits) == {"synthetic_train", "synthetic_val", "synthetic_all"}
+    sd = nusc.get("sample_data", nusc.sample[0]["data"]["CAM_FRONT"])
+    assert Image.open(os.path.join(tiny_root, sd["filename"])).size == (64, 36)
+
+
+def test_viz_sample_writes_a_png(tiny_root, tmp_path):
+    out = tmp_path / "s.png"
+    assert main(["viz", "sample", "--dataroot", tiny_root, "--index", "3", "--out", str(out)]) == 0
+    img = Image.open(out)
+    assert img.size[0] > 800 and img.size[1] > 300
+
+
+def test_errors_are_one_line(tiny_root, tmp_path, capsys):
+    assert main(["viz", "sample", "--dataroot", tiny_root, "--index", "999", "--out", str(tmp_path / "x.png")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--index 999 out of range" in err and "\n" not in err
+    assert main(["generate", "--out", str(tmp_path / "g"), "--set", "world.scenario.duration=5"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "unknown config key world.scenario.duration" in err and "\n" not in err
+    assert main(["viz", "sample", "--dataroot", str(tmp_path / "missing"), "--out", str(tmp_path / "y.png")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert str(tmp_path / "missing") in err and "\n" not in err

@@ -1,0 +1,78 @@
+"""Frames (one module owns the maths) and the typed config's errors."""
+
+import numpy as np
+import pytest
+from pyquaternion import Quaternion
+
+from tpsdrive.config import ConfigError, TPSDriveConfig, load_config, to_dict
+from tpsdrive.constants import EGO_LENGTH_M, EGO_ORIGIN_TO_BOX_CENTRE_M, EGO_WIDTH_M
+from tpsdrive.frames import Pose, ego_footprint, quaternion_yaw, yaw_to_quaternion
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.3, -2.0, 3.1])
+def test_quaternion_round_trip_is_wxyz(yaw):
+    q = yaw_to_quaternion(yaw)
+    assert q[1] == q[2] == 0.0  # (w, x, y, z): rotation about z only
+    assert quaternion_yaw(q) == pytest.approx(yaw, abs=1e-12)
+    # pyquaternion takes (w, x, y, z): its rotation of +x must point along yaw
+    v = Quaternion(*q).rotate([1.0, 0.0, 0.0])
+    assert np.allclose(v, [np.cos(yaw), np.sin(yaw), 0.0])
+
+
+def test_pose_inverse_compose_and_record():
+    a = Pose.from_xy_yaw(10.0, -3.0, 0.7, z=1.0)
+    b = Pose.from_xy_yaw(-2.0, 5.0, -1.2)
+    p = np.array([[1.0, 2.0, 3.0], [-4.0, 0.5, 0.0]])
+    assert np.allclose(a.inverse().apply(a.apply(p)), p)
+    assert np.allclose(a.compose(b).apply(p), a.apply(b.apply(p)))
+    back = Pose.from_record(a.to_record())
+    assert np.allclose(back.rotation, a.rotation) and np.allclose(back.translation, a.translation)
+    assert a.apply_yaw(0.5) == pytest.approx(1.2)
+
+
+def test_ego_footprint_centre_is_ahead_of_origin():
+    c = ego_footprint(0.0, 0.0, 0.0)
+    assert c[:, 0].max() == pytest.approx(EGO_ORIGIN_TO_BOX_CENTRE_M + EGO_LENGTH_M / 2)
+    assert c[:, 0].min() == pytest.approx(EGO_ORIGIN_TO_BOX_CENTRE_M - EGO_LENGTH_M / 2)
+    assert c[:, 1].max() == pytest.approx(EGO_WIDTH_M / 2)
+    c90 = ego_footprint(1.0, 2.0, np.pi / 2)  # heading +y: the box centre is 0.5 m along +y
+    assert c90.mean(axis=0) == pytest.approx([1.0, 2.5])
+
+
+def test_demo_config_loads_and_round_trips(tmp_path):
+    cfg = load_config("configs/demo.yaml", ["data.n_scenes=3", "world.scenario.duration_s=8"])
+    assert cfg.data.n_scenes == 3 and cfg.world.scenario.duration_s == 8.0
+    assert isinstance(cfg.world.layout.kind_probs, tuple)
+    import yaml
+
+    path = tmp_path / "resolved.yaml"
+    path.write_text(yaml.safe_dump(to_dict(cfg)))
+    assert load_config(path) == cfg
+    assert load_config() == TPSDriveConfig()
+
+
+@pytest.mark.parametrize(
+    "override, fragment",
+    [
+        (["data.nscenes=3"], "unknown config key data.nscenes; expected one of"),
+        (["world.capture.cameras.image_width=wide"], "world.capture.cameras.image_width: expected an integer, got 'wide'"),
+        (["data.n_scenes=0"], "self.n_scenes=0"),
+        (["world.layout.kind_probs=[0.5, 0.5]"], "kind_probs"),
+        (["bev.grid.resolution_m=0.5"], "not an integer"),
+        (["data"], "expected key.sub=value"),
+    ],
+)
+def test_bad_config_gives_one_line_naming_the_value(override, fragment):
+    with pytest.raises(ConfigError) as e:
+        load_config("configs/demo.yaml", override)
+    msg = str(e.value)
+    assert fragment in msg and "\n" not in msg
+
+
+def test_missing_and_corrupt_config_files(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(tmp_path / "nope.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("data: [unclosed\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(bad)
