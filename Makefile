@@ -21,7 +21,7 @@ demo: setup
 	$(BIN)/tpsdrive demo --config configs/demo.yaml --out runs/demo
 
 test: setup
-	$(BIN)/python -m pytest -q -n 2 --dist loadgroup
+	$(BIN)/python -m pytest -q -n 2
 
 test-slow: setup
 	$(BIN)/python -m pytest -q -m slow

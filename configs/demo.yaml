@@ -3,7 +3,7 @@
 # The full method on the built-in synthetic world, on a CPU, in minutes.
 # Every key is a field of tpsdrive.config.TPSDriveConfig; unlisted keys keep their defaults.
 data:
-  dataroot: runs/demo/data
+  dataroot: ""            # "" = <--out>/data
   version: v1.0-synthetic
   n_scenes: 10
   seed: 0

@@ -1,16 +1,19 @@
-"""Shared fixtures: one synthetic world per test session.
+"""Shared fixtures: one synthetic world per test session, whatever the number of xdist workers.
 
-Tests that use `world` carry `@pytest.mark.xdist_group("world")` (see `pytestmark` in their
-modules), so under `pytest -n 2 --dist loadgroup` the world is generated once, in one worker,
-while the other worker runs everything else.
+The first worker to ask generates the world under a file lock into the session's shared base
+directory and pickles the in-memory results (the generator's own ground truth) beside it;
+the other workers load them. (pytest-xdist's `--dist loadgroup` would do this more simply, but
+it does not group with pytest 9.2, pytest-xdist#1386.)
 """
 
 from __future__ import annotations
 
 import os
+import pickle
 import sys
 from dataclasses import dataclass
 
+from filelock import FileLock
 import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
@@ -35,10 +38,20 @@ class World:
 
 
 @pytest.fixture(scope="session")
-def world(tmp_path_factory) -> World:
-    root = str(tmp_path_factory.mktemp("world"))
-    results = generate(root, WORLD_SCENES, seed=WORLD_SEED, cfg=TEST_WORLD_CONFIG, workers=2)
-    return World(root, results, TEST_WORLD_CONFIG, WORLD_SEED)
+def world(tmp_path_factory, worker_id) -> World:
+    shared = tmp_path_factory.getbasetemp() if worker_id == "master" else tmp_path_factory.getbasetemp().parent
+    root = shared / "world"
+    done = shared / "world_results.pkl"
+    with FileLock(str(shared / "world.lock")):
+        if done.is_file():
+            with open(done, "rb") as f:
+                results = pickle.load(f)
+        else:
+            results = generate(str(root), WORLD_SCENES, seed=WORLD_SEED, cfg=TEST_WORLD_CONFIG, workers=2)
+            with open(done.with_suffix(".tmp"), "wb") as f:
+                pickle.dump(results, f)
+            os.replace(done.with_suffix(".tmp"), done)
+    return World(str(root), results, TEST_WORLD_CONFIG, WORLD_SEED)
 
 
 @pytest.fixture(scope="session")

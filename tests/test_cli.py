@@ -47,3 +47,31 @@ def test_errors_are_one_line(tiny_root, tmp_path, capsys):
     assert main(["viz", "sample", "--dataroot", str(tmp_path / "missing"), "--out", str(tmp_path / "y.png")]) == 2
     err = capsys.readouterr().err.strip()
     assert str(tmp_path / "missing") in err and "\n" not in err
+
+
+def test_generate_refuses_to_overwrite_and_overwrite_replaces(tiny_root, tmp_path, capsys):
+    assert main(["generate", "--out", tiny_root, "--scenes", "1", *TINY]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "already exists; pass --overwrite" in err and "\n" not in err
+    # real CAN data in the target is never overwritten
+    real = tmp_path / "real"
+    (real / "can_bus").mkdir(parents=True)
+    (real / "can_bus" / "scene-0001_pose.json").write_text("[]")
+    assert main(["generate", "--out", str(real), "--scenes", "1", "--overwrite", *TINY]) == 2
+    assert "is not from a synthetic dataset" in capsys.readouterr().err
+    assert (real / "can_bus" / "scene-0001_pose.json").read_text() == "[]"
+
+
+def test_overwrite_removes_the_old_dataset_files(tmp_path):
+    root = str(tmp_path / "w")
+    assert main(["generate", "--out", root, "--scenes", "2", "--workers", "1", *TINY]) == 0
+    assert main(["generate", "--out", root, "--scenes", "1", "--workers", "1", "--overwrite", *TINY]) == 0
+    assert not any("scene-0002" in f for f in os.listdir(os.path.join(root, "samples", "CAM_FRONT")))
+    assert not os.path.exists(os.path.join(root, "can_bus", "scene-0002_pose.json"))
+    assert len(json.load(open(os.path.join(root, "v1.0-synthetic", "scene.json")))) == 1
+
+
+def test_generate_takes_scene_count_and_seed_from_the_config(tmp_path):
+    root = str(tmp_path / "c")
+    assert main(["generate", "--out", root, "--workers", "1", "--set", "data.n_scenes=1", "--set", "data.seed=5", *TINY]) == 0
+    assert len(json.load(open(os.path.join(root, "v1.0-synthetic", "scene.json")))) == 1

@@ -60,6 +60,9 @@ def test_demo_config_loads_and_round_trips(tmp_path):
         (["world.layout.kind_probs=[0.5, 0.5]"], "kind_probs"),
         (["bev.grid.resolution_m=0.5"], "not an integer"),
         (["data"], "expected key.sub=value"),
+        (["bev.noise.position_std_m=.nan"], "bev.noise.position_std_m: expected a finite number, got nan"),
+        (["world.layout.lane_width_m=.inf"], "expected a finite number"),
+        (["world.scenario.night_prob=1.5"], "night_prob=1.5 is not a probability"),
     ],
 )
 def test_bad_config_gives_one_line_naming_the_value(override, fragment):

@@ -17,9 +17,10 @@ from shapely.geometry import Point
 
 from fixtures import real_layout as W
 from tpsdrive.constants import CAMERA_CHANNELS, COMMANDS
+from tpsdrive.data.bev import PerceptionNoiseConfig, RasterBEVSource
 from tpsdrive.data.map_expansion import ExpansionMap, load_expansion_map
-from tpsdrive.data.nuscenes import DatasetError, NuScenesReader, navigation_command
-from tpsdrive.frames import ego_footprint
+from tpsdrive.data.nuscenes import DatasetError, NuScenesReader, ego_pose_kinematics, navigation_command
+from tpsdrive.frames import Pose, ego_footprint, wrap_angle
 from tpsdrive.types import Trajectory, VectorMap
 
 TOL = 1e-6
@@ -46,7 +47,7 @@ def in_ego(k: int, x: float, y: float, yaw: float = 0.0) -> tuple[float, float, 
     ex, ey, eyaw = W.ego_local_pose(k)
     c, s = math.cos(eyaw), math.sin(eyaw)
     dx, dy = x - ex, y - ey
-    return (c * dx + s * dy, -s * dx + c * dy, (yaw - eyaw + math.pi) % (2 * math.pi) - math.pi)
+    return (c * dx + s * dy, -s * dx + c * dy, float(wrap_angle(yaw - eyaw)))
 
 
 def rot_to_ego(k: int, vx: float, vy: float) -> tuple[float, float]:
@@ -80,6 +81,19 @@ def test_custom_split(fresh_root):
         NuScenesReader(fresh_root, W.VERSION, split="missing_split")
 
 
+def test_splits_json_wins_over_devkit_split(fresh_root):
+    # scene-0061 is in the devkit's mini_train, not its mini_val; splits.json redefines mini_val
+    with open(os.path.join(fresh_root, W.VERSION, "splits.json"), "w") as f:
+        json.dump({"mini_val": [W.SCENE_NAME], "mini_train": []}, f)
+    assert len(NuScenesReader(fresh_root, W.VERSION, split="mini_val")) == W.N_KEYFRAMES
+    with pytest.raises(DatasetError, match="no keyframes"):
+        NuScenesReader(fresh_root, W.VERSION, split="mini_train")
+    # a name splits.json lacks still resolves to the devkit's split
+    with open(os.path.join(fresh_root, W.VERSION, "splits.json"), "w") as f:
+        json.dump({"other": []}, f)
+    assert len(NuScenesReader(fresh_root, W.VERSION, split="mini_train")) == W.N_KEYFRAMES
+
+
 def test_predefined_split(root):
     # scene-0061 is in the devkit's mini_train, not in mini_val.
     assert len(NuScenesReader(root, W.VERSION, split="mini_train")) == W.N_KEYFRAMES
@@ -96,10 +110,37 @@ def test_cameras(reader):
         assert cam.image.shape == (W.IMAGE_H, W.IMAGE_W, 3) and cam.image.dtype == np.uint8
         assert np.abs(cam.image.astype(int) - W.CAMERA_COLOURS[ch]).max() <= 3  # JPEG
         np.testing.assert_allclose(cam.intrinsic, W.INTRINSIC)
-        np.testing.assert_allclose(cam.sensor_to_ego.translation, W.CAMERA_TRANSLATION, atol=TOL)
+        # keyframe 3 is on the straight: the camera fired offset later, V * offset further along +x
+        offset_m = W.V_MPS * W.CAMERA_OFFSETS_US[ch] * 1e-6
+        np.testing.assert_allclose(cam.sensor_to_ego.translation, np.add(W.CAMERA_TRANSLATION, [offset_m, 0.0, 0.0]), atol=TOL)
         # optical axis (camera z) points along the camera's yaw in the ego frame
         axis = cam.sensor_to_ego.rotation[:, 2]
         np.testing.assert_allclose(axis, [math.cos(W.CAMERA_YAWS[ch]), math.sin(W.CAMERA_YAWS[ch]), 0.0], atol=TOL)
+
+
+def _rz(a: float) -> np.ndarray:
+    return np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+
+
+@pytest.mark.parametrize("k", [3, 8, 10])
+def test_camera_sensor_to_ego_uses_camera_ego_pose(reader, k):
+    """inv(ego_lidar) ∘ ego_cam ∘ calibrated_sensor, by hand in the path frame (cameras fire 20-40 ms after the lidar)."""
+    xl, yl, thl = W.ego_local_pose(k)
+    cams = reader[k][0].cameras
+    for ch in CAMERA_CHANNELS:
+        xc, yc, thc = W.camera_ego_local_pose(ch, k)
+        assert math.hypot(xc - xl, yc - yl) > 0.09  # the ego moved 0.1-0.2 m in between
+        c, s = math.cos(thl), math.sin(thl)
+        rel_xy = [c * (xc - xl) + s * (yc - yl), -s * (xc - xl) + c * (yc - yl)]
+        rel_rot = _rz(thc - thl)  # camera-time ego frame in the lidar-time ego frame
+        cam_in_ego = _rz(W.CAMERA_YAWS[ch]) @ np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+        want_rot = rel_rot @ cam_in_ego
+        want_t = np.array([*rel_xy, 0.0]) + rel_rot @ np.array(W.CAMERA_TRANSLATION)
+        got = cams[ch].sensor_to_ego
+        np.testing.assert_allclose(got.rotation, want_rot, atol=TOL, err_msg=ch)
+        np.testing.assert_allclose(got.translation, want_t, atol=TOL, err_msg=ch)
+        if k >= 8:  # in the turn the camera frame is also rotated w.r.t. the calibrated_sensor pose
+            assert abs(thc - thl) > 1e-3
 
 
 def test_ego_pose_is_lidar_ego_pose(reader):
@@ -122,11 +163,20 @@ def test_boxes_in_ego_frame(reader, k):
     for i, inst in enumerate(boxes.instance_tokens):
         x, y, yaw = in_ego(k, *W.AGENTS[inst]["pose"](k))
         np.testing.assert_allclose(boxes.center[i], [x, y, W.AGENT_Z], atol=TOL)
-        assert abs((boxes.yaw[i] - yaw + math.pi) % (2 * math.pi) - math.pi) < TOL
+        assert abs(wrap_angle(boxes.yaw[i] - yaw)) < TOL
     # absolute velocities rotated into the ego frame: car 6 m/s along +x, pedestrian 1.2 m/s along +y, truck parked
     np.testing.assert_allclose(boxes.velocity, [rot_to_ego(k, 6.0, 0.0), rot_to_ego(k, 0.0, 1.2), (0.0, 0.0)], atol=TOL)
     if k == 2:  # by hand: car at x = 10 + 6 - 5 = 11, y = 3.5
         np.testing.assert_allclose(boxes.center[0], [11.0, 3.5, 1.0], atol=TOL)
+
+
+def test_size_order_devkit_wlh_vs_reader_lwh(reader):
+    _, targets = reader[3]
+    for i, inst in enumerate(targets.boxes.instance_tokens):
+        w, l, h = W.AGENTS[inst]["size_wlh"]
+        box = reader.nusc.get_box(f"ann-{inst}-03")
+        np.testing.assert_allclose(box.wlh, [w, l, h])  # what the fixture wrote, in the devkit's order
+        np.testing.assert_allclose(targets.boxes.size[i], [l, w, h])
 
 
 def test_future_boxes(root):
@@ -184,25 +234,125 @@ def test_kinematics_from_can_bus(reader, k):
     assert kin.yaw_rate == pytest.approx(rr[2])
 
 
+def _vel(a, b):
+    """Path-frame backward velocity between path-frame poses a (earlier) and b, 0.5 s apart."""
+    return ((b[0] - a[0]) / 0.5, (b[1] - a[1]) / 0.5)
+
+
 def test_kinematics_from_ego_poses(tmp_path):
     root = W.build_real_layout(tmp_path / "nocan", can_bus=False)
     r = NuScenesReader(root, W.VERSION)
     kin = r[3][0].kinematics
     assert kin.source == "ego_pose"
-    np.testing.assert_allclose(kin.velocity, [5.0, 0.0], atol=TOL)  # central difference on the straight
+    np.testing.assert_allclose(kin.velocity, [5.0, 0.0], atol=TOL)  # (p3 - p2) / 0.5 s on the straight
     np.testing.assert_allclose(kin.acceleration, [0.0, 0.0], atol=TOL)
     assert kin.yaw_rate == pytest.approx(0.0, abs=TOL)
-    # in the turn: (p10 - p8) / 1.0 s, rotated into the ego frame at keyframe 9
-    p8, p10 = W.ego_local_pose(8), W.ego_local_pose(10)
+    # in the turn: backward differences only, rotated into the ego frame at keyframe 9
+    p7, p8, p9 = (W.ego_local_pose(k) for k in (7, 8, 9))
     kin9 = r[9][0].kinematics
-    np.testing.assert_allclose(kin9.velocity, rot_to_ego(9, p10[0] - p8[0], p10[1] - p8[1]), atol=TOL)
-    assert kin9.yaw_rate == pytest.approx(p10[2] - p8[2], abs=TOL)
-    # one-sided at the first keyframe
-    np.testing.assert_allclose(r[0][0].kinematics.velocity, [5.0, 0.0], atol=TOL)
+    v9, v8 = _vel(p8, p9), _vel(p7, p8)
+    np.testing.assert_allclose(kin9.velocity, rot_to_ego(9, *v9), atol=TOL)
+    np.testing.assert_allclose(kin9.acceleration, rot_to_ego(9, (v9[0] - v8[0]) / 0.5, (v9[1] - v8[1]) / 0.5), atol=TOL)
+    assert kin9.yaw_rate == pytest.approx((p9[2] - p8[2]) / 0.5, abs=TOL)
+    # k = 0: no past pose, everything 0 (no forward difference); k = 1: velocity, but no acceleration yet
+    k0 = r[0][0].kinematics
+    np.testing.assert_allclose([*k0.velocity, *k0.acceleration, k0.yaw_rate], 0.0, atol=TOL)
+    k1 = r[1][0].kinematics
+    np.testing.assert_allclose(k1.velocity, [5.0, 0.0], atol=TOL)
+    np.testing.assert_allclose(k1.acceleration, [0.0, 0.0], atol=TOL)
+
+
+def test_ego_pose_kinematics_never_read_the_next_keyframe(tmp_path):
+    root = W.build_real_layout(tmp_path / "nocan", can_bus=False)
+    before = NuScenesReader(root, W.VERSION)
+    W.edit_table(root, "ego_pose", lambda recs: W.record(recs, "ep-LIDAR_TOP-04")["translation"].__setitem__(0, 0.0))
+    after = NuScenesReader(root, W.VERSION)
+    for k in (2, 3):
+        a, b = before[k][0].kinematics, after[k][0].kinematics
+        np.testing.assert_array_equal([*a.velocity, *a.acceleration, a.yaw_rate], [*b.velocity, *b.acceleration, b.yaw_rate])
+    assert not np.allclose(before[4][0].kinematics.velocity, after[4][0].kinematics.velocity)  # the edit is seen at 4
+
+
+def test_ego_pose_kinematics_rotate_with_the_full_3d_rotation():
+    # driving down a 0.3 rad slope along the ego's own x axis at 4 m/s: ego-frame velocity is (4, 0) exactly
+    p = 0.3
+    ry = np.array([[math.cos(p), 0.0, math.sin(p)], [0.0, 1.0, 0.0], [-math.sin(p), 0.0, math.cos(p)]])
+    poses = [Pose(ry, ry @ np.array([2.0 * j, 0.0, 0.0])) for j in range(3)]
+    kin = ego_pose_kinematics(poses, np.array([0, 500_000, 1_000_000]), 2)
+    np.testing.assert_allclose(kin.velocity, [4.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(kin.acceleration, [0.0, 0.0], atol=1e-12)
 
 
 def test_can_bus_folder_without_scene_falls_back(fresh_root):
     os.remove(os.path.join(fresh_root, "can_bus", f"{W.SCENE_NAME}_pose.json"))
+    kin = NuScenesReader(fresh_root, W.VERSION)[3][0].kinematics
+    assert kin.source == "ego_pose"
+    np.testing.assert_allclose(kin.velocity, [5.0, 0.0], atol=TOL)
+
+
+def test_can_bus_ignores_messages_after_the_keyframe(fresh_root):
+    # drop keyframe 0's real message (20 ms before it): only the future decoy (10 ms after) is near
+    path = os.path.join(fresh_root, "can_bus", f"{W.SCENE_NAME}_pose.json")
+    msgs = [m for m in json.load(open(path)) if m["utime"] != W.T0_US - 20_000]
+    with open(path, "w") as f:
+        json.dump(msgs, f)
+    r = NuScenesReader(fresh_root, W.VERSION)
+    assert r[0][0].kinematics.source == "ego_pose"
+    kin1 = r[1][0].kinematics  # the last message before keyframe 1 is its real one, not keyframe 0's decoy
+    assert kin1.source == "can_bus"
+    np.testing.assert_allclose(kin1.velocity, W.can_velocity(1)[0][:2])
+
+
+def test_can_bus_gap_rule(fresh_root):
+    # real messages only up to keyframe 1 (1.02 s before keyframe 3) plus one 0.1 s AFTER keyframe 3
+    path = os.path.join(fresh_root, "can_bus", f"{W.SCENE_NAME}_pose.json")
+    real = [m for m in json.load(open(path)) if m["vel"][0] < 90]
+    t3 = W.T0_US + 3 * W.DT_US
+    msgs = [m for m in real if m["utime"] < W.T0_US + W.DT_US] + [dict(real[3], utime=t3 + 100_000)]
+    with open(path, "w") as f:
+        json.dump(msgs, f)
+    r = NuScenesReader(fresh_root, W.VERSION)
+    assert r[3][0].kinematics.source == "ego_pose"
+    assert r[1][0].kinematics.source == "can_bus"  # 20 ms old: within CAN_MAX_GAP_S
+    assert r[2][0].kinematics.source == "ego_pose"  # 520 ms old
+
+
+def _break_can(path: str, how: str) -> None:
+    text = open(path).read()
+    msgs = json.loads(text)
+    if how == "truncated":
+        with open(path, "w") as f:
+            f.write(text[: len(text) // 2])
+        return
+    if how == "missing_vel":
+        del msgs[5]["vel"]
+    elif how == "nan_accel":
+        msgs[5]["accel"][0] = float("nan")
+    elif how == "not_a_list":
+        msgs = {"utime": 1}
+    with open(path, "w") as f:
+        json.dump(msgs, f)
+
+
+@pytest.mark.parametrize("how,expect", [("truncated", "not valid JSON"), ("missing_vel", "'vel'"), ("nan_accel", "'accel'"),
+                                        ("not_a_list", "JSON list")])
+def test_corrupt_can_file_raises(fresh_root, how, expect):
+    path = os.path.join(fresh_root, "can_bus", f"{W.SCENE_NAME}_pose.json")
+    _break_can(path, how)
+    r = NuScenesReader(fresh_root, W.VERSION)
+    with pytest.raises(DatasetError) as err:
+        r[3]
+    _assert_one_line(err, path)
+    assert expect in str(err.value)
+    if how in ("missing_vel", "nan_accel"):
+        assert "message 5" in str(err.value)
+
+
+def test_can_blacklisted_scene_falls_back(fresh_root):
+    # scene-0161 has no CAN data in real nuScenes (devkit blacklist): its file, even a broken one, is not read
+    W.edit_table(fresh_root, "scene", lambda recs: recs[0].__setitem__("name", "scene-0161"))
+    with open(os.path.join(fresh_root, "can_bus", "scene-0161_pose.json"), "w") as f:
+        f.write("[{")
     kin = NuScenesReader(fresh_root, W.VERSION)[3][0].kinematics
     assert kin.source == "ego_pose"
     np.testing.assert_allclose(kin.velocity, [5.0, 0.0], atol=TOL)
@@ -299,11 +449,64 @@ def test_bev_source_is_called_deterministically(root):
     s0, t0 = r[0]
     assert s0.bev.shape == (2, 4, 4) and s0.bev.dtype == np.float32
     vm, boxes = bev.calls[0]
-    assert vm is t0.vector_map and boxes is t0.boxes  # ego-frame map and boxes at t
+    assert vm is t0.vector_map  # ego-frame map at t
+    # the perception copy of the boxes at t: the GT boxes except for the velocity
+    for name in ("center", "size", "yaw", "class_index", "visibility", "num_lidar_pts"):
+        np.testing.assert_array_equal(getattr(boxes, name), getattr(t0.boxes, name))
+    assert boxes.instance_tokens == t0.boxes.instance_tokens and boxes.attributes == t0.boxes.attributes
     np.testing.assert_array_equal(r[0][0].bev, s0.bev)
     assert not np.array_equal(r[1][0].bev, s0.bev)
     assert not np.array_equal(NuScenesReader(root, W.VERSION, bev_source=bev, seed=8)[0][0].bev, s0.bev)
     assert NuScenesReader(root, W.VERSION)[0][0].bev is None
+
+
+def _move_annotation(root: str, token: str, dx: float) -> None:
+    W.edit_table(root, "sample_annotation", lambda recs: W.record(recs, token)["translation"].__setitem__(0, W.record(recs, token)["translation"][0] + dx))
+
+
+def _bev_boxes(root: str, k: int):
+    bev = _RecordingBev()
+    sample, targets = NuScenesReader(root, W.VERSION, bev_source=bev)[k]
+    return bev.calls[-1][1], targets.boxes
+
+
+def test_bev_boxes_do_not_see_the_next_annotation(fresh_root):
+    base, base_gt = _bev_boxes(fresh_root, 3)
+    _move_annotation(fresh_root, "ann-inst-car-04", 2.0)  # the car's NEXT annotation
+    moved, moved_gt = _bev_boxes(fresh_root, 3)
+    np.testing.assert_array_equal(moved.velocity, base.velocity)
+    np.testing.assert_array_equal(moved.center, base.center)
+    assert not np.allclose(moved_gt.velocity[0], base_gt.velocity[0])  # the GT (devkit central difference) does
+    _move_annotation(fresh_root, "ann-inst-car-02", 2.0)  # the car's PREVIOUS annotation
+    moved_prev, _ = _bev_boxes(fresh_root, 3)
+    assert not np.allclose(moved_prev.velocity[0], base.velocity[0])
+    np.testing.assert_array_equal(moved_prev.velocity[1:], base.velocity[1:])
+
+
+def test_raster_bev_does_not_see_the_next_annotation(fresh_root):
+    src = RasterBEVSource(noise=PerceptionNoiseConfig(enabled=False))
+    base = NuScenesReader(fresh_root, W.VERSION, bev_source=src)[3][0].bev
+    _move_annotation(fresh_root, "ann-inst-car-04", 2.0)
+    np.testing.assert_array_equal(NuScenesReader(fresh_root, W.VERSION, bev_source=src)[3][0].bev, base)
+    _move_annotation(fresh_root, "ann-inst-car-02", 2.0)
+    assert not np.array_equal(NuScenesReader(fresh_root, W.VERSION, bev_source=src)[3][0].bev, base)
+
+
+@pytest.mark.parametrize("k", [0, 3, 9])
+def test_bev_box_velocity_is_a_backward_difference(root, k):
+    boxes, _ = _bev_boxes(root, k)
+    if k == 0:  # no previous annotation
+        np.testing.assert_allclose(boxes.velocity, 0.0, atol=TOL)
+        return
+    np.testing.assert_allclose(boxes.velocity, [rot_to_ego(k, 6.0, 0.0), rot_to_ego(k, 0.0, 1.2), (0.0, 0.0)], atol=TOL)
+
+
+def test_bev_box_velocity_zero_after_a_long_gap(fresh_root):
+    # keyframes 4.. 2 s later: the gap 3 -> 4 is 2.5 s > 1.5 s
+    W.edit_table(fresh_root, "sample", lambda recs: [r.__setitem__("timestamp", r["timestamp"] + 2_000_000)
+                                                    for r in recs if int(r["token"][-2:]) >= 4])
+    np.testing.assert_allclose(_bev_boxes(fresh_root, 4)[0].velocity, 0.0, atol=TOL)
+    np.testing.assert_allclose(_bev_boxes(fresh_root, 5)[0].velocity[0], rot_to_ego(5, 6.0, 0.0), atol=TOL)
 
 
 # --- bad input: one-line DatasetError naming the file ---
@@ -359,17 +562,62 @@ def test_missing_image(fresh_root):
     _assert_one_line(err, path)
 
 
-def test_nan_ego_pose(fresh_root):
-    path = os.path.join(fresh_root, W.VERSION, "ego_pose.json")
-    poses = json.load(open(path))
-    for p in poses:
-        if p["token"] == "ep-LIDAR_TOP-06":
-            p["translation"][0] = float("nan")
-    with open(path, "w") as f:
-        json.dump(poses, f)  # Python's json writes NaN
+NAN, INF = float("nan"), float("inf")
+DELETE = object()
+
+
+@pytest.mark.parametrize("table,token,field,value,expect", [
+    ("ego_pose", "ep-LIDAR_TOP-06", "translation", [NAN, 0.0, 0.0], "nan"),
+    ("ego_pose", "ep-CAM_FRONT-02", "rotation", [INF, 0.0, 0.0, 0.0], "inf"),
+    ("ego_pose", "ep-CAM_BACK-07", "rotation", [0.0, 0.0, 0.0, 0.0], "zero-norm"),
+    ("ego_pose", "ep-LIDAR_TOP-01", "translation", DELETE, "missing"),
+    ("calibrated_sensor", "cs-CAM_FRONT", "rotation", [0.0, 0.0, 0.0, 0.0], "zero-norm"),
+    ("calibrated_sensor", "cs-LIDAR_TOP", "translation", [0.94, NAN, 1.84], "nan"),
+    ("calibrated_sensor", "cs-CAM_BACK", "camera_intrinsic", [[20.0, 0.0, 16.0], [0.0, INF, 9.0], [0.0, 0.0, 1.0]], "inf"),
+    ("calibrated_sensor", "cs-CAM_BACK", "camera_intrinsic", DELETE, "missing"),
+    ("calibrated_sensor", "cs-CAM_FRONT_LEFT", "camera_intrinsic", [], "(3, 3)"),
+    ("sample_annotation", "ann-inst-car-03", "size", [1.9, NAN, 1.6], "nan"),
+    ("sample_annotation", "ann-inst-ped-00", "rotation", [0.0, 0.0, 0.0, 0.0], "zero-norm"),
+    ("sample_annotation", "ann-inst-truck-05", "translation", DELETE, "missing"),
+    ("sample_annotation", "ann-inst-truck-05", "translation", [1.0, 2.0], "[1.0, 2.0]"),
+])
+def test_bad_record_raises_naming_file_token_field_value(fresh_root, table, token, field, value, expect):
+    def edit(recs):
+        rec = W.record(recs, token)
+        if value is DELETE:
+            del rec[field]
+        else:
+            rec[field] = value
+
+    W.edit_table(fresh_root, table, edit)  # Python's json writes NaN / Infinity
     with pytest.raises(DatasetError) as err:
         NuScenesReader(fresh_root, W.VERSION)
-    _assert_one_line(err, W.sd_token("LIDAR_TOP", 6))
+    _assert_one_line(err, os.path.join(fresh_root, W.VERSION, f"{table}.json"))
+    msg = str(err.value)
+    assert repr(token) in msg and repr(field) in msg and expect in msg.lower(), msg
+
+
+def _set(token: str, field: str, value):
+    return lambda recs: W.record(recs, token).__setitem__(field, value)
+
+
+@pytest.mark.parametrize("table,edit,token,field,expect", [
+    ("sample", _set(W.sample_token(5), "next", "sample-nope"), W.sample_token(5), "next", "sample-nope"),
+    ("sample", _set(W.sample_token(5), "next", W.sample_token(2)), W.sample_token(5), "next", "cycle"),
+    ("sample", _set(W.sample_token(11), "next", W.sample_token(0)), W.sample_token(11), "next", "cycle"),
+    ("sample", _set(W.sample_token(6), "timestamp", W.T0_US + 5 * W.DT_US), W.sample_token(6), "timestamp", str(W.T0_US + 5 * W.DT_US)),
+    ("sample", _set(W.sample_token(6), "timestamp", W.T0_US), W.sample_token(6), "timestamp", str(W.T0_US)),
+    ("scene", _set(W.SCENE_TOKEN, "nbr_samples", 5), W.SCENE_TOKEN, "nbr_samples", "continues past"),
+    ("scene", _set(W.SCENE_TOKEN, "nbr_samples", 13), W.SCENE_TOKEN, "nbr_samples", "holds 12"),
+    ("scene", _set(W.SCENE_TOKEN, "first_sample_token", "sample-nope"), W.SCENE_TOKEN, "first_sample_token", "sample-nope"),
+])
+def test_bad_sample_chain_raises(fresh_root, table, edit, token, field, expect):
+    W.edit_table(fresh_root, table, edit)
+    with pytest.raises(DatasetError) as err:
+        NuScenesReader(fresh_root, W.VERSION)
+    _assert_one_line(err, os.path.join(fresh_root, W.VERSION, f"{table}.json"))
+    msg = str(err.value)
+    assert repr(token) in msg and repr(field) in msg and expect in msg, msg
 
 
 def test_copy_of_dataset_elsewhere_reads_the_same(root, tmp_path):

@@ -18,7 +18,6 @@ from tpsdrive.data.world.generate import scene_name
 from tpsdrive.data.world.writer import token
 from tpsdrive.eval.nuscenes_results import boxes_to_results, write_results
 
-pytestmark = pytest.mark.xdist_group("world")
 
 SPLIT = "synthetic_all"
 

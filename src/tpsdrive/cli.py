@@ -16,9 +16,11 @@ def _cmd_generate(args) -> int:
     from .data.world.generate import generate
 
     cfg = load_config(args.config, args.set)
-    print(f"generating {args.scenes} scenes (seed {args.seed}) into {args.out}")
-    results = generate(args.out, args.scenes, seed=args.seed, cfg=cfg.world, workers=args.workers or cfg.data.workers,
-                       progress=True)
+    scenes = cfg.data.n_scenes if args.scenes is None else args.scenes
+    seed = cfg.data.seed if args.seed is None else args.seed
+    print(f"generating {scenes} scenes (seed {seed}) into {args.out}")
+    results = generate(args.out, scenes, seed=seed, cfg=cfg.world, workers=args.workers or cfg.data.workers,
+                       progress=True, overwrite=args.overwrite)
     n_kf = sum(len(r.captures) for r in results)
     print(f"wrote {len(results)} scenes, {n_kf} keyframes: {args.out}/v1.0-synthetic")
     return 0
@@ -29,7 +31,8 @@ def _reader(dataroot: str, version: str, split: str | None, cfg):
     from .data.nuscenes import NuScenesReader
 
     bev = RasterBEVSource(grid=cfg.bev.grid, noise=cfg.bev.noise)
-    return NuScenesReader(dataroot, version, split=split, bev_source=bev, seed=cfg.data.seed)
+    return NuScenesReader(dataroot, version, split=split, bev_source=bev, delta_keyframes=cfg.data.delta_keyframes,
+                          map_radius_m=cfg.data.map_radius_m, seed=cfg.data.seed)
 
 
 def _cmd_viz_sample(args) -> int:
@@ -64,9 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     g = sub.add_parser("generate", help="write the synthetic world as a nuScenes-format dataroot")
     g.add_argument("--out", required=True)
-    g.add_argument("--scenes", type=int, default=10)
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--workers", type=int, default=None)
+    g.add_argument("--scenes", type=int, default=None, help="default: data.n_scenes of the config (10)")
+    g.add_argument("--seed", type=int, default=None, help="default: data.seed of the config (0)")
+    g.add_argument("--workers", type=int, default=None, help="default: data.workers of the config (2)")
+    g.add_argument("--overwrite", action="store_true", help="replace a synthetic dataset already in --out")
     common(g)
     g.set_defaults(func=_cmd_generate)
 
@@ -94,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return args.func(args)
-    except (ConfigError, DatasetError, FileNotFoundError) as e:
+    except (ConfigError, DatasetError, FileNotFoundError, FileExistsError) as e:
         print(f"tpsdrive: error: {e}", file=sys.stderr)
         return 2
 

@@ -10,6 +10,7 @@ resolved config (saved next to every output).
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -29,19 +30,25 @@ class ConfigError(ValueError):
 class DataConfig:
     """Where the dataset lives and, for the synthetic world, how to make it."""
 
-    dataroot: str = "runs/demo/data"  # nuScenes-format dataroot (synthetic, or a real nuScenes copy)
+    dataroot: str = ""  # nuScenes-format dataroot (synthetic, or a real nuScenes copy); "" = <demo --out>/data
     version: str = "v1.0-synthetic"  # e.g. v1.0-mini / v1.0-trainval for real nuScenes
     train_split: str = "synthetic_train"
     val_split: str = "synthetic_val"
     n_scenes: int = 10  # synthetic world only
     seed: int = 0
     workers: int = 2  # generator processes
+    delta_keyframes: int = 1  # Δt of the world model, in keyframes (0.5 s each)
+    map_radius_m: float = 75.0  # vector-map crop around the ego (covers the ±51.2 m BEV at any heading)
 
     def __post_init__(self) -> None:
         if self.n_scenes < 1:
             raise ValueError(f"{self.n_scenes=} must be >= 1")
         if self.workers < 1:
             raise ValueError(f"{self.workers=} must be >= 1")
+        if self.delta_keyframes < 1:
+            raise ValueError(f"{self.delta_keyframes=} must be >= 1")
+        if self.map_radius_m <= 0:
+            raise ValueError(f"{self.map_radius_m=} must be > 0")
 
 
 @dataclass(frozen=True)
@@ -83,8 +90,8 @@ def _convert(tp, value, key: str):
             raise ConfigError(f"{key}: expected {len(args)} values, got {value!r}")
         return tuple(_convert(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
     if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ConfigError(f"{key}: expected a finite number, got {value!r}")
         return float(value)
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):

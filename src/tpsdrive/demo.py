@@ -22,7 +22,11 @@ PRIVILEGED_BEV_NOTE = ("The BEV is a privileged, simulated perception output (gr
 
 
 def _generate_once(cfg: TPSDriveConfig, dataroot: Path) -> float:
-    """Generate the world unless the same config already produced it (stamp file); returns seconds."""
+    """Generate the world unless the same config already produced it (stamp file); returns seconds.
+
+    The stamp is removed before (re)generating and written atomically after success, so an
+    interrupted run is never mistaken for a finished one.
+    """
     from .data.world.generate import generate
 
     stamp = dataroot / "tpsdrive_world.json"
@@ -30,10 +34,14 @@ def _generate_once(cfg: TPSDriveConfig, dataroot: Path) -> float:
     if stamp.is_file() and json.loads(stamp.read_text()) == wanted:
         print(f"[demo] world already generated in {dataroot} (same config): reusing it")
         return 0.0
+    stamp.unlink(missing_ok=True)
     t = time.perf_counter()
     print(f"[demo] generating {cfg.data.n_scenes} synthetic scenes into {dataroot}")
-    generate(str(dataroot), cfg.data.n_scenes, seed=cfg.data.seed, cfg=cfg.world, workers=cfg.data.workers, progress=True)
-    stamp.write_text(json.dumps(wanted))
+    generate(str(dataroot), cfg.data.n_scenes, seed=cfg.data.seed, cfg=cfg.world, workers=cfg.data.workers,
+             progress=True, overwrite=True)
+    tmp = stamp.with_suffix(".tmp")
+    tmp.write_text(json.dumps(wanted))
+    tmp.replace(stamp)
     return time.perf_counter() - t
 
 
@@ -44,12 +52,14 @@ def run_demo(cfg: TPSDriveConfig, out: Path) -> Path:
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(to_dict(cfg), indent=1))
-    dataroot = out / "data"
+    dataroot = Path(cfg.data.dataroot) if cfg.data.dataroot else out / "data"
     gen_s = _generate_once(cfg, dataroot)
 
     print("[demo] reading it back through the nuScenes reader, with the raster BEV")
     bev = RasterBEVSource(grid=cfg.bev.grid, noise=cfg.bev.noise)
-    reader = NuScenesReader(str(dataroot), cfg.data.version, split="synthetic_all", bev_source=bev, seed=cfg.data.seed)
+    reader = NuScenesReader(str(dataroot), cfg.data.version, split="synthetic_all", bev_source=bev,
+                            delta_keyframes=cfg.data.delta_keyframes, map_radius_m=cfg.data.map_radius_m,
+                            seed=cfg.data.seed)
     commands = collections.Counter()
     classes = collections.Counter()
     conditions = collections.Counter()

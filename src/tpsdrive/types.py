@@ -144,8 +144,7 @@ class VectorMap:
     walkway, stop_line; polylines for road_divider, lane_divider; lanes as centre lines
     (N, 3) with heading. traffic_lights: (K, 3) (x, y, heading the light faces) and
     light_states: K strings in {'red', 'yellow', 'green', 'unknown'} (real nuScenes has
-    no light states: always 'unknown'). lane_light: lane token -> index of the light that
-    governs it (traffic-light records' `from_road_block` / controlled lanes).
+    no light states: always 'unknown'). There is no lane -> light association.
     """
 
     drivable_area: list[MapElement] = field(default_factory=list)
@@ -194,7 +193,10 @@ class CameraImage:
 
     image: (H, W, 3) uint8 RGB.
     intrinsic: (3, 3) pinhole matrix.
-    sensor_to_ego: the calibrated_sensor transform (camera frame: x right, y down, z forward).
+    sensor_to_ego: camera -> ego frame of the keyframe (its LIDAR_TOP ego pose); camera frame:
+        x right, y down, z forward. On real data the camera's ego pose differs from the lidar's
+        (different capture times), so this is inv(ego_lidar) ∘ ego_cam ∘ calibrated_sensor; it
+        equals the calibrated_sensor transform only when the two ego poses coincide.
     """
 
     channel: str
@@ -232,11 +234,20 @@ class EgoKinematics:
 
 @dataclass
 class Sample:
-    """Model inputs at one keyframe (nothing here is ground truth of the present or future).
+    """Model inputs at one keyframe.
+
+    Two inputs are derived from ground truth ON PURPOSE (everything else is sensor data or
+    ego state up to the keyframe):
+    - command: derived from the FUTURE GT ego trajectory (lateral offset of the 3 s waypoint),
+      as ST-P3 / UniAD / VAD do, standing in for a route planner's instruction.
+    - bev: a privileged raster rendered from the GT map and GT boxes at t (optionally with
+      simulated perception noise); box velocities in it are backward differences, so it holds
+      nothing after t.
 
     cameras: channel -> CameraImage (all six nuScenes cameras, in CAMERA_CHANNELS order).
     bev: (C, H, W) float32 BEV features, or None when no BEV source was attached.
     command: navigation command id, index into COMMANDS.
+    kinematics: ego motion at t from the CAN bus or past ego poses (no data after t).
     ego_pose: ego -> global at this keyframe (for converting outputs to the global frame).
     timestamp_us: keyframe time, microseconds.
     """

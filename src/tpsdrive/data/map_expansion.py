@@ -121,7 +121,6 @@ class ExpansionMap:
         # Lanes and lane connectors, centre lines (N, 3) x, y, heading from arcline_path_3.
         arclines = data.get("arcline_path_3", {})
         tokens, geoms, pts = [], [], []
-        self.lane_kind: dict[str, str] = {}
         for name in LANE_LAYERS:
             for rec in data.get(name, []):
                 paths = arclines.get(rec["token"])
@@ -133,7 +132,6 @@ class ExpansionMap:
                 tokens.append(rec["token"])
                 geoms.append(LineString(poses[:, :2]))
                 pts.append(poses)
-                self.lane_kind[rec["token"]] = name
         self.layers["lanes"] = _Layer.build(tokens, geoms, pts)
         # Traffic lights: (x, y, yaw) from the light's pose.
         tokens, geoms, pts = [], [], []
@@ -146,7 +144,6 @@ class ExpansionMap:
             geoms.append(Point(xyy[:2]))
             pts.append(xyy)
         self.layers["traffic_light"] = _Layer.build(tokens, geoms, pts)
-        self.stop_line_lights = {rec["token"]: list(rec.get("traffic_light_tokens", [])) for rec in data.get("stop_line", [])}
 
     # --- construction helpers ---
     def _xy(self, node_tokens: list[str], layer: str, token: str) -> np.ndarray:

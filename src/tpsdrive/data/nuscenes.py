@@ -8,35 +8,53 @@ Rules (each stated once, here):
 
 - Reference frame of a keyframe: the ego pose of its LIDAR_TOP sample_data (what the devkit's
   evaluation uses). Everything returned is in that ego frame (x forward, y left) unless stated.
+- Splits: None = all scenes. Otherwise a key of ``<dataroot>/<version>/splits.json`` wins over a
+  devkit predefined split (``create_splits_scenes``) of the same name (synthetic scenes are named
+  scene-NNNN like real ones); the devkit's split is used only when splits.json lacks the name.
+- Keyframes of a scene: the ``sample`` chain from ``first_sample_token`` along ``next``. Every
+  link must name a sample of the same scene, the chain must not repeat a token and must hold
+  exactly ``nbr_samples`` keyframes, and timestamps must strictly increase along it.
 - Cameras: intrinsics from calibrated_sensor; ``sensor_to_ego`` is the calibrated_sensor pose
   composed with the camera's own ego pose and expressed in the keyframe (LIDAR_TOP) ego frame,
-  i.e. ``inv(ego_lidar) ∘ ego_cam ∘ calibrated_sensor``. When the camera and lidar ego poses
-  coincide (synthetic data) this is exactly the calibrated_sensor pose.
-- Kinematics (current ego frame): from the CAN bus when ``<dataroot>/can_bus/`` exists — the
-  'pose' message nearest in time to the keyframe (``vel[:2]``, ``accel[:2]``,
-  ``rotation_rate[2]``), source 'can_bus'; if the scene has no CAN data (devkit blacklist,
-  missing file, name not ``scene-NNNN``) or the nearest message is more than
-  ``CAN_MAX_GAP_S`` away, the ego-pose rule is used. The devkit's CAN blacklist lists real
-  nuScenes scene numbers; it is honoured only for the real versions (v1.0-mini/-trainval/-test),
-  so synthetic scenes with those numbers keep their CAN data.
-  Ego-pose rule (source 'ego_pose'), from keyframe ego poses p_k at times t_k: velocity =
-  (p_{k+1} - p_{k-1}) / (t_{k+1} - t_{k-1}) (central), one-sided at the scene ends; yaw rate the
-  same on the wrapped yaw; acceleration = (v_{k+1/2} - v_{k-1/2}) / ((t_{k+1} - t_{k-1}) / 2) with
-  v_{k+1/2} = (p_{k+1} - p_k) / (t_{k+1} - t_k), at the ends the value of the nearest interior
-  keyframe; a scene of one keyframe has zeros (acceleration zero below three keyframes).
-  Global vectors are rotated into the current ego frame.
+  i.e. ``inv(ego_lidar) ∘ ego_cam ∘ calibrated_sensor`` (on real nuScenes the camera fires
+  some tens of ms away from the lidar, so ego_cam != ego_lidar). When the camera and lidar ego
+  poses coincide (synthetic data) this is exactly the calibrated_sensor pose.
+- Kinematics (current ego frame), never using data after the keyframe: from the CAN bus when
+  ``<dataroot>/can_bus/`` exists — the last 'pose' message with ``utime <= t`` (``vel[:2]``,
+  ``accel[:2]``, ``rotation_rate[2]``), source 'can_bus'. The ego-pose rule is used instead when
+  the scene has no CAN data (name not ``scene-NNNN``, devkit blacklist, no
+  ``can_bus/<scene>_pose.json``) or there is no message in ``[t - CAN_MAX_GAP_S, t]``. A CAN file
+  that exists but is corrupt (bad JSON, a message missing a field or holding NaN/inf) raises
+  DatasetError. The devkit's CAN blacklist lists real nuScenes scene numbers; it is honoured only
+  for the real versions (v1.0-mini/-trainval/-test), so synthetic scenes with those numbers keep
+  their CAN data.
+  Ego-pose rule (source 'ego_pose'), backward differences of the keyframe LIDAR_TOP ego poses
+  p_k (3-vectors, global) at times t_k: v_k = (p_k - p_{k-1}) / (t_k - t_{k-1});
+  a_k = (v_k - v_{k-1}) / ((t_k - t_{k-2}) / 2) (the spacing of the two velocity estimates, the
+  keyframe interval when uniform); yaw rate = wrap(yaw_k - yaw_{k-1}) / (t_k - t_{k-1}). At k = 0
+  velocity, acceleration and yaw rate are 0 (a forward difference would read the future); at
+  k = 1 acceleration is 0. Global 3-vectors are rotated into the current ego frame with the full
+  inverse rotation of the ego pose at k, then (x, y) is kept.
 - Future trajectory: the next ``NAVSIM_FUTURE_STEPS`` (8) keyframes' ego poses (x, y, heading)
   in the current ego frame; past the scene end ``valid`` is False and the last valid pose
   repeats (the current pose (0, 0, 0) if there is none).
 - Command (ST-P3 / UniAD / VAD rule): y of the 6th waypoint (3 s; the last valid one if the scene
   ends earlier) in the current ego frame: y >= COMMAND_LATERAL_THRESHOLD_M -> 'left',
   y <= -COMMAND_LATERAL_THRESHOLD_M -> 'right', else 'straight' (also when no waypoint is valid).
-- GT boxes: every sample_annotation whose category has a detection name
-  (``category_to_detection_name``; others are skipped; no lidar-point filtering here — the
-  devkit eval filters). Size (w, l, h) -> (l, w, h). Velocity: ``nusc.box_velocity`` (global,
-  absolute, not relative to the ego) rotated into the ego frame; NaN (single-frame instance or
-  too large time gap) -> 0. Visibility: the visibility record's level ('v0-40' .. 'v80-100') ->
-  1..4, 0 when unknown. Attribute: the first attribute's name, '' if none.
+  It is derived from the future GT trajectory on purpose, as that literature does.
+- GT boxes (``Targets.boxes`` / ``future_boxes``): every sample_annotation whose category has a
+  detection name (``category_to_detection_name``; others are skipped; no lidar-point filtering
+  here — the devkit eval filters). Size (w, l, h) -> (l, w, h). Built in the global frame and
+  moved with ``Boxes.transformed(ego.inverse())``. Velocity: ``nusc.box_velocity`` (global,
+  absolute, central difference prev <-> next annotation: the GT the devkit evaluates against),
+  its (x, y) rotated into the ego frame; NaN (single-frame instance or too large time gap) -> 0.
+  Visibility: the visibility record's level ('v0-40' .. 'v80-100') -> 1..4, 0 when unknown.
+  Attribute: the first attribute's name, '' if none.
+- Perception boxes (the copy handed to the BEV source only): the GT boxes at t except the
+  velocity, which is a BACKWARD difference (p_t - p_prev) / (t - t_prev) from the instance's
+  previous annotation, rotated into the ego frame at t; 0 when there is no previous annotation
+  or the gap is not in (0, BEV_VELOCITY_MAX_GAP_S] (1.5 s). So the BEV input never encodes
+  p_{t+1} (the central difference would: p_{t-1} + v·Δt = p_{t+1}).
 - Map: ``<dataroot>/maps/expansion/<log location>.json`` via ``map_expansion`` (not NuScenesMap),
   cropped around the ego (square of half-side ``map_radius_m``, global frame), then moved into
   the ego frame. Missing file -> empty VectorMap and one warning per location.
@@ -45,11 +63,16 @@ Rules (each stated once, here):
   before the first change, for lights not listed, and when there is no sidecar (real nuScenes).
 - Scene labels: 'lighting' = 'night' if the word 'night' is in the scene description else 'day';
   'weather' = 'rain' if a word starting with 'rain' is in it else 'clear'; 'location' = the log's.
-- BEV: ``bev_source.render(vector_map_ego, boxes_t, rng)`` with
-  ``rng = np.random.default_rng([seed, zlib.crc32(sample_token)])``; None without a source.
+- BEV: ``bev_source.render(vector_map_ego, perception_boxes_t, rng)`` with
+  ``rng = np.random.default_rng([seed, zlib.crc32(sample_token)])``; None without a source. It is
+  privileged (rendered from GT map and boxes at t), but sees nothing after t.
 
 Bad input raises ``DatasetError`` (a ValueError) with a one-line message naming the file (or
-token) and what was expected.
+token) and what was expected. At construction every calibrated_sensor (translation, rotation;
+camera_intrinsic (3, 3) for camera sensors), ego_pose (translation, rotation) and
+sample_annotation (translation, size, rotation) record is checked by ``_finite``: field present,
+numeric of the right shape, finite, quaternions of non-zero norm; the message names the table
+file, the record token, the field and the bad value.
 """
 
 from __future__ import annotations
@@ -60,6 +83,7 @@ import os
 import re
 import warnings
 import zlib
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -88,7 +112,16 @@ REAL_VERSIONS = ("v1.0-mini", "v1.0-trainval", "v1.0-test")
 LIGHT_STATES_FILE = "traffic_light_states.json"
 LIGHT_STATES_FORMAT = "tpsdrive.traffic_light_states/1"
 CAN_MAX_GAP_S = 0.5
+BEV_VELOCITY_MAX_GAP_S = 1.5  # the devkit's box_velocity max_time_diff
 _VIS_LEVEL_TO_INT = {level: int(tok) for tok, (level, _, _) in VISIBILITY_LEVELS.items()}
+_SCENE_NAME = re.compile(r"scene-\d{4}")
+
+# Numeric record fields the reader checks, with their shapes; quaternions must also have non-zero norm.
+_FIELD_SHAPES = {
+    "translation": (3,), "rotation": (4,), "size": (3,), "camera_intrinsic": (3, 3), "timestamp": (),
+    "utime": (), "vel": (3,), "accel": (3,), "rotation_rate": (3,),
+}
+_QUATERNION_FIELDS = ("rotation",)
 
 
 class DatasetError(ValueError):
@@ -99,10 +132,69 @@ def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
+def _short(value, limit: int = 120) -> str:
+    text = _one_line(repr(value))
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _label(record, label: str | None) -> str:
+    if label is not None:
+        return label
+    return f"record {record.get('token')!r}" if isinstance(record, dict) else f"record {_short(record)}"
+
+
+def _field(path: str, record, name: str, label: str | None = None):
+    """``record[name]``, or DatasetError naming the file, the record and the missing field."""
+    if not isinstance(record, dict) or name not in record:
+        raise DatasetError(f"{path}: {_label(record, label)}: required field {name!r} is missing")
+    return record[name]
+
+
+def _finite(path: str, record, fields: Iterable[str], label: str | None = None) -> None:
+    """Check numeric fields of one record: present, of the shape in ``_FIELD_SHAPES``, finite, quaternions non-zero.
+
+    Raises DatasetError with one line naming ``path`` (the table file), the record (its token, or
+    ``label``), the field and the bad value.
+    """
+    for name in fields:
+        value = _field(path, record, name, label)
+        shape = _FIELD_SHAPES[name]
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            arr = None
+        if arr is None or arr.shape != shape:
+            raise DatasetError(f"{path}: {_label(record, label)}: field {name!r} = {_short(value)}, expected {shape or 'a'} number(s)")
+        if not np.all(np.isfinite(arr)):
+            raise DatasetError(f"{path}: {_label(record, label)}: field {name!r} = {_short(value)} holds NaN/inf, expected finite numbers")
+        if name in _QUATERNION_FIELDS and not np.linalg.norm(arr) > 1e-9:
+            raise DatasetError(f"{path}: {_label(record, label)}: field {name!r} = {_short(value)} is a zero-norm quaternion, expected a unit (w, x, y, z)")
+
+
+def _finite_all(path: str, records: Sequence, fields: Sequence[str], labels=None) -> None:
+    """``_finite`` over a whole table: one vectorised pass; on any problem, a per-record pass names the first bad record."""
+    try:
+        ok = True
+        for name in fields:
+            arr = np.array([r[name] for r in records], dtype=np.float64).reshape((len(records), *_FIELD_SHAPES[name]))
+            ok = ok and bool(np.all(np.isfinite(arr)))
+            if name in _QUATERNION_FIELDS and len(records):
+                ok = ok and bool(np.all(np.linalg.norm(arr, axis=1) > 1e-9))
+        if ok:
+            return
+    except (TypeError, ValueError, KeyError, IndexError):
+        pass
+    for i, record in enumerate(records):
+        _finite(path, record, fields, None if labels is None else labels(i, record))
+    raise DatasetError(f"{path}: malformed {'/'.join(fields)} values (expected numbers of shapes {[_FIELD_SHAPES[f] for f in fields]})")
+
+
 def check_tables(dataroot: str, version: str) -> dict[str, list]:
     """Parse the 13 nuScenes tables of ``<dataroot>/<version>/``; raise DatasetError on a missing / bad one.
 
-    Returns table name -> parsed list (handed to the devkit so nothing is parsed twice).
+    Also checks the numeric fields of calibrated_sensor, ego_pose and sample_annotation records
+    (module docstring). Returns table name -> parsed list (handed to the devkit so nothing is
+    parsed twice).
     """
     if not os.path.isdir(dataroot):
         raise DatasetError(f"{dataroot}: dataroot folder not found (expected a nuScenes dataroot)")
@@ -126,6 +218,17 @@ def check_tables(dataroot: str, version: str) -> dict[str, list]:
         tables[name] = table
     if not tables["map"]:
         raise DatasetError(f"{os.path.join(table_root, 'map.json')}: expected at least one map record (with log_tokens)")
+
+    def path_of(name: str) -> str:
+        return os.path.join(table_root, f"{name}.json")
+
+    calibrated = tables["calibrated_sensor"]
+    _finite_all(path_of("calibrated_sensor"), calibrated, ("translation", "rotation"))
+    modality = {s.get("token"): s.get("modality") for s in tables["sensor"] if isinstance(s, dict)}
+    cameras = [cs for cs in calibrated if modality.get(cs.get("sensor_token")) == "camera"]
+    _finite_all(path_of("calibrated_sensor"), cameras, ("camera_intrinsic",))
+    _finite_all(path_of("ego_pose"), tables["ego_pose"], ("translation", "rotation"))
+    _finite_all(path_of("sample_annotation"), tables["sample_annotation"], ("translation", "size", "rotation"))
     return tables
 
 
@@ -160,9 +263,10 @@ class NuScenesReader:
     """Keyframes of a nuScenes-format dataset as ``(Sample, Targets)``.
 
     dataroot / version: the dataset (``<dataroot>/<version>/*.json``).
-    split: None (all scenes), a devkit split name (``create_splits_scenes``), or a key of
-        ``<dataroot>/<version>/splits.json``.
-    bev_source: object with ``render(vector_map_ego, boxes_t, rng) -> (C, H, W)``, or None.
+    split: None (all scenes), a key of ``<dataroot>/<version>/splits.json``, or else a devkit
+        split name (``create_splits_scenes``); splits.json wins when both have the name.
+    bev_source: object with ``render(vector_map_ego, boxes_t, rng) -> (C, H, W)``, or None. It
+        receives the perception copy of the boxes (backward-difference velocities).
     delta_keyframes: Δt of the world model, in keyframes.
     map_radius_m: half-side of the map crop square (m).
     seed: base seed of the per-sample BEV rng.
@@ -208,70 +312,105 @@ class NuScenesReader:
         self._token_to_index = {t: i for i, t in enumerate(self.sample_tokens)}
 
         self._light_states = self._load_light_states()
-        self._can = None
-        self._can_cache: dict[str, dict | None] = {}
-        if os.path.isdir(os.path.join(self.dataroot, "can_bus")):
+        self._can_dir = os.path.join(self.dataroot, "can_bus")
+        self._has_can = os.path.isdir(self._can_dir)
+        self._can_blacklist: frozenset[int] = frozenset()
+        if self._has_can and version in REAL_VERSIONS:  # the blacklist names real nuScenes scenes only
             from nuscenes.can_bus.can_bus_api import NuScenesCanBus
 
-            self._can = NuScenesCanBus(dataroot=self.dataroot)
-            if version not in REAL_VERSIONS:
-                self._can.can_blacklist = []  # the blacklist names real nuScenes scenes only
+            self._can_blacklist = frozenset(NuScenesCanBus(dataroot=self.dataroot).can_blacklist)
+        self._can_cache: dict[str, dict | None] = {}
         self._maps: dict[str, ExpansionMap | None] = {}
+
+    def _table_path(self, name: str) -> str:
+        return os.path.join(self.dataroot, self.version, f"{name}.json")
+
+    def _linked(self, table: str, record: dict, field: str, target: str) -> dict:
+        """The ``target`` record that ``record[field]`` names; DatasetError (file, token, field, value) if none."""
+        tok = _field(self._table_path(table), record, field)
+        try:
+            return self.nusc.get(target, tok)
+        except (KeyError, TypeError):
+            raise DatasetError(
+                f"{self._table_path(table)}: record {record.get('token')!r}: field {field!r} = {_short(tok)} is not a token of {target}.json"
+            ) from None
 
     # --- construction ---
     def _split_scene_names(self, split: str | None) -> set[str] | None:
         if split is None:
             return None
+        path = os.path.join(self.dataroot, self.version, "splits.json")
+        splits = None
+        if os.path.isfile(path):
+            try:
+                with open(path) as f:
+                    splits = json.load(f)
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
+                raise DatasetError(_one_line(f"{path}: not valid JSON ({e}); expected {{split name: [scene names]}}")) from None
+            if not isinstance(splits, dict):
+                raise DatasetError(f"{path}: expected a JSON object {{split name: [scene names]}}, got a JSON {type(splits).__name__}")
+        if splits is not None and split in splits:
+            names = splits[split]
+            if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+                raise DatasetError(f"{path}: expected a list of scene names under {split!r}, got {_short(names)}")
+            known = {s["name"] for s in self.nusc.scene}
+            missing = [n for n in names if n not in known]
+            if missing:
+                raise DatasetError(f"{path}: split {split!r} names scenes not in the scene table: {missing[:5]}")
+            return set(names)
         from nuscenes.utils.splits import create_splits_scenes
 
-        predefined = create_splits_scenes()
+        predefined = create_splits_scenes(verbose=False)
         if split in predefined:
             return set(predefined[split])
-        path = os.path.join(self.dataroot, self.version, "splits.json")
-        if not os.path.isfile(path):
+        if splits is None:
             raise DatasetError(f"{path}: not found; split {split!r} is not a devkit split, so a custom splits.json is expected")
-        try:
-            with open(path) as f:
-                splits = json.load(f)
-        except json.JSONDecodeError as e:
-            raise DatasetError(_one_line(f"{path}: not valid JSON ({e}); expected {{split name: [scene names]}}")) from None
-        if not isinstance(splits, dict) or split not in splits or not isinstance(splits[split], list):
-            keys = sorted(splits) if isinstance(splits, dict) else []
-            raise DatasetError(f"{path}: expected a list of scene names under {split!r} (splits found: {keys})")
-        known = {s["name"] for s in self.nusc.scene}
-        missing = [n for n in splits[split] if n not in known]
-        if missing:
-            raise DatasetError(f"{path}: split {split!r} names scenes not in the scene table: {missing[:5]}")
-        return set(splits[split])
+        raise DatasetError(f"{path}: expected a list of scene names under {split!r} (splits found: {sorted(splits)})")
 
     def _build_scene(self, rec: dict) -> _Scene:
         nusc = self.nusc
-        log = nusc.get("log", rec["log_token"])
-        tokens = []
-        tok = rec["first_sample_token"]
-        while tok:
+        scene_path, sample_path = self._table_path("scene"), self._table_path("sample")
+        log = self._linked("scene", rec, "log_token", "log")
+        limit = _field(scene_path, rec, "nbr_samples")
+        if not isinstance(limit, int) or isinstance(limit, bool) or limit < 1:
+            raise DatasetError(f"{scene_path}: record {rec['token']!r}: field 'nbr_samples' = {_short(limit)}, expected an int >= 1")
+        tokens: list[str] = []
+        times: list[int] = []
+        cur = self._linked("scene", rec, "first_sample_token", "sample")
+        while True:
+            tok = cur["token"]
+            if tok in tokens:  # only reachable through a 'next' link: tokens is non-empty
+                raise DatasetError(f"{sample_path}: record {tokens[-1]!r}: field 'next' = {tok!r} repeats a keyframe of scene {rec['name']} (cycle in the sample chain)")
+            if len(tokens) == limit:
+                raise DatasetError(
+                    f"{scene_path}: record {rec['token']!r}: field 'nbr_samples' = {limit}, but the sample chain from "
+                    f"first_sample_token continues past it (record {tokens[-1]!r} has 'next' = {tok!r})"
+                )
+            if _field(sample_path, cur, "scene_token") != rec["token"]:
+                raise DatasetError(f"{sample_path}: record {tok!r}: field 'scene_token' = {_short(cur['scene_token'])}, expected {rec['token']!r} (reached along the sample chain of scene {rec['name']})")
+            _finite(sample_path, cur, ("timestamp",))
+            ts = int(cur["timestamp"])
+            if times and ts <= times[-1]:
+                raise DatasetError(f"{sample_path}: record {tok!r}: field 'timestamp' = {ts}, expected > {times[-1]} (timestamp of the previous keyframe {tokens[-1]!r})")
             tokens.append(tok)
-            tok = nusc.get("sample", tok)["next"]
-        tokens.sort(key=lambda t: nusc.get("sample", t)["timestamp"])
+            times.append(ts)
+            if _field(sample_path, cur, "next") == "":
+                break
+            cur = self._linked("sample", cur, "next", "sample")
+        if len(tokens) != limit:
+            raise DatasetError(f"{scene_path}: record {rec['token']!r}: field 'nbr_samples' = {limit}, but the sample chain from first_sample_token holds {len(tokens)} keyframes")
         poses = []
         for t in tokens:
             sample = nusc.get("sample", t)
             if LIDAR_CHANNEL not in sample["data"]:
-                raise DatasetError(f"{os.path.join(self.dataroot, self.version, 'sample_data.json')}: sample {t} has no {LIDAR_CHANNEL} keyframe sample_data (needed for its ego pose)")
+                raise DatasetError(f"{self._table_path('sample_data')}: sample {t} has no {LIDAR_CHANNEL} keyframe sample_data (needed for its ego pose)")
             poses.append(self._ego_pose_of(sample["data"][LIDAR_CHANNEL]))
-        times = np.array([nusc.get("sample", t)["timestamp"] for t in tokens], dtype=np.int64)
-        return _Scene(rec["token"], rec["name"], log["location"], rec.get("description", ""), tokens, times, poses)
+        return _Scene(rec["token"], rec["name"], log["location"], rec.get("description", ""), tokens, np.array(times, dtype=np.int64), poses)
 
     def _ego_pose_of(self, sample_data_token: str) -> Pose:
+        """ego -> global pose of a sample_data (its ego_pose record was checked in ``check_tables``)."""
         sd = self.nusc.get("sample_data", sample_data_token)
-        rec = self.nusc.get("ego_pose", sd["ego_pose_token"])
-        values = np.asarray(list(rec["translation"]) + list(rec["rotation"]), dtype=np.float64)
-        if values.shape != (7,) or not np.all(np.isfinite(values)):
-            raise DatasetError(
-                f"{os.path.join(self.dataroot, self.version, 'ego_pose.json')}: ego pose {rec['token']} of sample_data "
-                f"{sample_data_token} has NaN/inf or malformed values (expected finite translation[3], rotation[4])"
-            )
-        return Pose.from_record(rec)
+        return Pose.from_record(self._linked("sample_data", sd, "ego_pose_token", "ego_pose"))
 
     def _load_light_states(self) -> dict:
         path = os.path.join(self.dataroot, self.version, LIGHT_STATES_FILE)
@@ -331,7 +470,8 @@ class NuScenesReader:
         bev = None
         if self.bev_source is not None:
             rng = np.random.default_rng([self.seed, zlib.crc32(token.encode("utf-8"))])
-            bev = np.asarray(self.bev_source.render(vmap, boxes, rng), dtype=np.float32)
+            perceived = self._boxes(sample, ego, backward_velocity=True)
+            bev = np.asarray(self.bev_source.render(vmap, perceived, rng), dtype=np.float32)
 
         return (
             Sample(
@@ -348,12 +488,12 @@ class NuScenesReader:
     def _camera(self, sample: dict, channel: str, ego: Pose) -> CameraImage:
         sd_token = sample["data"].get(channel)
         if sd_token is None:
-            raise DatasetError(f"{os.path.join(self.dataroot, self.version, 'sample_data.json')}: sample {sample['token']} has no {channel} keyframe sample_data")
+            raise DatasetError(f"{self._table_path('sample_data')}: sample {sample['token']} has no {channel} keyframe sample_data")
         sd = self.nusc.get("sample_data", sd_token)
-        cs = self.nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-        intrinsic = np.asarray(cs.get("camera_intrinsic", []), dtype=np.float64)
+        cs = self._linked("sample_data", sd, "calibrated_sensor_token", "calibrated_sensor")
+        intrinsic = np.asarray(cs["camera_intrinsic"], dtype=np.float64)  # checked in check_tables (camera sensors)
         if intrinsic.shape != (3, 3):
-            raise DatasetError(f"{os.path.join(self.dataroot, self.version, 'calibrated_sensor.json')}: calibrated_sensor {cs['token']} ({channel}) has camera_intrinsic of shape {intrinsic.shape}, expected (3, 3)")
+            raise DatasetError(f"{self._table_path('calibrated_sensor')}: record {cs['token']!r} ({channel}): field 'camera_intrinsic' = {_short(cs['camera_intrinsic'])}, expected (3, 3) (is its sensor a camera?)")
         cam_ego = self._ego_pose_of(sd_token)
         sensor_to_ego = ego.inverse().compose(cam_ego).compose(Pose.from_record(cs))
         path = os.path.join(self.dataroot, sd["filename"])
@@ -366,36 +506,56 @@ class NuScenesReader:
             raise DatasetError(_one_line(f"{path}: cannot read image ({e}); expected an RGB image file")) from None
         return CameraImage(channel, image, intrinsic, sensor_to_ego)
 
-    def _boxes(self, sample: dict, ego: Pose) -> Boxes:
+    def _boxes(self, sample: dict, ego: Pose, backward_velocity: bool = False) -> Boxes:
+        """Detection-class annotations of ``sample`` in the ego frame of ``ego``.
+
+        Velocity: ``nusc.box_velocity`` (GT), or with ``backward_velocity`` the perception rule
+        (backward difference from the previous annotation; module docstring).
+        """
         from nuscenes.eval.detection.utils import category_to_detection_name
 
         nusc = self.nusc
-        inv = ego.inverse()
         rows = []
         for ann_token in sample["anns"]:
             ann = nusc.get("sample_annotation", ann_token)
             name = category_to_detection_name(ann["category_name"])
             if name is None:
                 continue
-            vel = np.nan_to_num(np.asarray(nusc.box_velocity(ann_token), dtype=np.float64), nan=0.0)  # (3,) global
+            if backward_velocity:
+                vel = self._backward_velocity(ann)
+            else:
+                if ann.get("next"):  # the devkit follows it; a broken link would be a bare KeyError
+                    self._linked("sample_annotation", ann, "next", "sample_annotation")
+                vel = np.nan_to_num(np.asarray(nusc.box_velocity(ann_token), dtype=np.float64), nan=0.0)  # (3,) global
             w, l, h = (float(v) for v in ann["size"])
             attrs = ann.get("attribute_tokens") or []
             rows.append((
-                ann["translation"], (l, w, h), quaternion_yaw(ann["rotation"]), vel, DETECTION_CLASSES.index(name),
+                ann["translation"], (l, w, h), quaternion_yaw(ann["rotation"]), vel[:2], DETECTION_CLASSES.index(name),
                 self._vis_level.get(ann.get("visibility_token", ""), 0), int(ann.get("num_lidar_pts", 0)),
                 ann["instance_token"], nusc.get("attribute", attrs[0])["name"] if attrs else "",
             ))
         if not rows:
             return Boxes.empty()
-        centers = global_to_ego(np.array([r[0] for r in rows], dtype=np.float64), ego)  # (M, 3)
-        yaw = np.asarray(inv.apply_yaw(np.array([r[2] for r in rows])), dtype=np.float64)
-        vel = (np.array([r[3] for r in rows]) @ inv.rotation.T)[:, :2]  # (M, 2) rotated only
-        return Boxes(
-            center=centers, size=np.array([r[1] for r in rows], dtype=np.float64), yaw=yaw, velocity=vel,
+        global_boxes = Boxes(
+            center=np.array([r[0] for r in rows], dtype=np.float64), size=np.array([r[1] for r in rows], dtype=np.float64),
+            yaw=np.array([r[2] for r in rows], dtype=np.float64), velocity=np.array([r[3] for r in rows], dtype=np.float64),
             class_index=np.array([r[4] for r in rows], dtype=np.int64), visibility=np.array([r[5] for r in rows], dtype=np.int64),
             num_lidar_pts=np.array([r[6] for r in rows], dtype=np.int64),
             instance_tokens=[r[7] for r in rows], attributes=[r[8] for r in rows],
         )
+        return global_boxes.transformed(ego.inverse())
+
+    def _backward_velocity(self, ann: dict) -> np.ndarray:
+        """(3,) global velocity (p_t - p_prev) / (t - t_prev) from the previous annotation; 0 if none or gap out of (0, 1.5 s]."""
+        if not _field(self._table_path("sample_annotation"), ann, "prev"):
+            return np.zeros(3)
+        prev = self._linked("sample_annotation", ann, "prev", "sample_annotation")
+        t = self._linked("sample_annotation", ann, "sample_token", "sample")["timestamp"]
+        t_prev = self._linked("sample_annotation", prev, "sample_token", "sample")["timestamp"]
+        dt = (int(t) - int(t_prev)) * 1e-6
+        if not 0.0 < dt <= BEV_VELOCITY_MAX_GAP_S:
+            return np.zeros(3)
+        return (np.asarray(ann["translation"], dtype=np.float64) - np.asarray(prev["translation"], dtype=np.float64)) / dt
 
     def _trajectory(self, scene: _Scene, k: int) -> Trajectory:
         ego = scene.ego_poses[k]
@@ -419,39 +579,38 @@ class NuScenesReader:
         return ego_pose_kinematics(scene.ego_poses, scene.timestamps, k)
 
     def _can_pose_messages(self, scene_name: str) -> dict | None:
-        if scene_name not in self._can_cache:
-            msgs = None
+        """The scene's CAN 'pose' messages sorted by utime, or None when the scene has no CAN data (module docstring)."""
+        if scene_name in self._can_cache:
+            return self._can_cache[scene_name]
+        msgs = None
+        path = os.path.join(self._can_dir, f"{scene_name}_pose.json")
+        if _SCENE_NAME.fullmatch(scene_name) and int(scene_name[-4:]) not in self._can_blacklist and os.path.isfile(path):
             try:
-                raw = self._can.get_messages(scene_name, "pose", print_warnings=False)
-                if isinstance(raw, list) and raw:
-                    raw = sorted(raw, key=lambda m: m["utime"])
-                    msgs = {
-                        "utime": np.array([m["utime"] for m in raw], dtype=np.int64),
-                        "vel": np.array([m["vel"] for m in raw], dtype=np.float64).reshape(-1, 3),
-                        "accel": np.array([m["accel"] for m in raw], dtype=np.float64).reshape(-1, 3),
-                        "rotation_rate": np.array([m["rotation_rate"] for m in raw], dtype=np.float64).reshape(-1, 3),
-                    }
-            except Exception:  # blacklisted / missing / unparsable: no CAN data for this scene
-                msgs = None
-            self._can_cache[scene_name] = msgs
-        return self._can_cache[scene_name]
+                with open(path) as f:
+                    raw = json.load(f)
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
+                raise DatasetError(_one_line(f"{path}: not valid JSON ({e}); expected a JSON list of CAN 'pose' messages (truncated file?)")) from None
+            if not isinstance(raw, list):
+                raise DatasetError(f"{path}: expected a JSON list of CAN 'pose' messages, got a JSON {type(raw).__name__}")
+            fields = ("utime", "vel", "accel", "rotation_rate")
+            _finite_all(path, raw, fields, labels=lambda i, m: f"message {i}" + (f" (utime {m['utime']})" if isinstance(m, dict) and "utime" in m else ""))
+            raw = sorted(raw, key=lambda m: m["utime"])
+            msgs = {"utime": np.array([int(m["utime"]) for m in raw], dtype=np.int64)}
+            msgs.update({name: np.array([m[name] for m in raw], dtype=np.float64).reshape(-1, 3) for name in fields[1:]})
+        self._can_cache[scene_name] = msgs
+        return msgs
 
     def _can_at(self, scene: _Scene, k: int) -> EgoKinematics | None:
-        if self._can is None:
+        if not self._has_can:
             return None
         msgs = self._can_pose_messages(scene.name)
         if msgs is None:
             return None
         t = int(scene.timestamps[k])
-        ut = msgs["utime"]
-        j = int(np.searchsorted(ut, t))
-        cands = [c for c in (j - 1, j) if 0 <= c < len(ut)]
-        best = min(cands, key=lambda c: abs(int(ut[c]) - t))
-        if abs(int(ut[best]) - t) > CAN_MAX_GAP_S * 1e6:
+        j = int(np.searchsorted(msgs["utime"], t, side="right")) - 1  # last message with utime <= t
+        if j < 0 or t - int(msgs["utime"][j]) > CAN_MAX_GAP_S * 1e6:
             return None
-        vel, acc, rr = msgs["vel"][best], msgs["accel"][best], msgs["rotation_rate"][best]
-        if not (np.all(np.isfinite(vel)) and np.all(np.isfinite(acc)) and np.isfinite(rr[2])):
-            return None
+        vel, acc, rr = msgs["vel"][j], msgs["accel"][j], msgs["rotation_rate"][j]
         return EgoKinematics(vel[:2].copy(), acc[:2].copy(), float(rr[2]), "can_bus")
 
     def _vector_map(self, scene: _Scene, t_us: int, ego: Pose) -> VectorMap:
@@ -501,28 +660,23 @@ def navigation_command(trajectory: Trajectory) -> int:
 
 
 def ego_pose_kinematics(ego_poses: list[Pose], timestamps_us: np.ndarray, k: int) -> EgoKinematics:
-    """Kinematics at keyframe k from keyframe ego poses (finite differences; rule in the module docstring).
+    """Kinematics at keyframe k from keyframe ego poses 0..k only (backward differences; rule in the module docstring).
 
     ego_poses: K poses ego -> global; timestamps_us: (K,). Returns vectors in the ego frame at k.
+    Poses after k are never read.
     """
-    n = len(ego_poses)
-    t = np.asarray(timestamps_us, dtype=np.float64) * 1e-6
-    xy = np.array([p.translation[:2] for p in ego_poses])  # (K, 2) global
-    yaw = np.array([p.yaw for p in ego_poses])
-    rot = ego_poses[k].rotation[:2, :2]  # ego -> global (2D part)
-    if n < 2:
+    if k == 0:
         return EgoKinematics(np.zeros(2), np.zeros(2), 0.0, "ego_pose")
-    a, b = max(k - 1, 0), min(k + 1, n - 1)
-    dt = t[b] - t[a]
-    vel = (xy[b] - xy[a]) / dt
-    yaw_rate = float(wrap_angle(yaw[b] - yaw[a]) / dt)
-    acc = np.zeros(2)
-    if n >= 3:
-        c = min(max(k, 1), n - 2)  # nearest interior keyframe
-        v_next = (xy[c + 1] - xy[c]) / (t[c + 1] - t[c])
-        v_prev = (xy[c] - xy[c - 1]) / (t[c] - t[c - 1])
-        acc = (v_next - v_prev) / ((t[c + 1] - t[c - 1]) / 2.0)
-    return EgoKinematics(rot.T @ vel, rot.T @ acc, yaw_rate, "ego_pose")
+    t = np.asarray(timestamps_us, dtype=np.float64) * 1e-6
+
+    def velocity(j: int) -> np.ndarray:  # (3,) global, backward difference ending at keyframe j
+        return (ego_poses[j].translation - ego_poses[j - 1].translation) / (t[j] - t[j - 1])
+
+    vel = velocity(k)
+    acc = (vel - velocity(k - 1)) / ((t[k] - t[k - 2]) / 2.0) if k >= 2 else np.zeros(3)
+    yaw_rate = float(wrap_angle(ego_poses[k].yaw - ego_poses[k - 1].yaw)) / (t[k] - t[k - 1])
+    to_ego = ego_poses[k].rotation.T  # full inverse rotation (global -> ego at k)
+    return EgoKinematics((to_ego @ vel)[:2], (to_ego @ acc)[:2], yaw_rate, "ego_pose")
 
 
 _NIGHT = re.compile(r"\bnight\b", re.IGNORECASE)

@@ -7,7 +7,6 @@ writer stores them in the tables, and the tests compare what the reader returns 
 
 from __future__ import annotations
 
-import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -92,13 +91,13 @@ def annotated_agents(scenario: Scenario, step: int, range_m: float) -> np.ndarra
 
 def capture_keyframe(scenario: Scenario, keyframe: int, cfg: CaptureConfig, ground: GroundRaster,
                      rig: list[CameraSpec] | None = None) -> KeyframeCapture:
-    """Render and measure one keyframe (deterministic: the noise rng is seeded from the scene and keyframe)."""
+    """Render and measure one keyframe (deterministic: sensor noise from default_rng([*seeds, attempt, keyframe]))."""
     step = keyframe * STEPS_PER_KEYFRAME
     rig = rig or camera_rig(cfg.cameras)
     ego_pose = ego_pose_at(scenario, step)
     ids = annotated_agents(scenario, step, cfg.annotation_range_m)
     gboxes = global_boxes(scenario, step, ids)
-    rng = np.random.default_rng([_name_seed(scenario.name), keyframe])
+    rng = np.random.default_rng([*scenario.seeds, scenario.attempt, keyframe])
     conditions = Conditions(lighting=scenario.lighting, weather=scenario.weather)
     images, masks = {}, {}
     for spec in rig:
@@ -119,7 +118,3 @@ def capture_keyframe(scenario: Scenario, keyframe: int, cfg: CaptureConfig, grou
     )
     return KeyframeCapture(step, ego_pose, boxes_global.transformed(to_ego), ids, images, masks, points)
 
-
-def _name_seed(name: str) -> int:
-    """A stable (process-independent) integer from a scene name."""
-    return zlib.crc32(name.encode())

@@ -1,13 +1,23 @@
 """`tpsdrive generate`: simulate N scenes and write them as a nuScenes-format dataroot.
 
-Deterministic from the seed: scene i uses seeds (seed, i, attempt) whatever the number of
-worker processes. Scenes are split into synthetic_train / synthetic_val (every
-`val_every`-th scene is val) plus synthetic_all.
+Deterministic from the seed: scene i is simulated from default_rng([seed, i, attempt]) and its
+sensors from default_rng([seed, i, attempt, keyframe]), whatever the number of worker
+processes. Scenes are split into synthetic_train / synthetic_val (every `val_every`-th scene
+is val) plus synthetic_all.
+
+Nothing already written is lost: a dataroot that already holds `v1.0-synthetic/` is refused
+unless `overwrite=True`, which first removes exactly the files of the previous synthetic
+dataset (its scenes' images, lidar files, maps and CAN files, listed by its own tables);
+a CAN-bus file this run would write but that is not from a previous synthetic dataset
+(e.g. real nuScenes CAN data) is always refused.
 """
 
 from __future__ import annotations
 
+import glob
+import json
 import os
+import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -17,7 +27,11 @@ from .capture import CaptureConfig, KeyframeCapture, capture_keyframe, ground_ra
 from .layout import LayoutConfig
 from .scenario import Scenario, ScenarioConfig, build_scenario
 from .sensors import camera_rig
-from .writer import light_state_changes, scene_start_us, scene_tables, static_tables, write_dataset_files, TABLES
+from .writer import TABLES, VERSION, light_state_changes, scene_start_us, scene_tables, static_tables, write_dataset_files
+
+
+class DatarootExistsError(FileExistsError):
+    """The target dataroot already holds data this run would overwrite."""
 
 
 @dataclass(frozen=True)
@@ -55,7 +69,7 @@ def scene_name(index: int) -> str:
 def generate_scene(dataroot: str, index: int, seed: int, cfg: WorldConfig, keep_images: bool = False) -> SceneResult:
     """Simulate, capture and write scene `index`. Captures keep images only if asked (memory)."""
     t = time.perf_counter()
-    scenario = build_scenario(scene_name(index), seed * 100_003 + index, cfg.layout, cfg.scenario,
+    scenario = build_scenario(scene_name(index), (seed, index), cfg.layout, cfg.scenario,
                               turn=("left", "straight", "right")[index % 3])
     rig = camera_rig(cfg.capture.cameras)
     ground = ground_raster(scenario, cfg.capture.ground_resolution_m)
@@ -73,13 +87,16 @@ def _worker(args) -> SceneResult:
 
 
 def generate(dataroot: str, n_scenes: int, seed: int = 0, cfg: WorldConfig | None = None, workers: int | None = None,
-             progress: bool = False) -> list[SceneResult]:
+             progress: bool = False, overwrite: bool = False) -> list[SceneResult]:
     """Generate a dataset; returns the per-scene results (simulations and ground truth kept in memory)."""
     if n_scenes < 1:
         raise ValueError(f"{n_scenes=} must be >= 1")
+    if seed < 0:
+        raise ValueError(f"{seed=} must be >= 0")
     cfg = cfg or WorldConfig()
     workers = workers or min(n_scenes, os.cpu_count() or 1, 4)
     os.makedirs(dataroot, exist_ok=True)
+    _clear_previous(dataroot, [scene_name(i) for i in range(n_scenes)], overwrite)
     jobs = [(dataroot, i, seed, cfg) for i in range(n_scenes)]
     if workers > 1:
         with ProcessPoolExecutor(workers) as pool:
@@ -106,3 +123,34 @@ def generate(dataroot: str, n_scenes: int, seed: int = 0, cfg: WorldConfig | Non
     lights = {res.scenario.name: light_state_changes(res.scenario, scene_start_us(res.index)) for res in results}
     write_dataset_files(dataroot, tables, splits, lights)
     return results
+
+
+def _clear_previous(dataroot: str, new_scenes: list[str], overwrite: bool) -> None:
+    """Refuse to overwrite, or (overwrite=True) remove exactly the previous synthetic dataset's files."""
+    vdir = os.path.join(dataroot, VERSION)
+    old_scenes: list[str] = []
+    if os.path.isdir(vdir):
+        if not overwrite:
+            raise DatarootExistsError(f"{vdir} already exists; pass --overwrite to replace that synthetic dataset")
+        scene_table = os.path.join(vdir, "scene.json")
+        try:
+            with open(scene_table) as f:
+                old_scenes = [rec["name"] for rec in json.load(f)]
+        except (OSError, ValueError, KeyError, TypeError):
+            raise DatarootExistsError(f"{scene_table} is missing or unreadable: cannot tell which files are synthetic; "
+                                      "remove the old dataset by hand") from None
+    for name in new_scenes:
+        can = os.path.join(dataroot, "can_bus", f"{name}_pose.json")
+        if os.path.exists(can) and name not in old_scenes:
+            raise DatarootExistsError(f"{can} exists and is not from a synthetic dataset; refusing to overwrite it")
+    for name in old_scenes:
+        for pattern in (f"samples/*/{name}__*", f"maps/expansion/synthetic-{name}.json", f"can_bus/{name}_pose.json"):
+            for path in glob.glob(os.path.join(dataroot, pattern)):
+                os.remove(path)
+    if old_scenes:
+        with open(os.path.join(vdir, "map.json")) as f:
+            for rec in json.load(f):
+                path = os.path.join(dataroot, rec["filename"])
+                if os.path.exists(path):
+                    os.remove(path)
+        shutil.rmtree(vdir)

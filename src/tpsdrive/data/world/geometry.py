@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ...frames import wrap_angle
+
 
 @dataclass(frozen=True)
 class Segment:
@@ -84,7 +86,7 @@ class Path:
     def reversed(self) -> "Path":
         """The same curve driven the other way."""
         ex, ey, eyaw = self.end
-        return Path((ex, ey, _wrap(eyaw + np.pi)), [Segment(s.length, -s.curvature) for s in reversed(self.segments)])
+        return Path((ex, ey, float(wrap_angle(eyaw + np.pi))), [Segment(s.length, -s.curvature) for s in reversed(self.segments)])
 
     def then(self, *segments: Segment) -> "Path":
         return Path(self.start, list(self.segments) + list(segments))
@@ -124,10 +126,6 @@ def concatenate(paths: list[Path]) -> Path:
     return Path(paths[0].start, segs)
 
 
-def _wrap(a: float) -> float:
-    return float((a + np.pi) % (2 * np.pi) - np.pi)
-
-
 def _advance(pose: tuple[float, float, float], seg: Segment, ds: float) -> tuple[float, float, float]:
     p = _advance_array(pose, seg, np.array([ds]))[0]
     return (float(p[0]), float(p[1]), float(p[2]))
@@ -145,4 +143,4 @@ def _advance_array(pose: tuple[float, float, float], seg: Segment, ds: np.ndarra
         pyaw = yaw + k * ds
         px = x + (np.sin(pyaw) - np.sin(yaw)) / k
         py = y - (np.cos(pyaw) - np.cos(yaw)) / k
-    return np.stack([px, py, (pyaw + np.pi) % (2 * np.pi) - np.pi], axis=-1)
+    return np.stack([px, py, wrap_angle(pyaw)], axis=-1)

@@ -19,6 +19,7 @@ import shapely
 from shapely.geometry import LineString, Polygon
 from shapely.ops import unary_union
 
+from ...frames import wrap_angle
 from .geometry import Path, Segment
 
 LAYOUT_CENTRE = (260.0, 260.0)  # keeps every coordinate positive, as in nuScenes maps
@@ -229,7 +230,7 @@ def generate_layout(rng: np.random.Generator, cfg: LayoutConfig, token_prefix: s
     refs: dict[int, Path] = {}
     for a in arms:
         th = phi + a * np.pi / 2
-        start = (cx + box * np.cos(th), cy + box * np.sin(th), float((th + np.pi) % (2 * np.pi) - np.pi))
+        start = (cx + box * np.cos(th), cy + box * np.sin(th), float(wrap_angle(th)))
         first = float(rng.uniform(60.0, 100.0))
         ref = Path(start, [Segment(first)])
         if rng.random() < cfg.curve_prob:

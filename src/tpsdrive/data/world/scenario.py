@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from shapely.geometry import Point
 
-from ...constants import SIM_HZ
+from ...constants import EGO_HEIGHT_M, EGO_LENGTH_M, EGO_WIDTH_M, SIM_HZ
 from .agents import CLASS_SPECS, attribute_for
 from .layout import SHOULDER_WIDTH_M, SIDEWALK_WIDTH_M, LayoutConfig, RoadMap, _offset_points, generate_layout
 from .traffic import Agent, History, Route, TrafficSimulator, connector_conflicts, lanes_to_route_tokens
@@ -37,6 +37,12 @@ class ScenarioConfig:
     def __post_init__(self) -> None:
         if not 5.0 <= self.duration_s <= 60.0:
             raise ValueError(f"{self.duration_s=} outside [5, 60] s")
+        for name in ("ego_meets_green_prob", "night_prob", "rain_prob"):
+            p = getattr(self, name)
+            if not 0.0 <= p <= 1.0:
+                raise ValueError(f"{name}={p} is not a probability in [0, 1]")
+        if self.max_attempts < 1:
+            raise ValueError(f"{self.max_attempts=} must be >= 1")
         if self.pedestrians[0] > self.pedestrians[1] or self.pedestrians[0] < 0:
             raise ValueError(f"{self.pedestrians=} must be (min, max) with 0 <= min <= max")
 
@@ -51,6 +57,7 @@ class Scenario:
     weather: str
     ego_turn: str
     attempt: int
+    seeds: tuple[int, ...]  # the simulation used np.random.default_rng([*seeds, attempt])
 
     @property
     def n_steps(self) -> int:
@@ -90,7 +97,7 @@ class _Builder:
             if ag.kind == "static":
                 continue
             ax, ay, _ = ag.box_centre()
-            if np.hypot(ax - x, ay - y) < gap + (length + (4.1 if ag.is_ego else ag.size[0])) / 2:
+            if np.hypot(ax - x, ay - y) < gap + (length + (EGO_LENGTH_M if ag.is_ego else ag.size[0])) / 2:
                 return False
         return True
 
@@ -114,20 +121,21 @@ class _Builder:
         return self.add(cls=cls, size=_size(self.rng, cls), kind="static", pose=(x, y, yaw), parked=parked, has_rider=has_rider)
 
 
-def build_scenario(name: str, seed: int, layout_cfg: LayoutConfig, cfg: ScenarioConfig, turn: str | None = None) -> Scenario:
-    """Simulate one scene; retries from attempt seeds until `validate` passes."""
+def build_scenario(name: str, seeds: tuple[int, ...], layout_cfg: LayoutConfig, cfg: ScenarioConfig,
+                   turn: str | None = None) -> Scenario:
+    """Simulate one scene from `default_rng([*seeds, attempt])`, attempt = 0, 1, ... until `validate` passes."""
     failures = []
     for attempt in range(cfg.max_attempts):
-        rng = np.random.default_rng([seed, attempt])
-        scenario = _simulate_once(name, rng, layout_cfg, cfg, turn, attempt)
+        rng = np.random.default_rng([*seeds, attempt])
+        scenario = _simulate_once(name, rng, layout_cfg, cfg, turn, attempt, tuple(seeds))
         problems = validate(scenario)
         if not problems:
             return scenario
         failures.append(problems[0])
-    raise RuntimeError(f"scene {name} (seed {seed}) failed validation {cfg.max_attempts} times; first problems: {failures[:3]}")
+    raise RuntimeError(f"scene {name} (seeds {seeds}) failed validation {cfg.max_attempts} times; first problems: {failures[:3]}")
 
 
-def _simulate_once(name, rng, layout_cfg, cfg, turn, attempt) -> Scenario:
+def _simulate_once(name, rng, layout_cfg, cfg, turn, attempt, seeds=()) -> Scenario:
     road = generate_layout(rng, layout_cfg, token_prefix=name)
     b = _Builder(road, rng)
     lighting = "night" if rng.random() < cfg.night_prob else "day"
@@ -144,8 +152,7 @@ def _simulate_once(name, rng, layout_cfg, cfg, turn, attempt) -> Scenario:
         entries = [lane for lane in road.entry_lanes() if any(road.lanes[s].turn == turn for s in lane.successors)]
         near_works = [lane for lane in entries if construction is not None and lane.arm == _arm_of_shoulder(road, construction)]
         entries = near_works or entries or road.entry_lanes()
-    candidates = entries
-    entry = candidates[int(rng.integers(len(candidates)))]
+    entry = entries[int(rng.integers(len(entries)))]
     tokens = lanes_to_route_tokens(road, entry, turn, rng)
     ego_route = Route.from_lanes(road, tokens)
     actual_turn = next((road.lanes[t].turn for t in tokens if road.lanes[t].is_connector), "along the road")
@@ -154,7 +161,7 @@ def _simulate_once(name, rng, layout_cfg, cfg, turn, attempt) -> Scenario:
     else:
         s0 = entry.stop_s - float(rng.uniform(35.0, 80.0))
     v_des = float(rng.uniform(9.0, 12.0))
-    ego = b.add(cls="car", size=(4.084, 1.85, 1.56), kind="vehicle", route=ego_route, s=max(s0, 2.0),
+    ego = b.add(cls="car", size=(EGO_LENGTH_M, EGO_WIDTH_M, EGO_HEIGHT_M), kind="vehicle", route=ego_route, s=max(s0, 2.0),
                 v=float(rng.uniform(5.0, 9.0)), v_des=v_des, is_ego=True)
     if road.signal is not None and ego_route.stops and rng.random() < cfg.ego_meets_green_prob:
         # Time the lights so that the ego's green starts shortly before it arrives.
@@ -189,12 +196,18 @@ def _simulate_once(name, rng, layout_cfg, cfg, turn, attempt) -> Scenario:
     _place_pedestrians(b, cfg)
     sim = TrafficSimulator(road, b.agents, connector_conflicts(road), spawner=_Spawner(road, cfg))
     history = sim.run(int(round(cfg.duration_s * SIM_HZ)), rng, _attribute)
-    return Scenario(name, road, sim.agents, history, lighting, weather, actual_turn, attempt)
+    return Scenario(name, road, sim.agents, history, lighting, weather, actual_turn, attempt, seeds)
 
 
 def _arm_of_shoulder(road: RoadMap, shoulder) -> int:
-    c = shoulder.polygon.centroid
-    return min(road.arm_refs, key=lambda a: road.arm_refs[a].sample(np.linspace(0, 80, 40))[:, :2].__sub__(np.array([c.x, c.y])).__pow__(2).sum(1).min())
+    """The arm whose reference line passes nearest to the shoulder strip."""
+    centre = np.array(shoulder.polygon.centroid.coords[0])
+
+    def distance(arm: int) -> float:
+        xy = road.arm_refs[arm].sample(np.linspace(0.0, 80.0, 40))[:, :2]
+        return float(np.linalg.norm(xy - centre, axis=1).min())
+
+    return min(road.arm_refs, key=distance)
 
 
 def _place_shoulders(b: _Builder) -> None:
@@ -279,8 +292,6 @@ class _Spawner:
         self.road, self.cfg = road, cfg
 
     def __call__(self, sim: TrafficSimulator, rng: np.random.Generator) -> None:
-        from .scenario import _Builder  # noqa: PLC0415 (same module; keeps the class order readable)
-
         for lane in self.road.entry_lanes():
             if rng.random() >= self.cfg.spawn_rate_per_lane_s / SIM_HZ:
                 continue

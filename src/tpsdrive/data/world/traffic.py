@@ -27,6 +27,7 @@ import shapely
 from shapely.geometry import LineString
 
 from ...constants import EGO_LENGTH_M, EGO_ORIGIN_TO_BOX_CENTRE_M, EGO_WIDTH_M, SIM_DT_S
+from ...frames import wrap_angle
 from .geometry import Path, concatenate
 from .layout import Lane, RoadMap
 
@@ -118,8 +119,8 @@ class Route:
         i = min(int(s / ROUTE_STEP_M), len(self.s) - 2)
         f = (s - self.s[i]) / max(self.s[i + 1] - self.s[i], 1e-9)
         x, y = self.xy[i] + f * (self.xy[i + 1] - self.xy[i])
-        dyaw = (self.yaw[i + 1] - self.yaw[i] + np.pi) % (2 * np.pi) - np.pi
-        return float(x), float(y), float((self.yaw[i] + f * dyaw + np.pi) % (2 * np.pi) - np.pi)
+        dyaw = wrap_angle(self.yaw[i + 1] - self.yaw[i])
+        return float(x), float(y), float(wrap_angle(self.yaw[i] + f * dyaw))
 
 
 @dataclass
