@@ -64,5 +64,14 @@ VISIBILITY_LEVELS = {
     "4": ("v80-100", 0.8, 1.0),
 }
 
+# The 13 nuScenes tables (every version folder holds one JSON file each).
+NUSCENES_TABLES = (
+    "category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose",
+    "log", "scene", "sample", "sample_data", "sample_annotation", "map",
+)
+# Traffic-light sidecar in the version folder (nuScenes has no table for light states).
+LIGHT_STATES_FILE = "traffic_light_states.json"
+LIGHT_STATES_FORMAT = "tpsdrive.traffic_light_states/1"
+
 # The four real nuScenes map locations (NuScenesMap accepts only these).
 NUSCENES_LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")

@@ -96,6 +96,9 @@ from ..constants import (
     DETECTION_CLASSES,
     KEYFRAME_DT_S,
     LIDAR_CHANNEL,
+    LIGHT_STATES_FILE,
+    LIGHT_STATES_FORMAT,
+    NUSCENES_TABLES,
     NAVSIM_FUTURE_STEPS,
     NUSCENES_FUTURE_STEPS,
     VISIBILITY_LEVELS,
@@ -104,13 +107,8 @@ from ..frames import Pose, global_to_ego, quaternion_yaw, wrap_angle
 from ..types import Boxes, CameraImage, EgoKinematics, Sample, Targets, Trajectory, VectorMap
 from .map_expansion import ExpansionMap, MapFormatError, load_expansion_map
 
-TABLE_NAMES = (
-    "category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose",
-    "log", "scene", "sample", "sample_data", "sample_annotation", "map",
-)
+TABLE_NAMES = NUSCENES_TABLES
 REAL_VERSIONS = ("v1.0-mini", "v1.0-trainval", "v1.0-test")
-LIGHT_STATES_FILE = "traffic_light_states.json"
-LIGHT_STATES_FORMAT = "tpsdrive.traffic_light_states/1"
 CAN_MAX_GAP_S = 0.5
 BEV_VELOCITY_MAX_GAP_S = 1.5  # the devkit's box_velocity max_time_diff
 _VIS_LEVEL_TO_INT = {level: int(tok) for tok, (level, _, _) in VISIBILITY_LEVELS.items()}
@@ -130,6 +128,18 @@ class DatasetError(ValueError):
 
 def _one_line(text: str) -> str:
     return " ".join(str(text).split())
+
+
+def _read_json(path: str, kind: type, expected: str):
+    """Parse a JSON file that must hold a `kind` (list / dict); DatasetError naming the file otherwise."""
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetError(_one_line(f"{path}: not valid JSON ({e}); expected {expected} (truncated file?)")) from None
+    if not isinstance(data, kind):
+        raise DatasetError(f"{path}: expected {expected}, got a JSON {type(data).__name__}")
+    return data
 
 
 def _short(value, limit: int = 120) -> str:
@@ -206,16 +216,7 @@ def check_tables(dataroot: str, version: str) -> dict[str, list]:
         path = os.path.join(table_root, f"{name}.json")
         if not os.path.isfile(path):
             raise DatasetError(f"{path}: missing nuScenes table (expected a JSON list of {name} records)")
-        try:
-            with open(path) as f:
-                table = json.load(f)
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise DatasetError(
-                _one_line(f"{path}: not valid JSON ({e}); expected a JSON list of {name} records (truncated file?)")
-            ) from None
-        if not isinstance(table, list):
-            raise DatasetError(f"{path}: expected a JSON list of {name} records, got a JSON {type(table).__name__}")
-        tables[name] = table
+        tables[name] = _read_json(path, list, f"a JSON list of {name} records")
     if not tables["map"]:
         raise DatasetError(f"{os.path.join(table_root, 'map.json')}: expected at least one map record (with log_tokens)")
 
@@ -342,13 +343,7 @@ class NuScenesReader:
         path = os.path.join(self.dataroot, self.version, "splits.json")
         splits = None
         if os.path.isfile(path):
-            try:
-                with open(path) as f:
-                    splits = json.load(f)
-            except (json.JSONDecodeError, UnicodeDecodeError) as e:
-                raise DatasetError(_one_line(f"{path}: not valid JSON ({e}); expected {{split name: [scene names]}}")) from None
-            if not isinstance(splits, dict):
-                raise DatasetError(f"{path}: expected a JSON object {{split name: [scene names]}}, got a JSON {type(splits).__name__}")
+            splits = _read_json(path, dict, "a JSON object {split name: [scene names]}")
         if splits is not None and split in splits:
             names = splits[split]
             if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
@@ -416,12 +411,8 @@ class NuScenesReader:
         path = os.path.join(self.dataroot, self.version, LIGHT_STATES_FILE)
         if not os.path.isfile(path):
             return {}
-        try:
-            with open(path) as f:
-                data = json.load(f)
-        except json.JSONDecodeError as e:
-            raise DatasetError(_one_line(f"{path}: not valid JSON ({e}); expected format {LIGHT_STATES_FORMAT!r}")) from None
-        if not isinstance(data, dict) or data.get("format") != LIGHT_STATES_FORMAT or not isinstance(data.get("scenes"), dict):
+        data = _read_json(path, dict, f"a JSON object of format {LIGHT_STATES_FORMAT!r}")
+        if data.get("format") != LIGHT_STATES_FORMAT or not isinstance(data.get("scenes"), dict):
             raise DatasetError(f"{path}: expected {{'format': {LIGHT_STATES_FORMAT!r}, 'scenes': {{scene: {{light: [[t_us, state], ...]}}}}}}")
         out = {}
         for scene_name, lights in data["scenes"].items():
@@ -585,13 +576,7 @@ class NuScenesReader:
         msgs = None
         path = os.path.join(self._can_dir, f"{scene_name}_pose.json")
         if _SCENE_NAME.fullmatch(scene_name) and int(scene_name[-4:]) not in self._can_blacklist and os.path.isfile(path):
-            try:
-                with open(path) as f:
-                    raw = json.load(f)
-            except (json.JSONDecodeError, UnicodeDecodeError) as e:
-                raise DatasetError(_one_line(f"{path}: not valid JSON ({e}); expected a JSON list of CAN 'pose' messages (truncated file?)")) from None
-            if not isinstance(raw, list):
-                raise DatasetError(f"{path}: expected a JSON list of CAN 'pose' messages, got a JSON {type(raw).__name__}")
+            raw = _read_json(path, list, "a JSON list of CAN 'pose' messages")
             fields = ("utime", "vel", "accel", "rotation_rate")
             _finite_all(path, raw, fields, labels=lambda i, m: f"message {i}" + (f" (utime {m['utime']})" if isinstance(m, dict) and "utime" in m else ""))
             raw = sorted(raw, key=lambda m: m["utime"])

@@ -29,7 +29,8 @@ import shapely
 from PIL import Image, ImageDraw
 from shapely.geometry import LineString, MultiPolygon, Polygon
 
-from ...constants import CAMERA_CHANNELS, KEYFRAME_DT_S, LIDAR_CHANNEL, SIM_HZ, VISIBILITY_LEVELS
+from ...constants import (CAMERA_CHANNELS, KEYFRAME_DT_S, LIDAR_CHANNEL, LIGHT_STATES_FILE, LIGHT_STATES_FORMAT,
+                          NUSCENES_TABLES, SIM_HZ, VISIBILITY_LEVELS)
 from ...frames import yaw_to_quaternion
 from .agents import CLASS_SPECS, NUSCENES_ATTRIBUTES, NUSCENES_CATEGORIES
 from .capture import KeyframeCapture
@@ -37,8 +38,7 @@ from .scenario import Scenario
 from .sensors import CameraSpec, LidarConfig, lidar_mount
 
 VERSION = "v1.0-synthetic"
-TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
-          "sample_annotation", "sample_data", "scene", "sensor", "visibility")
+TABLES = NUSCENES_TABLES
 MAP_MASK_RESOLUTION_M = 0.1
 TIME_ORIGIN_US = 1_600_000_000_000_000
 SCENE_SPACING_US = 100_000_000  # scenes start 100 s apart
@@ -306,8 +306,7 @@ def write_dataset_files(dataroot: str, tables: dict[str, list[dict]], splits: di
     for name in TABLES:
         _write_json(os.path.join(vdir, f"{name}.json"), tables[name])
     _write_json(os.path.join(vdir, "splits.json"), splits)
-    _write_json(os.path.join(vdir, "traffic_light_states.json"),
-                {"format": "tpsdrive.traffic_light_states/1", "scenes": light_states})
+    _write_json(os.path.join(vdir, LIGHT_STATES_FILE), {"format": LIGHT_STATES_FORMAT, "scenes": light_states})
 
 
 def _atomic_bytes(path: str, data: bytes) -> None:
