@@ -1,0 +1,85 @@
+"""Self-describing checkpoints: safetensors weights + optimizer state + training state + config.
+
+    <dir>/model.safetensors       the trainable module's state_dict
+    <dir>/optimizer.safetensors   every tensor of the optimizer state ("state.<param>.<name>")
+    <dir>/optimizer.json          the optimizer state's non-tensor parts (param groups, scalars)
+    <dir>/trainer_state.json      step, seed, the loss log so far
+    <dir>/config.json             the resolved config of the run
+
+Nothing is pickled. A checkpoint is written to `<dir>.tmp` and renamed into place, so an
+interrupted save never leaves a half-written checkpoint where a resume would find it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+
+def _optimizer_to_flat(state: dict) -> tuple[dict[str, torch.Tensor], dict]:
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, dict] = {}
+    for pid, entries in state["state"].items():
+        for name, value in entries.items():
+            if torch.is_tensor(value):
+                tensors[f"state.{pid}.{name}"] = value.detach().clone().contiguous()
+            else:
+                scalars.setdefault(str(pid), {})[name] = value
+    return tensors, {"param_groups": state["param_groups"], "scalars": scalars}
+
+
+def _optimizer_from_flat(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
+    state: dict[int, dict] = {}
+    for key, value in tensors.items():
+        _, pid, name = key.split(".", 2)
+        state.setdefault(int(pid), {})[name] = value
+    for pid, entries in meta["scalars"].items():
+        state.setdefault(int(pid), {}).update(entries)
+    return {"state": state, "param_groups": meta["param_groups"]}
+
+
+def save_checkpoint(path: str | Path, model_state: dict[str, torch.Tensor], optimizer_state: dict | None,
+                    trainer_state: dict, config: dict) -> Path:
+    """Write a checkpoint directory atomically; returns its path."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    save_file({k: v.detach().cpu().contiguous() for k, v in model_state.items()}, str(tmp / "model.safetensors"))
+    if optimizer_state is not None:
+        tensors, meta = _optimizer_to_flat(optimizer_state)
+        save_file({k: v.cpu() for k, v in tensors.items()}, str(tmp / "optimizer.safetensors"))
+        (tmp / "optimizer.json").write_text(json.dumps(meta))
+    (tmp / "trainer_state.json").write_text(json.dumps(trainer_state))
+    (tmp / "config.json").write_text(json.dumps(config, indent=1))
+    if path.exists():
+        old = path.with_name(path.name + ".old")
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(path, old)
+        os.replace(tmp, path)
+        shutil.rmtree(old)
+    else:
+        os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict | None, dict, dict]:
+    """(model_state, optimizer_state or None, trainer_state, config) of a checkpoint directory."""
+    path = Path(path)
+    if not (path / "model.safetensors").is_file():
+        raise FileNotFoundError(f"{path}: not a checkpoint (no model.safetensors)")
+    model_state = load_file(str(path / "model.safetensors"))
+    optimizer_state = None
+    if (path / "optimizer.safetensors").is_file():
+        optimizer_state = _optimizer_from_flat(load_file(str(path / "optimizer.safetensors")),
+                                               json.loads((path / "optimizer.json").read_text()))
+    trainer_state = json.loads((path / "trainer_state.json").read_text())
+    config = json.loads((path / "config.json").read_text())
+    return model_state, optimizer_state, trainer_state, config

@@ -1,0 +1,164 @@
+"""The one training loop every stage uses (Accelerate: CPU, one GPU, DDP / FSDP via `accelerate launch`).
+
+A stage hands the loop a module whose `training_step(batch) -> dict` returns the scalar
+'loss' (plus anything else worth logging), a dataset and a `TrainConfig`. The loop owns the
+optimizer, the deterministic data order, checkpoints and exact resume:
+
+- batch order at step s is a function of (seed, s) only (`StepBatchSampler`);
+- the global torch RNG is re-seeded from (seed, s) before every step, so stochastic parts of a
+  step (VQ code restarts, diffusion noise) repeat on resume;
+- a resumed run therefore logs the same losses as an uninterrupted one (a test).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+import torch
+from torch import nn
+
+from .checkpoint import load_checkpoint, save_checkpoint
+
+LAST = "checkpoint-last"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation budget and bookkeeping of one training run."""
+
+    steps: int = 200
+    batch_size: int = 8
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0  # max global grad norm; 0 = off
+    warmup_steps: int = 0  # linear warm-up, then cosine decay to 10 % of lr
+    log_every: int = 10
+    save_every: int = 0  # 0 = only at the end
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.batch_size < 1:
+            raise ValueError(f"{self.steps=} and {self.batch_size=} must be >= 1")
+        if self.lr <= 0:
+            raise ValueError(f"{self.lr=} must be > 0")
+        if self.warmup_steps < 0 or self.warmup_steps > self.steps:
+            raise ValueError(f"{self.warmup_steps=} must lie in [0, steps={self.steps}]")
+
+
+class StepBatchSampler(torch.utils.data.Sampler):
+    """Index batches for steps start..steps-1: epoch e is the permutation default_rng([seed, e])."""
+
+    def __init__(self, n: int, batch_size: int, steps: int, seed: int, start_step: int = 0) -> None:
+        if n < 1:
+            raise ValueError("the training set is empty")
+        self.n, self.batch_size, self.steps, self.seed, self.start = n, batch_size, steps, seed, start_step
+
+    def batch(self, step: int) -> list[int]:
+        per_epoch = max(1, self.n // self.batch_size)
+        epoch, k = divmod(step, per_epoch)
+        perm = np.random.default_rng([self.seed, epoch]).permutation(self.n)
+        idx = perm[k * self.batch_size:(k + 1) * self.batch_size]
+        if len(idx) < self.batch_size:  # fewer samples than one batch: wrap around
+            idx = np.resize(perm, self.batch_size)
+        return [int(i) for i in idx]
+
+    def __iter__(self) -> Iterator[list[int]]:
+        for step in range(self.start, self.steps):
+            yield self.batch(step)
+
+    def __len__(self) -> int:
+        return self.steps - self.start
+
+
+def _lr_factor(step: int, cfg: TrainConfig) -> float:
+    if cfg.warmup_steps and step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    span = max(1, cfg.steps - cfg.warmup_steps)
+    progress = (step - cfg.warmup_steps) / span
+    return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run_config: dict,
+          collate: Callable | None = None, resume: bool = True, progress: bool = True,
+          on_save: Callable[[Path], None] | None = None, stop_at: int | None = None) -> list[dict]:
+    """Train `module` for cfg.steps steps (continuing from `out_dir/checkpoint-last` if present).
+
+    Returns the per-step logs of the whole run (resumed part included). Only parameters with
+    requires_grad are optimised. `on_save(checkpoint_dir)` lets a stage add its own export
+    (e.g. `save_pretrained`) next to the checkpoint. `stop_at` ends this call early (after a
+    checkpoint) at that step, as an interruption would; calling again resumes.
+    """
+    from accelerate import Accelerator
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    accelerator = Accelerator(cpu=not torch.cuda.is_available())
+    params = [p for p in module.parameters() if p.requires_grad]
+    if not params:
+        raise ValueError("the module has no trainable parameters")
+    optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start, logs = 0, []
+    if resume and (out_dir / LAST).is_dir():
+        model_state, opt_state, state, _ = load_checkpoint(out_dir / LAST)
+        module.load_state_dict(model_state)
+        if opt_state is not None:
+            optimizer.load_state_dict(opt_state)
+        start, logs = int(state["step"]), list(state["logs"])
+        if start >= cfg.steps:
+            return logs
+    sampler = StepBatchSampler(len(dataset), cfg.batch_size, cfg.steps, cfg.seed, start)
+    loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate)
+    module, optimizer, loader = accelerator.prepare(module, optimizer, loader)
+    bar = None
+    if progress and accelerator.is_main_process:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=start, desc=out_dir.name, leave=False)
+
+    def save(step: int) -> None:
+        if not accelerator.is_main_process:
+            return
+        unwrapped = accelerator.unwrap_model(module)
+        ckpt = save_checkpoint(out_dir / LAST, unwrapped.state_dict(), optimizer.state_dict(),
+                               {"step": step, "seed": cfg.seed, "logs": logs}, run_config)
+        if on_save is not None:
+            on_save(ckpt)
+
+    step = start
+    module.train()
+    for batch in loader:
+        torch.manual_seed(cfg.seed * 1_000_003 + step)
+        for g in optimizer.param_groups:  # the schedule is a function of the step (a resumed state holds the last lr)
+            g["lr"] = cfg.lr * _lr_factor(step, cfg)
+        out = accelerator.unwrap_model(module).training_step(batch)
+        loss = out["loss"]
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"step {step}: loss is {loss.item()} (not finite); last finite logs: {logs[-1:]}")
+        optimizer.zero_grad(set_to_none=True)
+        accelerator.backward(loss)
+        if cfg.grad_clip > 0:
+            accelerator.clip_grad_norm_(params, cfg.grad_clip)
+        optimizer.step()
+        record = {"step": step, **{k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in out.items()}}
+        logs.append(record)
+        step += 1
+        if bar is not None:
+            bar.update(1)
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                bar.set_postfix({k: f"{v:.4g}" for k, v in record.items() if k != "step"})
+        if stop_at is not None and step >= stop_at:
+            break
+        if cfg.save_every and step % cfg.save_every == 0 and step < cfg.steps:
+            save(step)
+    if bar is not None:
+        bar.close()
+    save(step)
+    if accelerator.is_main_process:
+        with open(out_dir / "metrics.jsonl", "w") as f:
+            f.write("\n".join(json.dumps(r) for r in logs) + "\n")
+    return logs

@@ -1,0 +1,69 @@
+"""The shared training loop: loss falls, checkpoints load, resuming reproduces the losses."""
+
+import torch
+from torch import nn
+
+from tpsdrive.training.checkpoint import load_checkpoint
+from tpsdrive.training.loop import LAST, StepBatchSampler, TrainConfig, train
+
+
+class Toy(nn.Module):
+    """Linear regression with a random (RNG-dependent) input dropout, to exercise the per-step seeding."""
+
+    def __init__(self):
+        super().__init__()
+        self.lin = nn.Linear(4, 1)
+
+    def training_step(self, batch):
+        x, y = batch
+        mask = (torch.rand_like(x) > 0.1).float()
+        loss = ((self.lin(x * mask) - y) ** 2).mean()
+        return {"loss": loss, "mask_mean": mask.mean()}
+
+
+def _data():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(40, 4, generator=g)
+    y = x @ torch.tensor([[1.0], [-2.0], [0.5], [3.0]])
+    return torch.utils.data.TensorDataset(x, y)
+
+
+def test_sampler_is_a_function_of_seed_and_step():
+    a = StepBatchSampler(10, 4, 12, seed=3)
+    b = StepBatchSampler(10, 4, 12, seed=3, start_step=5)
+    assert list(a)[5:] == list(b)
+    epoch0 = sum(list(a)[:2], [])  # 10 samples, batches of 4: two full batches per epoch
+    assert len(set(epoch0)) == 8, "no sample twice within an epoch"
+    assert list(StepBatchSampler(10, 4, 3, seed=4)) != list(StepBatchSampler(10, 4, 3, seed=3))
+
+
+def test_loss_falls_and_resume_reproduces_the_losses(tmp_path):
+    cfg = TrainConfig(steps=30, batch_size=8, lr=0.3, seed=1, log_every=5)
+    torch.manual_seed(0)
+    full = train(Toy(), _data(), cfg, tmp_path / "full", {"toy": True}, progress=False)
+    losses = [r["loss"] for r in full]
+    assert sum(losses[-5:]) < 0.3 * sum(losses[:5])
+
+    torch.manual_seed(0)
+    train(Toy(), _data(), cfg, tmp_path / "resumed", {"toy": True}, progress=False, stop_at=12)  # interrupted
+    _, _, state, _ = load_checkpoint(tmp_path / "resumed" / LAST)
+    assert state["step"] == 12
+    resumed = train(Toy(), _data(), cfg, tmp_path / "resumed", {"toy": True}, progress=False)
+    assert [r["loss"] for r in resumed] == losses  # bit-identical, including the random masks
+
+    model_state, opt_state, state, config = load_checkpoint(tmp_path / "resumed" / LAST)
+    assert state["step"] == 30 and config == {"toy": True} and "lin.weight" in model_state
+    assert opt_state["state"]  # Adam moments were saved
+    fresh = Toy()
+    fresh.load_state_dict(model_state)
+
+
+def test_non_finite_loss_is_reported(tmp_path):
+    class Bad(Toy):
+        def training_step(self, batch):
+            return {"loss": self.lin(batch[0]).sum() * float("nan")}
+
+    import pytest
+
+    with pytest.raises(FloatingPointError, match="step 0: loss is nan"):
+        train(Bad(), _data(), TrainConfig(steps=2), tmp_path / "bad", {}, progress=False)
