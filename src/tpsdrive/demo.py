@@ -9,40 +9,16 @@ from __future__ import annotations
 
 import collections
 import json
-import time
 from pathlib import Path
 
 import numpy as np
 
 from .config import TPSDriveConfig, to_dict
+from .data.world.ensure import ensure_world
 from .constants import COMMANDS, DETECTION_CLASSES
 
 PRIVILEGED_BEV_NOTE = ("The BEV is a privileged, simulated perception output (ground-truth map and agents of the "
                        "present frame plus a perception-noise model), standing in for BEVFormer features.")
-
-
-def _generate_once(cfg: TPSDriveConfig, dataroot: Path) -> float:
-    """Generate the world unless the same config already produced it (stamp file); returns seconds.
-
-    The stamp is removed before (re)generating and written atomically after success, so an
-    interrupted run is never mistaken for a finished one.
-    """
-    from .data.world.generate import generate
-
-    stamp = dataroot / "tpsdrive_world.json"
-    wanted = {"n_scenes": cfg.data.n_scenes, "seed": cfg.data.seed, "world": to_dict(cfg.world)}
-    if stamp.is_file() and json.loads(stamp.read_text()) == wanted:
-        print(f"[demo] world already generated in {dataroot} (same config): reusing it")
-        return 0.0
-    stamp.unlink(missing_ok=True)
-    t = time.perf_counter()
-    print(f"[demo] generating {cfg.data.n_scenes} synthetic scenes into {dataroot}")
-    generate(str(dataroot), cfg.data.n_scenes, seed=cfg.data.seed, cfg=cfg.world, workers=cfg.data.workers,
-             progress=True, overwrite=True)
-    tmp = stamp.with_suffix(".tmp")
-    tmp.write_text(json.dumps(wanted))
-    tmp.replace(stamp)
-    return time.perf_counter() - t
 
 
 def run_demo(cfg: TPSDriveConfig, out: Path) -> Path:
@@ -53,7 +29,7 @@ def run_demo(cfg: TPSDriveConfig, out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(to_dict(cfg), indent=1))
     dataroot = Path(cfg.data.dataroot) if cfg.data.dataroot else out / "data"
-    gen_s = _generate_once(cfg, dataroot)
+    gen_s = ensure_world(cfg, dataroot)
 
     print("[demo] reading it back through the nuScenes reader, with the raster BEV")
     bev = RasterBEVSource(grid=cfg.bev.grid, noise=cfg.bev.noise)

@@ -15,12 +15,20 @@ import numpy as np
 from ..frames import Pose, yaw_to_quaternion
 from ..types import Boxes
 
-# The devkit's default attribute per class, used when a prediction carries none.
-DEFAULT_ATTRIBUTE = {
-    "car": "vehicle.parked", "truck": "vehicle.parked", "bus": "vehicle.moving", "trailer": "vehicle.parked",
-    "construction_vehicle": "vehicle.parked", "pedestrian": "pedestrian.moving", "motorcycle": "cycle.without_rider",
-    "bicycle": "cycle.without_rider", "traffic_cone": "", "barrier": "",
-}
+MOVING_SPEED_MPS = 0.2
+
+
+def attribute_from_velocity(name: str, speed: float) -> str:
+    """The attribute a detector without an attribute branch reports (CenterPoint's nuScenes rule):
+    moving above 0.2 m/s, else the class's resting attribute; '' for cones and barriers."""
+    moving = speed > MOVING_SPEED_MPS
+    if name in ("traffic_cone", "barrier"):
+        return ""
+    if name == "pedestrian":
+        return "pedestrian.moving" if moving else "pedestrian.standing"
+    if name in ("bicycle", "motorcycle"):
+        return "cycle.with_rider" if moving else "cycle.without_rider"
+    return "vehicle.moving" if moving else "vehicle.parked"
 
 
 def boxes_to_results(boxes: Boxes, ego_pose: Pose, sample_token: str, scores: np.ndarray | None = None) -> list[dict]:
@@ -40,7 +48,7 @@ def boxes_to_results(boxes: Boxes, ego_pose: Pose, sample_token: str, scores: np
             "velocity": [float(g.velocity[i, 0]), float(g.velocity[i, 1])],
             "detection_name": name,
             "detection_score": float(scores[i]),
-            "attribute_name": g.attributes[i] or DEFAULT_ATTRIBUTE[name],
+            "attribute_name": g.attributes[i] or attribute_from_velocity(name, float(np.linalg.norm(g.velocity[i]))),
         })
     return out
 

@@ -1,0 +1,67 @@
+"""Torch datasets over the nuScenes reader, one per training stage, and their collate functions.
+
+`BEVFrames` holds, for every keyframe of a split, the BEV B_t (from the reader's BEV source),
+the GT boxes at t in the ego frame, the sample token and the ego pose — what Stage 0 (the
+detector) and Stage 1 (the tokenizer) train and evaluate on. It is built once in memory
+(a 10-scene demo world at 22 x 100 x 100: ~90 MB float32).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..frames import Pose
+from ..types import Boxes
+
+BEV = "bev"
+BOXES = "boxes"
+TOKENS = "tokens"
+INDEX = "index"
+
+
+@dataclass
+class BEVFrame:
+    token: str
+    bev: torch.Tensor  # (C, H, W) float32
+    boxes: Boxes  # GT at t, ego frame at t
+    ego_pose: Pose  # ego -> global at t
+
+
+class BEVFrames(torch.utils.data.Dataset):
+    """Keyframes of one split as (BEV, GT boxes). `reader` must have a BEV source attached."""
+
+    def __init__(self, reader, progress: bool = False) -> None:
+        self.frames: list[BEVFrame] = []
+        items = range(len(reader))
+        if progress:
+            from tqdm import tqdm
+
+            items = tqdm(items, desc="BEV frames", leave=False)
+        for i in items:
+            sample, targets = reader[i]
+            if sample.bev is None:
+                raise ValueError("BEVFrames needs a reader with a bev_source")
+            self.frames.append(BEVFrame(sample.token, torch.from_numpy(np.ascontiguousarray(sample.bev)),
+                                        targets.boxes, sample.ego_pose))
+        if not self.frames:
+            raise ValueError(f"no keyframes in split {getattr(reader, 'split', None)!r}")
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int) -> dict:
+        f = self.frames[i]
+        return {BEV: f.bev, BOXES: f.boxes, TOKENS: f.token, INDEX: i}
+
+    @property
+    def bev_shape(self) -> tuple[int, int, int]:
+        return tuple(self.frames[0].bev.shape)
+
+
+def collate_bev(items: list[dict]) -> dict:
+    """bev (B, C, H, W); boxes, tokens, index as lists."""
+    return {BEV: torch.stack([it[BEV] for it in items]), BOXES: [it[BOXES] for it in items],
+            TOKENS: [it[TOKENS] for it in items], INDEX: [it[INDEX] for it in items]}

@@ -1,0 +1,49 @@
+"""save_pretrained / from_pretrained for the project's own modules: safetensors weights + config JSON.
+
+    <dir>/model.safetensors   the state_dict
+    <dir>/config.json         {"class": "<module class>", "config": <the config dataclass as plain data>}
+
+Written to `<dir>.tmp` and renamed into place (atomic).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+
+def save_pretrained(module: nn.Module, config, directory: str | Path) -> Path:
+    from .config import to_dict
+
+    directory = Path(directory)
+    tmp = directory.with_name(directory.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    save_file({k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}, str(tmp / "model.safetensors"))
+    (tmp / "config.json").write_text(json.dumps({"class": type(module).__name__, "config": to_dict(config)}, indent=1))
+    if directory.exists():
+        shutil.rmtree(directory)
+    os.replace(tmp, directory)
+    return directory
+
+
+def load_pretrained(module_cls, config_cls, directory: str | Path):
+    """Rebuild `module_cls(config)` from a save_pretrained directory and load its weights."""
+    from .config import build
+
+    directory = Path(directory)
+    meta_path = directory / "config.json"
+    if not meta_path.is_file() or not (directory / "model.safetensors").is_file():
+        raise FileNotFoundError(f"{directory}: not a save_pretrained directory (expected config.json and model.safetensors)")
+    meta = json.loads(meta_path.read_text())
+    if meta.get("class") != module_cls.__name__:
+        raise ValueError(f"{meta_path}: holds a {meta.get('class')!r}, expected a {module_cls.__name__!r}")
+    module = module_cls(build(config_cls, meta["config"]))
+    module.load_state_dict(load_file(str(directory / "model.safetensors")))
+    return module
