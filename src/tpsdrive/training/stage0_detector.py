@@ -1,0 +1,55 @@
+"""Stage 0: train the CenterPoint head on current-frame BEV; afterwards it is frozen.
+
+    tpsdrive train detector --config configs/demo.yaml --out runs/demo/stage0
+
+setup (data, head) -> train (the shared loop) -> save (`<out>/detector`, save_pretrained).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from ..config import TPSDriveConfig, to_dict
+from ..data.datasets import BEV, BOXES, BEVFrames, collate_bev
+from ..perception.centerpoint import CenterPointConfig, CenterPointHead
+from ..pretrained import load_pretrained, save_pretrained
+from .loop import train
+
+DETECTOR_DIR = "detector"
+
+
+class DetectorTraining(nn.Module):
+    """Wraps the head: `training_step` = CenterPoint losses against the batch's GT boxes."""
+
+    def __init__(self, head: CenterPointHead) -> None:
+        super().__init__()
+        self.head = head
+
+    def training_step(self, batch: dict) -> dict[str, torch.Tensor]:
+        bev = batch[BEV]
+        outputs = self.head(bev)
+        return self.head.loss(outputs, self.head.build_targets(batch[BOXES], bev.device))
+
+
+def build_head(cfg: TPSDriveConfig) -> CenterPointHead:
+    return CenterPointHead(cfg.detector)
+
+
+def load_detector(directory: str | Path) -> CenterPointHead:
+    return load_pretrained(CenterPointHead, CenterPointConfig, directory)
+
+
+def train_detector(cfg: TPSDriveConfig, frames: BEVFrames, out: str | Path, head: CenterPointHead | None = None,
+                   resume: bool = True, progress: bool = True, stop_at: int | None = None,
+                   train_cfg=None) -> CenterPointHead:
+    """Train a head on `frames` (a fresh one, or continue `head`, e.g. to fine-tune a copy); save and return it."""
+    out = Path(out)
+    head = head if head is not None else build_head(cfg)
+    module = DetectorTraining(head)
+    train_cfg = train_cfg or cfg.stage0
+    train(module, frames, train_cfg, out, to_dict(cfg), collate=collate_bev, resume=resume, progress=progress,
+          stop_at=stop_at, on_save=lambda ckpt: save_pretrained(head, head.config, out / DETECTOR_DIR))
+    return head
