@@ -1,6 +1,8 @@
 # tpsdrive demo --config configs/demo.yaml --out runs/demo
 #
-# The full method on the built-in synthetic world, on a CPU, in minutes.
+# The full method on the built-in synthetic world, on a CPU, in minutes. Sizes are scaled down
+# from the paper's (configs/paper.yaml): a 100 x 100 BEV (1.024 m cells) -> 25 x 25 tokens
+# (N = 625, as in the paper), 512-entry codebooks instead of 8,192.
 # Every key is a field of tpsdrive.config.TPSDriveConfig; unlisted keys keep their defaults.
 data:
   dataroot: ""            # "" = <--out>/data
@@ -19,6 +21,34 @@ bev:
   grid:
     x_extent_m: 51.2
     y_extent_m: 51.2
-    resolution_m: 0.512
+    resolution_m: 1.024
   noise:
     enabled: true
+detector:
+  hidden_channels: 32
+stage0:
+  steps: 300
+  batch_size: 8
+  lr: 0.002
+tokenizer:
+  downsample: 4
+  hidden_channels: 64
+  latent_dim: 64
+  num_levels: 4
+  codebook_size: 512
+  residual_codebook_size: 512
+stage1:
+  heatmap_weight: 1.0
+  box_weight: 1.0
+stage1_primary:
+  steps: 400
+  batch_size: 8
+  lr: 0.002
+stage1_residual:
+  steps: 200
+  batch_size: 8
+  lr: 0.002
+head_finetune:
+  steps: 150
+  batch_size: 8
+  lr: 0.001

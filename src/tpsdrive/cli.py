@@ -49,6 +49,42 @@ def _cmd_viz_sample(args) -> int:
     return 0
 
 
+def _frames(cfg, dataroot: str, split: str):
+    from .data.datasets import BEVFrames
+
+    if not dataroot:
+        raise ConfigError("no dataset: pass --dataroot DIR or set data.dataroot in the config")
+    return BEVFrames(_reader(dataroot, cfg.data.version, split, cfg), progress=True)
+
+
+def _cmd_train(args) -> int:
+    cfg = load_config(args.config, args.set)
+    dataroot = args.dataroot or cfg.data.dataroot
+    out = Path(args.out)
+    if args.stage == "detector":
+        from .training.stage0_detector import train_detector
+
+        frames = _frames(cfg, dataroot, cfg.data.train_split)
+        train_detector(cfg, frames, out, resume=not args.restart)
+        print(f"wrote {out}/detector")
+    else:
+        from .training.stage1_tokenizer import train_tokenizer
+
+        frames = _frames(cfg, dataroot, cfg.data.train_split)
+        train_tokenizer(cfg, frames, out, phase=args.phase, detector_dir=args.detector, primary_dir=args.primary,
+                        resume=not args.restart)
+        print(f"wrote {out}/tokenizer")
+    return 0
+
+
+def _cmd_experiment(args) -> int:
+    from .experiments.tokenizer_ablation import run_tokenizer_ablation
+
+    cfg = load_config(args.config, args.set)
+    run_tokenizer_ablation(cfg, Path(args.out))
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -84,6 +120,27 @@ def build_parser() -> argparse.ArgumentParser:
     vs.add_argument("--out", required=True)
     common(vs)
     vs.set_defaults(func=_cmd_viz_sample)
+
+    t = sub.add_parser("train", help="train one stage (resumes from <out>/checkpoint-last)")
+    tsub = t.add_subparsers(dest="stage", required=True)
+    td = tsub.add_parser("detector", help="Stage 0: the CenterPoint head on current-frame BEV")
+    tt = tsub.add_parser("tokenizer", help="Stage 1: the agent-centric tokenizer")
+    tt.add_argument("--phase", choices=("primary", "residual"), required=True)
+    tt.add_argument("--detector", default=None, help="Stage-0 detector dir (phase primary with task guidance)")
+    tt.add_argument("--primary", default=None, help="phase-primary output dir (phase residual)")
+    for q in (td, tt):
+        q.add_argument("--out", required=True)
+        q.add_argument("--dataroot", default=None, help="default: data.dataroot of the config")
+        q.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")
+        common(q)
+        q.set_defaults(func=_cmd_train)
+
+    e = sub.add_parser("experiment", help="experiments of the paper")
+    esub = e.add_subparsers(dest="experiment", required=True)
+    ta = esub.add_parser("tokenizer-ablation", help="recon-only vs task-guided vs + residual codebooks")
+    ta.add_argument("--out", required=True)
+    common(ta)
+    ta.set_defaults(func=_cmd_experiment)
 
     d = sub.add_parser("demo", help="the full method on the synthetic world (CPU, minutes)")
     d.add_argument("--out", default="runs/demo")

@@ -20,6 +20,9 @@ import yaml
 
 from .data.bev import BEVGridConfig, PerceptionNoiseConfig
 from .data.world.generate import WorldConfig
+from .perception.centerpoint import CenterPointConfig
+from .tokenizer.configuration import TokenizerConfig
+from .training.loop import TrainConfig
 
 
 class ConfigError(ValueError):
@@ -60,12 +63,44 @@ class BEVConfig:
 
 
 @dataclass(frozen=True)
+class Stage1Config:
+    """Task-guidance weights of the tokenizer's phase primary: λh (heatmap) and λb (box) of the frozen head."""
+
+    heatmap_weight: float = 1.0
+    box_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.heatmap_weight < 0 or self.box_weight < 0:
+            raise ValueError(f"{self.heatmap_weight=} and {self.box_weight=} must be >= 0")
+
+
+@dataclass(frozen=True)
 class TPSDriveConfig:
     """The whole project's configuration."""
 
     data: DataConfig = field(default_factory=DataConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
     bev: BEVConfig = field(default_factory=BEVConfig)
+    detector: CenterPointConfig = field(default_factory=CenterPointConfig)  # its grid follows bev.grid
+    stage0: TrainConfig = field(default_factory=lambda: TrainConfig(steps=300, batch_size=8, lr=2e-3))
+    tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)  # input_size follows bev.grid
+    stage1: Stage1Config = field(default_factory=Stage1Config)
+    stage1_primary: TrainConfig = field(default_factory=lambda: TrainConfig(steps=400, batch_size=8, lr=2e-3))
+    stage1_residual: TrainConfig = field(default_factory=lambda: TrainConfig(steps=200, batch_size=8, lr=2e-3))
+    # fine-tuning a copy of the frozen head on a tokenizer's decoded features (the ablation's fair comparison)
+    head_finetune: TrainConfig = field(default_factory=lambda: TrainConfig(steps=150, batch_size=8, lr=1e-3))
+
+    def __post_init__(self) -> None:
+        # One BEV grid: the detector reads bev.grid (a detector.grid of its own must agree).
+        if self.detector.grid != self.bev.grid:
+            if self.detector.grid != BEVGridConfig():
+                raise ValueError(f"detector.grid={self.detector.grid} differs from bev.grid={self.bev.grid}; set bev.grid only")
+            object.__setattr__(self, "detector", dataclasses.replace(self.detector, grid=self.bev.grid))
+        shape = (self.bev.grid.height, self.bev.grid.width)
+        if tuple(self.tokenizer.input_size) != shape:
+            if tuple(self.tokenizer.input_size) != TokenizerConfig().input_size:
+                raise ValueError(f"tokenizer.input_size={self.tokenizer.input_size} differs from the BEV grid {shape}")
+            object.__setattr__(self, "tokenizer", dataclasses.replace(self.tokenizer, input_size=shape))
 
 
 def _convert(tp, value, key: str):

@@ -1,0 +1,88 @@
+"""Stage 1: the Agent-Centric Tokenizer (paper Sec. 3.2, two phases of Sec. 3.4).
+
+    tpsdrive train tokenizer --phase primary  --detector runs/s0 --config configs/demo.yaml --out runs/s1p
+    tpsdrive train tokenizer --phase residual --primary  runs/s1p --config configs/demo.yaml --out runs/s1r
+
+Phase primary optimises E, V1, D with
+    L_primary = λr·L_rec + λh·L_hm + λb·L_box + L_vq + β·L_commit
+where L_hm, L_box are the FROZEN Stage-0 head's losses on the decoded features against the GT
+boxes (λr = tokenizer.rec_weight, β = tokenizer.beta, λh / λb = stage1.heatmap_weight /
+stage1.box_weight; λh = λb = 0 is the reconstruction-only VQ-VAE of the ablation).
+Phase residual freezes E, V1, D and trains V2..VL on L_rec(D(Σ_ℓ q^(ℓ)), B) through the
+frozen decoder (codebooks move by gradients: `tokenizer.codebook_update = 'grad'`, the
+measured better choice; see tokenizer/quantizer.py).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from ..config import Stage1Config, TPSDriveConfig, to_dict
+from ..data.datasets import BEV, BOXES, BEVFrames, collate_bev
+from ..perception.centerpoint import LOSS_BOX, LOSS_HEATMAP, CenterPointHead
+from ..tokenizer.model import OUT_LOSS, OUT_PERPLEXITY, OUT_REC_LOSS, OUT_RECONSTRUCTION, AgentCentricTokenizer
+from .loop import train
+from .stage0_detector import load_detector
+
+TOKENIZER_DIR = "tokenizer"
+
+
+class TokenizerTraining(nn.Module):
+    """`training_step` of either phase; the head (primary phase only) is frozen and not a parameter owner."""
+
+    def __init__(self, tokenizer: AgentCentricTokenizer, head: CenterPointHead | None, guidance: Stage1Config) -> None:
+        super().__init__()
+        self.tokenizer = tokenizer
+        self._head = [head.freeze()] if head is not None else []  # a list: keeps it out of state_dict / parameters
+        self.guidance = guidance
+
+    def training_step(self, batch: dict) -> dict[str, torch.Tensor]:
+        bev = batch[BEV]
+        out = self.tokenizer(bev)
+        logs = {"loss": out[OUT_LOSS], "rec": out[OUT_REC_LOSS], "perplexity_l1": out[OUT_PERPLEXITY][0]}
+        guided = self.tokenizer.phase == "primary" and self._head and (self.guidance.heatmap_weight or self.guidance.box_weight)
+        if guided:
+            head = self._head[0]
+            det = head.loss(head(out[OUT_RECONSTRUCTION]), head.build_targets(batch[BOXES], bev.device))
+            logs["loss"] = (logs["loss"] + self.guidance.heatmap_weight * det[LOSS_HEATMAP]
+                            + self.guidance.box_weight * det[LOSS_BOX])
+            logs["hm"], logs["box"] = det[LOSS_HEATMAP], det[LOSS_BOX]
+        return logs
+
+
+def build_tokenizer(cfg: TPSDriveConfig) -> AgentCentricTokenizer:
+    return AgentCentricTokenizer(cfg.tokenizer)
+
+
+def train_tokenizer(cfg: TPSDriveConfig, frames: BEVFrames, out: str | Path, phase: str,
+                    detector_dir: str | Path | None = None, primary_dir: str | Path | None = None,
+                    head: CenterPointHead | None = None, guidance: Stage1Config | None = None,
+                    resume: bool = True, progress: bool = True, stop_at: int | None = None) -> AgentCentricTokenizer:
+    """Train one phase; saves `<out>/tokenizer` (save_pretrained) and returns the tokenizer.
+
+    phase 'primary': a new tokenizer; guided by `head` (or the one in `detector_dir`) unless the
+    guidance weights are 0. phase 'residual': continues the tokenizer saved in `primary_dir`.
+    """
+    out = Path(out)
+    guidance = guidance or cfg.stage1
+    if phase == "primary":
+        tokenizer = build_tokenizer(cfg).set_phase("primary")
+        if head is None and (guidance.heatmap_weight or guidance.box_weight):
+            if detector_dir is None:
+                raise ValueError("phase primary with task guidance needs the Stage-0 detector (--detector DIR)")
+            head = load_detector(Path(detector_dir) / "detector")
+        train_cfg = cfg.stage1_primary
+    elif phase == "residual":
+        if primary_dir is None:
+            raise ValueError("phase residual needs the phase-primary output (--primary DIR)")
+        tokenizer = AgentCentricTokenizer.from_pretrained(str(Path(primary_dir) / TOKENIZER_DIR)).set_phase("residual")
+        head, train_cfg = None, cfg.stage1_residual
+    else:
+        raise ValueError(f"{phase=}, expected 'primary' or 'residual'")
+    module = TokenizerTraining(tokenizer, head, guidance)
+    train(module, frames, train_cfg, out, {**to_dict(cfg), "phase": phase}, collate=collate_bev, resume=resume,
+          progress=progress, stop_at=stop_at, on_save=lambda ckpt: tokenizer.save_pretrained(str(out / TOKENIZER_DIR)))
+    return tokenizer
