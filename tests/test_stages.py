@@ -1,0 +1,86 @@
+"""Stage 0 and Stage 1 end to end on a tiny world: 2-step CLI runs, loadable outputs, exact resume."""
+
+import json
+
+import pytest
+import torch
+
+from tpsdrive.cli import main
+from tpsdrive.config import load_config
+
+WORLD = ["--set", "world.scenario.duration_s=5", "--set", "world.capture.cameras.image_width=64",
+         "--set", "world.capture.cameras.image_height=36", "--set", "world.capture.lidar.num_azimuth=64"]
+# A 32 x 32 BEV (3.2 m cells), an 8 x 8 token grid, tiny networks.
+TINY = ["--set", "bev.grid.resolution_m=3.2", "--set", "detector.hidden_channels=8", "--set", "detector.num_blocks=2",
+        "--set", "tokenizer.downsample=4", "--set", "tokenizer.hidden_channels=8", "--set", "tokenizer.latent_dim=8",
+        "--set", "tokenizer.codebook_size=16", "--set", "tokenizer.residual_codebook_size=16",
+        "--set", "tokenizer.num_levels=3", "--set", "data.train_split=synthetic_all"]
+STEPS = ["--set", "stage0.steps=2", "--set", "stage1_primary.steps=2", "--set", "stage1_residual.steps=2",
+         "--set", "stage0.batch_size=2", "--set", "stage1_primary.batch_size=2", "--set", "stage1_residual.batch_size=2"]
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    r = str(tmp_path_factory.mktemp("stage_world"))
+    assert main(["generate", "--out", r, "--scenes", "1", "--seed", "2", "--workers", "1", *WORLD]) == 0
+    return r
+
+
+@pytest.fixture(scope="module")
+def frames(root):
+    from tpsdrive.cli import _frames
+
+    cfg = load_config(None, [s for s in TINY if s != "--set"])
+    return cfg, _frames(cfg, root, "synthetic_all")
+
+
+def test_cli_stage0_then_stage1_primary_then_residual(root, tmp_path):
+    from tpsdrive.tokenizer.model import AgentCentricTokenizer
+    from tpsdrive.training.stage0_detector import load_detector
+
+    s0, s1p, s1r = tmp_path / "s0", tmp_path / "s1p", tmp_path / "s1r"
+    common = ["--dataroot", root, *TINY, *STEPS]
+    assert main(["train", "detector", "--out", str(s0), *common]) == 0
+    head = load_detector(s0 / "detector")
+    logs = [json.loads(line) for line in (s0 / "metrics.jsonl").read_text().splitlines()]
+    assert len(logs) == 2 and all(torch.isfinite(torch.tensor(r["loss"])) for r in logs)
+    assert main(["train", "tokenizer", "--phase", "primary", "--detector", str(s0), "--out", str(s1p), *common]) == 0
+    assert main(["train", "tokenizer", "--phase", "residual", "--primary", str(s1p), "--out", str(s1r), *common]) == 0
+    primary = AgentCentricTokenizer.from_pretrained(str(s1p / "tokenizer"))
+    residual = AgentCentricTokenizer.from_pretrained(str(s1r / "tokenizer"))
+    # phase residual trained V2..VL only: the primary codebook and the decoder are those of phase primary
+    assert torch.equal(primary.codebooks[0], residual.codebooks[0])
+    assert not torch.equal(primary.codebooks[1], residual.codebooks[1])
+    p_logs = [json.loads(line) for line in (s1p / "metrics.jsonl").read_text().splitlines()]
+    assert "hm" in p_logs[0] and "box" in p_logs[0], "phase primary is task-guided by the frozen head"
+    bev = torch.zeros(1, 22, 32, 32)
+    assert head.predict(bev)[0][0] is not None
+    assert residual.decode(residual.encode(bev)).shape == (1, 22, 32, 32)
+
+
+def test_resume_reproduces_the_losses(frames, tmp_path):
+    from tpsdrive.config import TPSDriveConfig
+    from tpsdrive.training.stage0_detector import train_detector
+    from tpsdrive.training.stage1_tokenizer import train_tokenizer
+    import dataclasses
+
+    cfg, data = frames
+    steps = dataclasses.replace(cfg.stage0, steps=4, batch_size=2)
+    cfg = dataclasses.replace(cfg, stage0=steps, stage1_primary=steps)
+    assert isinstance(cfg, TPSDriveConfig)
+
+    def run(stage, out, stop_at=None):
+        torch.manual_seed(0)  # model initialisation
+        if stage == "detector":
+            train_detector(cfg, data, out, progress=False, stop_at=stop_at)
+        else:
+            train_tokenizer(cfg, data, out, "primary", detector_dir=tmp_path / "det_full", progress=False,
+                            stop_at=stop_at)
+        return [json.loads(line)["loss"] for line in (out / "metrics.jsonl").read_text().splitlines()] \
+            if (out / "metrics.jsonl").exists() else None
+
+    for stage in ("detector", "tokenizer"):
+        full = run(stage, tmp_path / f"{stage[:3]}_full")
+        run(stage, tmp_path / f"{stage[:3]}_resumed", stop_at=2)
+        resumed = run(stage, tmp_path / f"{stage[:3]}_resumed")
+        assert resumed == full and len(full) == 4, stage
