@@ -67,3 +67,14 @@ def test_non_finite_loss_is_reported(tmp_path):
 
     with pytest.raises(FloatingPointError, match="step 0: loss is nan"):
         train(Bad(), _data(), TrainConfig(steps=2), tmp_path / "bad", {}, progress=False)
+
+
+def test_resuming_with_another_config_is_refused(tmp_path):
+    import pytest
+
+    from tpsdrive.training.loop import CheckpointMismatchError
+
+    cfg = TrainConfig(steps=2, batch_size=4)
+    train(Toy(), _data(), cfg, tmp_path / "run", {"lr_of_the_stage": 1}, progress=False)
+    with pytest.raises(CheckpointMismatchError, match="trained with another config"):
+        train(Toy(), _data(), cfg, tmp_path / "run", {"lr_of_the_stage": 2}, progress=False)

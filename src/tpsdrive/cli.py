@@ -152,10 +152,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from .data.nuscenes import DatasetError
+    from .training.loop import CheckpointMismatchError
 
     try:
         return args.func(args)
-    except (ConfigError, DatasetError, FileNotFoundError, FileExistsError) as e:
+    except (ConfigError, DatasetError, CheckpointMismatchError, FileNotFoundError, FileExistsError) as e:
         print(f"tpsdrive: error: {e}", file=sys.stderr)
         return 2
 

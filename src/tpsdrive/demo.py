@@ -1,8 +1,11 @@
 """`make demo`: the method on the built-in synthetic world, end to end, on a CPU.
 
-Today it covers the data foundation: generate the world (nuScenes format), read it back
-through the one reader, render the privileged raster BEV, write pictures and a report.
-Later stages (tokenizer, VLM, planner, evaluation) append their steps here.
+Steps: generate the world (nuScenes format), read it back through the one reader with the
+privileged raster BEV, draw pictures; Stage 0 (the CenterPoint head on the BEV, then frozen);
+Stage 1 (the task-guided primary codebook, then the residual codebooks); score the frozen head
+on raw and on tokenized val BEV with the devkit. Each training step resumes from its
+checkpoint, so a second run reuses what the first one trained. Later stages (VLM, planner,
+refinement, planning metrics) append their steps here.
 """
 
 from __future__ import annotations
@@ -72,6 +75,43 @@ def run_demo(cfg: TPSDriveConfig, out: Path) -> Path:
         "(static background dominates, as in real BEV features).", "",
         "Pictures: " + ", ".join(p.name for p in pictures), "",
     ]
+    lines += _stages(cfg, dataroot, out)
     report.write_text("\n".join(lines))
     print(f"[demo] wrote {report} and {len(pictures)} pictures")
     return report
+
+
+def _stages(cfg: TPSDriveConfig, dataroot: Path, out: Path) -> list[str]:
+    """Stage 0 and Stage 1 on the demo world; returns the report's lines."""
+    from nuscenes.nuscenes import NuScenes
+
+    from .cli import _reader
+    from .data.datasets import BEVFrames
+    from .experiments.tokenizer_ablation import _score, _stack, code_statistics, decode_all
+    from .training.stage0_detector import train_detector
+    from .training.stage1_tokenizer import train_tokenizer
+
+    train_frames = BEVFrames(_reader(str(dataroot), cfg.data.version, cfg.data.train_split, cfg), progress=True)
+    val_frames = BEVFrames(_reader(str(dataroot), cfg.data.version, cfg.data.val_split, cfg), progress=True)
+    print("[demo] Stage 0: CenterPoint head on current-frame BEV")
+    head = train_detector(cfg, train_frames, out / "stage0")
+    head.freeze()
+    print("[demo] Stage 1: task-guided primary codebook, then residual codebooks")
+    train_tokenizer(cfg, train_frames, out / "stage1_primary", "primary", head=head)
+    tokenizer = train_tokenizer(cfg, train_frames, out / "stage1_residual", "residual", primary_dir=out / "stage1_primary")
+    nusc = NuScenes(version=cfg.data.version, dataroot=str(dataroot), verbose=False)
+    val_bev = _stack(val_frames)
+    raw = _score(nusc, cfg.data.val_split, head, val_frames, val_bev, out / "eval" / "raw_bev")
+    rows = [("raw BEV", raw)]
+    for levels in (1, cfg.tokenizer.num_levels):
+        dec = decode_all(tokenizer, val_bev, levels)
+        rows.append((f"tokenized, {levels} level(s)", _score(nusc, cfg.data.val_split, head, val_frames, dec,
+                                                               out / "eval" / f"tokenized_L{levels}")))
+    codes = tokenizer.encode(val_bev, levels=1)[:, 0]
+    usage, perplexity = code_statistics(codes, cfg.tokenizer.codebook_size)
+    lines = ["## Stage 0 and Stage 1", "",
+             f"Frozen Stage-0 head on {cfg.data.val_split} ({len(val_frames)} keyframes), devkit DetectionEval:", "",
+             "| input | NDS | mAP |", "|---|---|---|", *[f"| {n} | {r['nds']:.4f} | {r['map']:.4f} |" for n, r in rows], "",
+             f"Primary codebook on val: {usage:.1%} of {cfg.tokenizer.codebook_size} codes used, perplexity {perplexity:.1f}. "
+             f"Tokens per frame: {codes.shape[1]} x {codes.shape[2]}.", ""]
+    return lines

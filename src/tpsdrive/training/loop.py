@@ -27,6 +27,10 @@ from .checkpoint import load_checkpoint, save_checkpoint
 LAST = "checkpoint-last"
 
 
+class CheckpointMismatchError(ValueError):
+    """A checkpoint to resume from was made with a different configuration."""
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Optimisation budget and bookkeeping of one training run."""
@@ -104,7 +108,10 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     start, logs = 0, []
     if resume and (out_dir / LAST).is_dir():
-        model_state, opt_state, state, _ = load_checkpoint(out_dir / LAST)
+        model_state, opt_state, state, saved_config = load_checkpoint(out_dir / LAST)
+        if saved_config != json.loads(json.dumps(run_config)):
+            raise CheckpointMismatchError(f"{out_dir / LAST} was trained with another config; use a new output "
+                                          "directory or restart (--restart) to train from scratch")
         module.load_state_dict(model_state)
         if opt_state is not None:
             optimizer.load_state_dict(opt_state)

@@ -50,6 +50,8 @@ def train_detector(cfg: TPSDriveConfig, frames: BEVFrames, out: str | Path, head
     head = head if head is not None else build_head(cfg)
     module = DetectorTraining(head)
     train_cfg = train_cfg or cfg.stage0
-    train(module, frames, train_cfg, out, to_dict(cfg), collate=collate_bev, resume=resume, progress=progress,
+    run_config = {"data": to_dict(cfg.data), "bev": to_dict(cfg.bev), "detector": to_dict(head.config),
+                  "train": to_dict(train_cfg)}
+    train(module, frames, train_cfg, out, run_config, collate=collate_bev, resume=resume, progress=progress,
           stop_at=stop_at, on_save=lambda ckpt: save_pretrained(head, head.config, out / DETECTOR_DIR))
     return head

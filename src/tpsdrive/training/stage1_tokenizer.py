@@ -83,6 +83,8 @@ def train_tokenizer(cfg: TPSDriveConfig, frames: BEVFrames, out: str | Path, pha
     else:
         raise ValueError(f"{phase=}, expected 'primary' or 'residual'")
     module = TokenizerTraining(tokenizer, head, guidance)
-    train(module, frames, train_cfg, out, {**to_dict(cfg), "phase": phase}, collate=collate_bev, resume=resume,
+    run_config = {"phase": phase, "data": to_dict(cfg.data), "bev": to_dict(cfg.bev),
+                  "tokenizer": to_dict(cfg.tokenizer), "guidance": to_dict(guidance), "train": to_dict(train_cfg)}
+    train(module, frames, train_cfg, out, run_config, collate=collate_bev, resume=resume,
           progress=progress, stop_at=stop_at, on_save=lambda ckpt: tokenizer.save_pretrained(str(out / TOKENIZER_DIR)))
     return tokenizer
