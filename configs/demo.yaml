@@ -26,6 +26,8 @@ bev:
     enabled: true
 detector:
   hidden_channels: 32
+  score_threshold: 0.01   # evaluation keeps low-score boxes: mAP / NDS integrate over recall
+  top_k: 300
 stage0:
   steps: 300
   batch_size: 8

@@ -15,6 +15,8 @@ bev:
     resolution_m: 0.512
 detector:
   hidden_channels: 64
+  score_threshold: 0.01
+  top_k: 500
 stage0:
   steps: 20000
   batch_size: 16

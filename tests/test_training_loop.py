@@ -14,7 +14,7 @@ class Toy(nn.Module):
         super().__init__()
         self.lin = nn.Linear(4, 1)
 
-    def training_step(self, batch):
+    def forward(self, batch):
         x, y = batch
         mask = (torch.rand_like(x) > 0.1).float()
         loss = ((self.lin(x * mask) - y) ** 2).mean()
@@ -26,6 +26,13 @@ def _data():
     x = torch.randn(40, 4, generator=g)
     y = x @ torch.tensor([[1.0], [-2.0], [0.5], [3.0]])
     return torch.utils.data.TensorDataset(x, y)
+
+
+def test_sampler_shards_the_global_batch_by_rank():
+    full = list(StepBatchSampler(20, 6, 5, seed=2))
+    shards = [list(StepBatchSampler(20, 6, 5, seed=2, rank=r, world=3)) for r in range(3)]
+    for step in range(5):
+        assert sorted(sum((sh[step] for sh in shards), [])) == sorted(full[step])
 
 
 def test_sampler_is_a_function_of_seed_and_step():
@@ -60,7 +67,7 @@ def test_loss_falls_and_resume_reproduces_the_losses(tmp_path):
 
 def test_non_finite_loss_is_reported(tmp_path):
     class Bad(Toy):
-        def training_step(self, batch):
+        def forward(self, batch):
             return {"loss": self.lin(batch[0]).sum() * float("nan")}
 
     import pytest

@@ -98,7 +98,12 @@ def run_tokenizer_ablation(cfg: TPSDriveConfig, out: Path, progress: bool = True
     head.freeze()
     rows = []
     ref = _score(nusc, cfg.data.val_split, head, val_frames, val_bev, out / "eval" / "raw_bev")
-    reference = {"name": "raw_bev", "nds": ref["nds"], "nds_frozen_head": ref["nds"], "map": ref["map"],
+    # the reference gets the same fine-tuning budget as every variant
+    raw_tuned = copy.deepcopy(head).unfreeze()
+    train_detector(cfg, train_frames, out / "raw_bev" / "head_finetune", head=raw_tuned, progress=progress,
+                   train_cfg=cfg.head_finetune)
+    ref_tuned = _score(nusc, cfg.data.val_split, raw_tuned, val_frames, val_bev, out / "eval" / "raw_bev_finetuned")
+    reference = {"name": "raw_bev", "nds": ref_tuned["nds"], "nds_frozen_head": ref["nds"], "map": ref_tuned["map"],
                  "map_frozen_head": ref["map"]}
 
     tokenizers: dict[str, tuple[AgentCentricTokenizer, int]] = {}
@@ -117,10 +122,7 @@ def run_tokenizer_ablation(cfg: TPSDriveConfig, out: Path, progress: bool = True
         dec_val = decode_all(tok, val_bev, levels)
         dec_train = decode_all(tok, train_bev, levels)
         frozen = _score(nusc, cfg.data.val_split, head, val_frames, dec_val, out / "eval" / name / "frozen_head")
-        tuned_head = copy.deepcopy(head)
-        for p in tuned_head.parameters():
-            p.requires_grad_(True)
-        tuned_head.train()
+        tuned_head = copy.deepcopy(head).unfreeze()
         train_detector(cfg, DecodedFrames(train_frames, dec_train), out / name / "head_finetune", head=tuned_head,
                        progress=progress, train_cfg=cfg.head_finetune)
         tuned = _score(nusc, cfg.data.val_split, tuned_head, val_frames, dec_val, out / "eval" / name / "finetuned_head")

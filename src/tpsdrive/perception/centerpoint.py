@@ -259,6 +259,12 @@ class CenterPointHead(nn.Module):
         self.requires_grad_(False)
         return self.eval()
 
+    def unfreeze(self) -> "CenterPointHead":
+        """Undo `freeze` (e.g. on a copy to fine-tune): trainable weights, train mode."""
+        self._frozen = False
+        self.requires_grad_(True)
+        return self.train()
+
     def train(self, mode: bool = True) -> "CenterPointHead":
         """As nn.Module.train, except that a frozen head stays in eval mode (so a parent's ``.train()``
         cannot turn BatchNorm statistics updates back on)."""

@@ -1,10 +1,12 @@
 """The one training loop every stage uses (Accelerate: CPU, one GPU, DDP / FSDP via `accelerate launch`).
 
-A stage hands the loop a module whose `training_step(batch) -> dict` returns the scalar
-'loss' (plus anything else worth logging), a dataset and a `TrainConfig`. The loop owns the
+A stage hands the loop a module whose `forward(batch) -> dict` returns the scalar 'loss'
+(plus anything else worth logging), a dataset and a `TrainConfig`. The loop owns the
 optimizer, the deterministic data order, checkpoints and exact resume:
 
-- batch order at step s is a function of (seed, s) only (`StepBatchSampler`);
+- the global batch of step s is a function of (seed, s) only (`StepBatchSampler`); with N
+  processes each takes its rank's slice of it, so the step count and the schedule do not
+  depend on N (`batch_size` is the global batch);
 - the global torch RNG is re-seeded from (seed, s) before every step, so stochastic parts of a
   step (VQ code restarts, diffusion noise) repeat on resume;
 - a resumed run therefore logs the same losses as an uninterrupted one (a test).
@@ -57,10 +59,14 @@ class TrainConfig:
 class StepBatchSampler(torch.utils.data.Sampler):
     """Index batches for steps start..steps-1: epoch e is the permutation default_rng([seed, e])."""
 
-    def __init__(self, n: int, batch_size: int, steps: int, seed: int, start_step: int = 0) -> None:
+    def __init__(self, n: int, batch_size: int, steps: int, seed: int, start_step: int = 0,
+                 rank: int = 0, world: int = 1) -> None:
         if n < 1:
             raise ValueError("the training set is empty")
+        if batch_size < world:
+            raise ValueError(f"{batch_size=} is smaller than the number of processes ({world})")
         self.n, self.batch_size, self.steps, self.seed, self.start = n, batch_size, steps, seed, start_step
+        self.rank, self.world = rank, world
 
     def batch(self, step: int) -> list[int]:
         per_epoch = max(1, self.n // self.batch_size)
@@ -73,7 +79,7 @@ class StepBatchSampler(torch.utils.data.Sampler):
 
     def __iter__(self) -> Iterator[list[int]]:
         for step in range(self.start, self.steps):
-            yield self.batch(step)
+            yield self.batch(step)[self.rank::self.world]
 
     def __len__(self) -> int:
         return self.steps - self.start
@@ -102,15 +108,18 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     accelerator = Accelerator(cpu=not torch.cuda.is_available())
+    last = out_dir / LAST
+    if resume and not last.is_dir() and last.with_name(LAST + ".old").is_dir():  # a save interrupted mid-rename
+        last = last.with_name(LAST + ".old")
     params = [p for p in module.parameters() if p.requires_grad]
     if not params:
         raise ValueError("the module has no trainable parameters")
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     start, logs = 0, []
-    if resume and (out_dir / LAST).is_dir():
-        model_state, opt_state, state, saved_config = load_checkpoint(out_dir / LAST)
+    if resume and last.is_dir():
+        model_state, opt_state, state, saved_config = load_checkpoint(last)
         if saved_config != json.loads(json.dumps(run_config)):
-            raise CheckpointMismatchError(f"{out_dir / LAST} was trained with another config; use a new output "
+            raise CheckpointMismatchError(f"{last} was trained with another config; use a new output "
                                           "directory or restart (--restart) to train from scratch")
         module.load_state_dict(model_state)
         if opt_state is not None:
@@ -118,9 +127,11 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
         start, logs = int(state["step"]), list(state["logs"])
         if start >= cfg.steps:
             return logs
-    sampler = StepBatchSampler(len(dataset), cfg.batch_size, cfg.steps, cfg.seed, start)
+    sampler = StepBatchSampler(len(dataset), cfg.batch_size, cfg.steps, cfg.seed, start,
+                               rank=accelerator.process_index, world=accelerator.num_processes)
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate)
-    module, optimizer, loader = accelerator.prepare(module, optimizer, loader)
+    # The loader is not prepared: the sampler already shards each global batch by rank.
+    module, optimizer = accelerator.prepare(module, optimizer)
     bar = None
     if progress and accelerator.is_main_process:
         from tqdm import tqdm
@@ -128,13 +139,14 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
         bar = tqdm(total=cfg.steps, initial=start, desc=out_dir.name, leave=False)
 
     def save(step: int) -> None:
-        if not accelerator.is_main_process:
-            return
-        unwrapped = accelerator.unwrap_model(module)
-        ckpt = save_checkpoint(out_dir / LAST, unwrapped.state_dict(), optimizer.state_dict(),
-                               {"step": step, "seed": cfg.seed, "logs": logs}, run_config)
-        if on_save is not None:
-            on_save(ckpt)
+        accelerator.wait_for_everyone()
+        if accelerator.is_main_process:
+            unwrapped = accelerator.unwrap_model(module)
+            ckpt = save_checkpoint(out_dir / LAST, unwrapped.state_dict(), optimizer.state_dict(),
+                                   {"step": step, "seed": cfg.seed, "logs": logs}, run_config)
+            if on_save is not None:
+                on_save(ckpt)
+        accelerator.wait_for_everyone()
 
     step = start
     module.train()
@@ -142,7 +154,7 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
         torch.manual_seed(cfg.seed * 1_000_003 + step)
         for g in optimizer.param_groups:  # the schedule is a function of the step (a resumed state holds the last lr)
             g["lr"] = cfg.lr * _lr_factor(step, cfg)
-        out = accelerator.unwrap_model(module).training_step(batch)
+        out = module(_to_device(batch, accelerator.device))
         loss = out["loss"]
         if not torch.isfinite(loss):
             raise FloatingPointError(f"step {step}: loss is {loss.item()} (not finite); last finite logs: {logs[-1:]}")
@@ -168,4 +180,16 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
     if accelerator.is_main_process:
         with open(out_dir / "metrics.jsonl", "w") as f:
             f.write("\n".join(json.dumps(r) for r in logs) + "\n")
+    accelerator.unwrap_model(module).to("cpu")  # callers get their module back where they built it
     return logs
+
+
+def _to_device(batch, device):
+    """Tensors of a (nested) batch moved to the device; everything else as is."""
+    if torch.is_tensor(batch):
+        return batch.to(device, non_blocking=True)
+    if isinstance(batch, dict):
+        return {k: _to_device(v, device) for k, v in batch.items()}
+    if isinstance(batch, (list, tuple)):
+        return type(batch)(_to_device(v, device) for v in batch)
+    return batch

@@ -22,13 +22,13 @@ DETECTOR_DIR = "detector"
 
 
 class DetectorTraining(nn.Module):
-    """Wraps the head: `training_step` = CenterPoint losses against the batch's GT boxes."""
+    """Wraps the head: `forward` = CenterPoint losses against the batch's GT boxes."""
 
     def __init__(self, head: CenterPointHead) -> None:
         super().__init__()
         self.head = head
 
-    def training_step(self, batch: dict) -> dict[str, torch.Tensor]:
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
         bev = batch[BEV]
         outputs = self.head(bev)
         return self.head.loss(outputs, self.head.build_targets(batch[BOXES], bev.device))
@@ -47,7 +47,9 @@ def train_detector(cfg: TPSDriveConfig, frames: BEVFrames, out: str | Path, head
                    train_cfg=None) -> CenterPointHead:
     """Train a head on `frames` (a fresh one, or continue `head`, e.g. to fine-tune a copy); save and return it."""
     out = Path(out)
-    head = head if head is not None else build_head(cfg)
+    if head is None:
+        torch.manual_seed(train_cfg.seed if train_cfg is not None else cfg.stage0.seed)  # the same init every run
+        head = build_head(cfg)
     module = DetectorTraining(head)
     train_cfg = train_cfg or cfg.stage0
     run_config = {"data": to_dict(cfg.data), "bev": to_dict(cfg.bev), "detector": to_dict(head.config),

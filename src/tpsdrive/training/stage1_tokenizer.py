@@ -15,6 +15,7 @@ measured better choice; see tokenizer/quantizer.py).
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import torch
@@ -31,7 +32,7 @@ TOKENIZER_DIR = "tokenizer"
 
 
 class TokenizerTraining(nn.Module):
-    """`training_step` of either phase; the head (primary phase only) is frozen and not a parameter owner."""
+    """`forward` of either phase; the head (primary phase only) is frozen and not a parameter owner."""
 
     def __init__(self, tokenizer: AgentCentricTokenizer, head: CenterPointHead | None, guidance: Stage1Config) -> None:
         super().__init__()
@@ -39,13 +40,15 @@ class TokenizerTraining(nn.Module):
         self._head = [head.freeze()] if head is not None else []  # a list: keeps it out of state_dict / parameters
         self.guidance = guidance
 
-    def training_step(self, batch: dict) -> dict[str, torch.Tensor]:
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
         bev = batch[BEV]
         out = self.tokenizer(bev)
         logs = {"loss": out[OUT_LOSS], "rec": out[OUT_REC_LOSS], "perplexity_l1": out[OUT_PERPLEXITY][0]}
         guided = self.tokenizer.phase == "primary" and self._head and (self.guidance.heatmap_weight or self.guidance.box_weight)
         if guided:
             head = self._head[0]
+            if next(head.parameters()).device != bev.device:  # kept out of .to() / prepare(): move it here
+                head.to(bev.device)
             det = head.loss(head(out[OUT_RECONSTRUCTION]), head.build_targets(batch[BOXES], bev.device))
             logs["loss"] = (logs["loss"] + self.guidance.heatmap_weight * det[LOSS_HEATMAP]
                             + self.guidance.box_weight * det[LOSS_BOX])
@@ -68,23 +71,40 @@ def train_tokenizer(cfg: TPSDriveConfig, frames: BEVFrames, out: str | Path, pha
     """
     out = Path(out)
     guidance = guidance or cfg.stage1
+    upstream = ""
     if phase == "primary":
+        torch.manual_seed(cfg.stage1_primary.seed)  # every variant starts from the same initialisation
         tokenizer = build_tokenizer(cfg).set_phase("primary")
         if head is None and (guidance.heatmap_weight or guidance.box_weight):
             if detector_dir is None:
                 raise ValueError("phase primary with task guidance needs the Stage-0 detector (--detector DIR)")
             head = load_detector(Path(detector_dir) / "detector")
         train_cfg = cfg.stage1_primary
+        if head is not None and (guidance.heatmap_weight or guidance.box_weight):
+            upstream = _state_hash(head.state_dict())
     elif phase == "residual":
         if primary_dir is None:
             raise ValueError("phase residual needs the phase-primary output (--primary DIR)")
+        if cfg.tokenizer.codebook_update == "ema":
+            raise ValueError("phase residual with tokenizer.codebook_update='ema' has no gradient-trained parameters; "
+                             "use 'grad' (the measured better choice)")
         tokenizer = AgentCentricTokenizer.from_pretrained(str(Path(primary_dir) / TOKENIZER_DIR)).set_phase("residual")
         head, train_cfg = None, cfg.stage1_residual
+        upstream = _state_hash(tokenizer.state_dict())
     else:
         raise ValueError(f"{phase=}, expected 'primary' or 'residual'")
     module = TokenizerTraining(tokenizer, head, guidance)
-    run_config = {"phase": phase, "data": to_dict(cfg.data), "bev": to_dict(cfg.bev),
+    run_config = {"phase": phase, "upstream_sha256": upstream, "data": to_dict(cfg.data), "bev": to_dict(cfg.bev),
                   "tokenizer": to_dict(cfg.tokenizer), "guidance": to_dict(guidance), "train": to_dict(train_cfg)}
     train(module, frames, train_cfg, out, run_config, collate=collate_bev, resume=resume,
           progress=progress, stop_at=stop_at, on_save=lambda ckpt: tokenizer.save_pretrained(str(out / TOKENIZER_DIR)))
     return tokenizer
+
+
+def _state_hash(state: dict[str, torch.Tensor]) -> str:
+    """SHA-256 of a state_dict's tensors: a resumed run must continue from the same upstream model."""
+    h = hashlib.sha256()
+    for k in sorted(state):
+        h.update(k.encode())
+        h.update(state[k].detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
