@@ -1,4 +1,4 @@
-"""`tpsdrive` command line: generate | viz sample | demo.
+"""`tpsdrive` command line: generate | viz sample | train | experiment | eval planning | demo.
 
 Every command fails on bad input with one line naming the bad value (exit code 2).
 """
@@ -85,6 +85,12 @@ def _cmd_experiment(args) -> int:
     return 0
 
 
+def _cmd_eval_planning(args) -> int:
+    from .eval.planning import run_eval_planning
+
+    return run_eval_planning(args.file, args.protocol, args.out)
+
+
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -141,6 +147,16 @@ def build_parser() -> argparse.ArgumentParser:
     ta.add_argument("--out", required=True)
     common(ta)
     ta.set_defaults(func=_cmd_experiment)
+
+    from .eval.planning import PROTOCOLS as PLANNING_PROTOCOLS
+
+    ev = sub.add_parser("eval", help="evaluation metrics")
+    evsub = ev.add_subparsers(dest="metric", required=True)
+    ep = evsub.add_parser("planning", help="nuScenes L2 / collision rate of a planning .npz (docs metrics.md §1)")
+    ep.add_argument("file", help=".npz with pred, gt, boxes, box_valid, box_class, box_visible[, valid]")
+    ep.add_argument("--protocol", choices=PLANNING_PROTOCOLS, default="stp3")
+    ep.add_argument("--out", default=None, help="result JSON path")
+    ep.set_defaults(func=_cmd_eval_planning)
 
     d = sub.add_parser("demo", help="the full method on the synthetic world (CPU, minutes)")
     d.add_argument("--out", default="runs/demo")
