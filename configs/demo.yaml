@@ -39,6 +39,8 @@ tokenizer:
   num_levels: 4
   codebook_size: 512
   residual_codebook_size: 512
+  dead_code_threshold: 0.3   # restart a code after ~120 idle steps (0.99^120 = 0.3); with the default 0.01 (~460
+                             # steps) no code restarted within the budget and V1 batch perplexity stayed ~20
 stage1:
   heatmap_weight: 1.0
   box_weight: 1.0

@@ -11,7 +11,9 @@ Each is scored on the val split's decoded current-frame BEV:
   how much agent information survives quantization, not how well a decoder pleases one head);
 - reconstruction error (mean squared error over channels) on agent cells (inside a GT box
   footprint of that frame) vs background cells;
-- primary-codebook usage (fraction of codes used on val) and perplexity.
+- primary-codebook usage (fraction of codes used on val) and perplexity;
+- agent occupancy IoU: cells occupied (any occupancy channel > 0.5) in the decoded BEV vs in the
+  input BEV — squared error alone rewards a blurred output that erases the small agents.
 A reference row scores the heads on the raw (un-tokenized) BEV. The BEV is the privileged,
 simulated raster (see README).
 """
@@ -130,9 +132,11 @@ def run_tokenizer_ablation(cfg: TPSDriveConfig, out: Path, progress: bool = True
         agent_err, bg_err = split_error(err, val_agent)
         codes = torch.cat([tok.encode(val_bev[i:i + 16], levels=1) for i in range(0, len(val_bev), 16)])[:, 0]
         usage, perplexity = code_statistics(codes, cfg.tokenizer.codebook_size)
+        iou = occupancy_iou(dec_val, val_bev)
         rows.append({"name": name, "nds": tuned["nds"], "nds_frozen_head": frozen["nds"], "map": tuned["map"],
                      "map_frozen_head": frozen["map"], "agent_rec_err": float(agent_err),
                      "background_rec_err": float(bg_err), "code_usage": usage, "perplexity": perplexity,
+                     "agent_occupancy_iou": iou,
                      "levels": levels})
         np.save(out / name / "val_primary_codes.npy", codes.numpy())
     result = {"rows": rows, "reference": reference, "runtime_s": time.perf_counter() - t0,
@@ -147,6 +151,16 @@ def run_tokenizer_ablation(cfg: TPSDriveConfig, out: Path, progress: bool = True
     return result
 
 
+def occupancy_iou(decoded: torch.Tensor, target: torch.Tensor, threshold: float = 0.5) -> float:
+    """IoU of the cells where any occupancy channel exceeds `threshold`, decoded vs target (N, C, H, W)."""
+    from ..data.bev import CHANNEL_INDEX, OCCUPANCY_CHANNELS
+
+    idx = [CHANNEL_INDEX[c] for c in OCCUPANCY_CHANNELS]
+    a, b = (decoded[:, idx] > threshold).any(1), (target[:, idx] > threshold).any(1)
+    union = (a | b).sum().item()
+    return float((a & b).sum().item() / union) if union else float("nan")
+
+
 def code_statistics(codes: torch.Tensor, codebook_size: int) -> tuple[float, float]:
     """(fraction of the codebook used, perplexity exp(H) of the code distribution) of integer codes."""
     counts = torch.bincount(codes.reshape(-1), minlength=codebook_size).double()
@@ -157,15 +171,15 @@ def code_statistics(codes: torch.Tensor, codebook_size: int) -> tuple[float, flo
 
 def markdown_table(result: dict) -> str:
     lines = ["| variant | NDS (fine-tuned head) | NDS (frozen head) | mAP (fine-tuned) | mAP (frozen) | "
-             "agent-cell error | background error | code usage | perplexity |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "agent-cell error | background error | agent occupancy IoU | code usage | perplexity |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
         lines.append(f"| {r['name']} | {r['nds']:.4f} | {r['nds_frozen_head']:.4f} | {r['map']:.4f} | "
                      f"{r['map_frozen_head']:.4f} | {r['agent_rec_err']:.4f} | {r['background_rec_err']:.4f} | "
-                     f"{r['code_usage']:.3f} | {r['perplexity']:.1f} |")
+                     f"{r['agent_occupancy_iou']:.3f} | {r['code_usage']:.3f} | {r['perplexity']:.1f} |")
     ref = result["reference"]
     lines.append(f"| (raw BEV, no tokenizer) | {ref['nds']:.4f} | {ref['nds_frozen_head']:.4f} | {ref['map']:.4f} | "
-                 f"{ref['map_frozen_head']:.4f} | – | – | – | – |")
+                 f"{ref['map_frozen_head']:.4f} | – | – | – | – | – |")
     lines += ["", f"{result['n_train']} train / {result['n_val']} val keyframes; runtime {result['runtime_s']:.0f} s. "
               + result["note"] + "."]
     return "\n".join(lines) + "\n"

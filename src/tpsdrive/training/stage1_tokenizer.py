@@ -8,8 +8,10 @@ Phase primary optimises E, V1, D with
 where L_hm, L_box are the FROZEN Stage-0 head's losses on the decoded features against the GT
 boxes (λr = tokenizer.rec_weight, β = tokenizer.beta, λh / λb = stage1.heatmap_weight /
 stage1.box_weight; λh = λb = 0 is the reconstruction-only VQ-VAE of the ablation).
-Phase residual freezes E, V1, D and trains V2..VL on L_rec(D(Σ_ℓ q^(ℓ)), B) through the
-frozen decoder (codebooks move by gradients: `tokenizer.codebook_update = 'grad'`, the
+Phase residual freezes E, V1, D and trains V2..VL on λr·L_rec(D(Σ_ℓ q^(ℓ)), B) alone through
+the frozen decoder (measured on the demo world, mean of the first / last 20 steps' reconstruction loss: with
+the VQ and commitment terms added, 0.0497 -> 0.0476 in 200 steps, the VQ term holding the
+codes at the residuals' k-means centroids; on reconstruction alone 0.0493 -> 0.0438 in 100) (codebooks move by gradients: `tokenizer.codebook_update = 'grad'`, the
 measured better choice; see tokenizer/quantizer.py).
 """
 
@@ -44,6 +46,10 @@ class TokenizerTraining(nn.Module):
         bev = batch[BEV]
         out = self.tokenizer(bev)
         logs = {"loss": out[OUT_LOSS], "rec": out[OUT_REC_LOSS], "perplexity_l1": out[OUT_PERPLEXITY][0]}
+        if self.tokenizer.phase == "residual":
+            # E is frozen, so the commitment term has nothing to train, and the codebook (VQ) term would pull
+            # V2..VL back to the k-means centroids of the residuals; the phase trains on reconstruction alone.
+            logs["loss"] = self.tokenizer.config.rec_weight * out[OUT_REC_LOSS]
         guided = self.tokenizer.phase == "primary" and self._head and (self.guidance.heatmap_weight or self.guidance.box_weight)
         if guided:
             head = self._head[0]
