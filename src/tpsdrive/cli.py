@@ -26,21 +26,14 @@ def _cmd_generate(args) -> int:
     return 0
 
 
-def _reader(dataroot: str, version: str, split: str | None, cfg):
-    from .data.bev import RasterBEVSource
-    from .data.nuscenes import NuScenesReader
-
-    bev = RasterBEVSource(grid=cfg.bev.grid, noise=cfg.bev.noise)
-    return NuScenesReader(dataroot, version, split=split, bev_source=bev, delta_keyframes=cfg.data.delta_keyframes,
-                          map_radius_m=cfg.data.map_radius_m, seed=cfg.data.seed)
-
-
 def _cmd_viz_sample(args) -> int:
     from .data.bev import CHANNELS
     from .viz.sample import draw_sample
 
-    cfg = load_config(args.config, args.set)
-    reader = _reader(args.dataroot, args.version, args.split, cfg)
+    from .data.datasets import make_reader
+
+    cfg = load_config(args.config, args.set + [f"data.version={args.version}"])
+    reader = make_reader(cfg, args.dataroot, args.split)
     if not -len(reader) <= args.index < len(reader):
         raise ConfigError(f"--index {args.index} out of range: the split has {len(reader)} keyframes")
     sample, targets = reader[args.index]
@@ -50,11 +43,11 @@ def _cmd_viz_sample(args) -> int:
 
 
 def _frames(cfg, dataroot: str, split: str):
-    from .data.datasets import BEVFrames
+    from .data.datasets import BEVFrames, make_reader
 
     if not dataroot:
         raise ConfigError("no dataset: pass --dataroot DIR or set data.dataroot in the config")
-    return BEVFrames(_reader(dataroot, cfg.data.version, split, cfg), progress=True)
+    return BEVFrames(make_reader(cfg, dataroot, split), progress=True)
 
 
 def _cmd_train(args) -> int:

@@ -25,8 +25,8 @@ PRIVILEGED_BEV_NOTE = ("The BEV is a privileged, simulated perception output (gr
 
 
 def run_demo(cfg: TPSDriveConfig, out: Path) -> Path:
-    from .data.bev import CHANNELS, RasterBEVSource, occupancy_fraction
-    from .data.nuscenes import NuScenesReader
+    from .data.bev import CHANNELS, occupancy_fraction
+    from .data.datasets import make_reader
     from .viz.sample import draw_sample
 
     out.mkdir(parents=True, exist_ok=True)
@@ -35,10 +35,7 @@ def run_demo(cfg: TPSDriveConfig, out: Path) -> Path:
     gen_s = ensure_world(cfg, dataroot)
 
     print("[demo] reading it back through the nuScenes reader, with the raster BEV")
-    bev = RasterBEVSource(grid=cfg.bev.grid, noise=cfg.bev.noise)
-    reader = NuScenesReader(str(dataroot), cfg.data.version, split="synthetic_all", bev_source=bev,
-                            delta_keyframes=cfg.data.delta_keyframes, map_radius_m=cfg.data.map_radius_m,
-                            seed=cfg.data.seed)
+    reader = make_reader(cfg, dataroot, "synthetic_all")
     commands = collections.Counter()
     classes = collections.Counter()
     conditions = collections.Counter()
@@ -85,14 +82,13 @@ def _stages(cfg: TPSDriveConfig, dataroot: Path, out: Path) -> list[str]:
     """Stage 0 and Stage 1 on the demo world; returns the report's lines."""
     from nuscenes.nuscenes import NuScenes
 
-    from .cli import _reader
-    from .data.datasets import BEVFrames
-    from .experiments.tokenizer_ablation import _score, _stack, code_statistics, decode_all
+    from .data.datasets import BEVFrames, make_reader
+    from .experiments.tokenizer_ablation import code_statistics, decode_all, score_head, stack_bev
     from .training.stage0_detector import train_detector
     from .training.stage1_tokenizer import train_tokenizer
 
-    train_frames = BEVFrames(_reader(str(dataroot), cfg.data.version, cfg.data.train_split, cfg), progress=True)
-    val_frames = BEVFrames(_reader(str(dataroot), cfg.data.version, cfg.data.val_split, cfg), progress=True)
+    train_frames = BEVFrames(make_reader(cfg, dataroot, cfg.data.train_split), progress=True)
+    val_frames = BEVFrames(make_reader(cfg, dataroot, cfg.data.val_split), progress=True)
     print("[demo] Stage 0: CenterPoint head on current-frame BEV")
     head = train_detector(cfg, train_frames, out / "stage0")
     head.freeze()
@@ -100,12 +96,12 @@ def _stages(cfg: TPSDriveConfig, dataroot: Path, out: Path) -> list[str]:
     train_tokenizer(cfg, train_frames, out / "stage1_primary", "primary", head=head)
     tokenizer = train_tokenizer(cfg, train_frames, out / "stage1_residual", "residual", primary_dir=out / "stage1_primary")
     nusc = NuScenes(version=cfg.data.version, dataroot=str(dataroot), verbose=False)
-    val_bev = _stack(val_frames)
-    raw = _score(nusc, cfg.data.val_split, head, val_frames, val_bev, out / "eval" / "raw_bev")
+    val_bev = stack_bev(val_frames)
+    raw = score_head(nusc, cfg.data.val_split, head, val_frames, val_bev, out / "eval" / "raw_bev")
     rows = [("raw BEV", raw)]
     for levels in (1, cfg.tokenizer.num_levels):
         dec = decode_all(tokenizer, val_bev, levels)
-        rows.append((f"tokenized, {levels} level(s)", _score(nusc, cfg.data.val_split, head, val_frames, dec,
+        rows.append((f"tokenized, {levels} level(s)", score_head(nusc, cfg.data.val_split, head, val_frames, dec,
                                                                out / "eval" / f"tokenized_L{levels}")))
     codes = tokenizer.encode(val_bev, levels=1)[:, 0]
     usage, perplexity = code_statistics(codes, cfg.tokenizer.codebook_size)

@@ -61,6 +61,17 @@ class BEVFrames(torch.utils.data.Dataset):
         return tuple(self.frames[0].bev.shape)
 
 
+def make_reader(cfg, dataroot: str, split: str | None):
+    """The nuScenes reader of a config: its version, Δt, map crop and the raster BEV source."""
+    from .bev import RasterBEVSource
+    from .nuscenes import NuScenesReader
+
+    return NuScenesReader(str(dataroot), cfg.data.version, split=split,
+                          bev_source=RasterBEVSource(grid=cfg.bev.grid, noise=cfg.bev.noise),
+                          delta_keyframes=cfg.data.delta_keyframes, map_radius_m=cfg.data.map_radius_m,
+                          seed=cfg.data.seed)
+
+
 def collate_bev(items: list[dict]) -> dict:
     """bev (B, C, H, W); boxes, tokens, index as lists."""
     return {BEV: torch.stack([it[BEV] for it in items]), BOXES: [it[BOXES] for it in items],

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from ..config import Stage1Config, TPSDriveConfig, to_dict
-from ..data.datasets import BEV, BEVFrames, collate_bev
+from ..data.datasets import BEV, BEVFrames, make_reader
 from ..data.world.ensure import ensure_world
 from ..eval.detection import evaluate_split
 from ..perception.centerpoint import CenterPointHead
@@ -68,11 +68,11 @@ def predict_all(head: CenterPointHead, bev: torch.Tensor, batch: int = 16) -> li
     return [p for i in range(0, len(bev), batch) for p in head.predict(bev[i:i + batch])]
 
 
-def _stack(frames: BEVFrames) -> torch.Tensor:
+def stack_bev(frames: BEVFrames) -> torch.Tensor:
     return torch.stack([f.bev for f in frames.frames])
 
 
-def _score(nusc, split: str, head: CenterPointHead, frames: BEVFrames, bev: torch.Tensor, out: Path) -> dict:
+def score_head(nusc, split: str, head: CenterPointHead, frames: BEVFrames, bev: torch.Tensor, out: Path) -> dict:
     preds = predict_all(head, bev)
     predictions = {f.token: p for f, p in zip(frames.frames, preds)}
     return evaluate_split(nusc, split, predictions, {f.token: f.ego_pose for f in frames.frames}, out)
@@ -81,30 +81,28 @@ def _score(nusc, split: str, head: CenterPointHead, frames: BEVFrames, bev: torc
 def run_tokenizer_ablation(cfg: TPSDriveConfig, out: Path, progress: bool = True) -> dict:
     from nuscenes.nuscenes import NuScenes
 
-    from ..cli import _reader
-
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(to_dict(cfg), indent=1))
     dataroot = Path(cfg.data.dataroot) if cfg.data.dataroot else out / "data"
     if cfg.data.version == "v1.0-synthetic":
         ensure_world(cfg, dataroot)
-    train_frames = BEVFrames(_reader(str(dataroot), cfg.data.version, cfg.data.train_split, cfg), progress=progress)
-    val_frames = BEVFrames(_reader(str(dataroot), cfg.data.version, cfg.data.val_split, cfg), progress=progress)
+    train_frames = BEVFrames(make_reader(cfg, dataroot, cfg.data.train_split), progress=progress)
+    val_frames = BEVFrames(make_reader(cfg, dataroot, cfg.data.val_split), progress=progress)
     nusc = NuScenes(version=cfg.data.version, dataroot=str(dataroot), verbose=False)
-    train_bev, val_bev = _stack(train_frames), _stack(val_frames)
+    train_bev, val_bev = stack_bev(train_frames), stack_bev(val_frames)
     val_agent = agent_masks(val_frames, cfg.bev.grid)
 
     print("[ablation] Stage 0: detector on the raw BEV")
     head = train_detector(cfg, train_frames, out / "stage0", progress=progress)
     head.freeze()
     rows = []
-    ref = _score(nusc, cfg.data.val_split, head, val_frames, val_bev, out / "eval" / "raw_bev")
+    ref = score_head(nusc, cfg.data.val_split, head, val_frames, val_bev, out / "eval" / "raw_bev")
     # the reference gets the same fine-tuning budget as every variant
     raw_tuned = copy.deepcopy(head).unfreeze()
     train_detector(cfg, train_frames, out / "raw_bev" / "head_finetune", head=raw_tuned, progress=progress,
                    train_cfg=cfg.head_finetune)
-    ref_tuned = _score(nusc, cfg.data.val_split, raw_tuned, val_frames, val_bev, out / "eval" / "raw_bev_finetuned")
+    ref_tuned = score_head(nusc, cfg.data.val_split, raw_tuned, val_frames, val_bev, out / "eval" / "raw_bev_finetuned")
     reference = {"name": "raw_bev", "nds": ref_tuned["nds"], "nds_frozen_head": ref["nds"], "map": ref_tuned["map"],
                  "map_frozen_head": ref["map"]}
 
@@ -123,11 +121,11 @@ def run_tokenizer_ablation(cfg: TPSDriveConfig, out: Path, progress: bool = True
         tok, levels = tokenizers[name]
         dec_val = decode_all(tok, val_bev, levels)
         dec_train = decode_all(tok, train_bev, levels)
-        frozen = _score(nusc, cfg.data.val_split, head, val_frames, dec_val, out / "eval" / name / "frozen_head")
+        frozen = score_head(nusc, cfg.data.val_split, head, val_frames, dec_val, out / "eval" / name / "frozen_head")
         tuned_head = copy.deepcopy(head).unfreeze()
         train_detector(cfg, DecodedFrames(train_frames, dec_train), out / name / "head_finetune", head=tuned_head,
                        progress=progress, train_cfg=cfg.head_finetune)
-        tuned = _score(nusc, cfg.data.val_split, tuned_head, val_frames, dec_val, out / "eval" / name / "finetuned_head")
+        tuned = score_head(nusc, cfg.data.val_split, tuned_head, val_frames, dec_val, out / "eval" / name / "finetuned_head")
         err = squared_error_map(dec_val, val_bev)
         agent_err, bg_err = split_error(err, val_agent)
         codes = torch.cat([tok.encode(val_bev[i:i + 16], levels=1) for i in range(0, len(val_bev), 16)])[:, 0]
