@@ -11,7 +11,6 @@ from tpsdrive.tokenizer import (
     OUT_CODES,
     OUT_LOSS,
     OUT_RECONSTRUCTION,
-    OUT_RESTARTED,
     AgentCentricTokenizer,
     ResidualQuantizer,
     TokenizerConfig,

@@ -11,7 +11,6 @@ from __future__ import annotations
 import os
 
 import numpy as np
-import pytest
 
 from tpsdrive.constants import DETECTION_CLASSES
 from tpsdrive.data.world.generate import scene_name

@@ -1,7 +1,6 @@
 """The driver model: car-following, red lights, yielding at crosswalks (on hand-set situations)."""
 
 import numpy as np
-import pytest
 
 from tpsdrive.data.world.layout import LayoutConfig, SignalPlan, generate_layout
 from tpsdrive.data.world.scenario import _attribute
