@@ -90,3 +90,4 @@ stage2:
       projector: frozen
     planner:
       cond_dim: 256             # = the backbone's hidden size
+      train_noise_samples: 8    # noisings per trajectory per step: the detached planner's signal for little cost

@@ -11,20 +11,24 @@ import pytest
 
 from tpsdrive.cli import main
 
-QUICK = ["--set", "data.n_scenes=5", "--set", "stage0.steps=3", "--set", "stage1_primary.steps=3",
-         "--set", "stage1_residual.steps=3", "--set", "stage2.steps=2", "--set", "stage2.save_every=2",
-         "--set", "stage2.warmup_steps=0"]
-
 
 @pytest.mark.slow
 def test_quick_demo_writes_the_report_and_every_metrics_row(tmp_path):
     out = tmp_path / "demo"
-    assert main(["demo", "--config", "configs/demo.yaml", "--out", str(out), *QUICK]) == 0
+    assert main(["demo", "--config", "configs/demo.yaml", "--out", str(out), "--quick"]) == 0
     report = (out / "report.md").read_text()
     assert "## Stage 0 and Stage 1" in report and "## Stage 2 and the evaluation" in report
     rows = json.loads((out / "metrics.json").read_text())["rows"]
-    assert set(rows) == {"tps_drive", "persistence", "constant_velocity", "constant_velocity_yaw_rate",
+    assert set(rows) == {"tps_drive", "tps_drive_ego", "persistence", "constant_velocity", "constant_velocity_yaw_rate",
                          "ego_status_mlp", "expert"}
-    assert {"stp3", "uniad", "nds", "map", "pdms", "epdms"} <= set(rows["tps_drive"])
-    assert set(rows["persistence"]) == {"nds", "map"}
+    for key in ("tps_drive", "tps_drive_ego"):
+        assert {"stp3", "uniad", "nds", "map", "nds_frozen_head", "map_frozen_head", "pdms", "epdms"} <= set(rows[key])
+    assert set(rows["persistence"]) == {"nds", "map", "nds_frozen_head", "map_frozen_head"}
+    # each variant recorded the heads inference reads, and TPS-Drive* reads the ego status
+    for d, ego in (("stage2", False), ("stage2_ego", True)):
+        rc = json.loads((out / d / "run_config.json").read_text())
+        assert rc["head_dir"].endswith("stage1_head") and rc["detector_dir"].endswith("stage0")
+        assert rc["stage2"]["model"]["prompt"]["ego_status"] is ego
+        assert rc["stage2"]["model"]["planner"]["ego_dim"] == (5 if ego else 0)
+    assert "head fine-tuned on decoded features" in report and "TPS-Drive*" in report
     assert rows["expert"]["stp3"]["L2"]["avg"] == 0.0

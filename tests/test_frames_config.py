@@ -79,3 +79,21 @@ def test_missing_and_corrupt_config_files(tmp_path):
     bad.write_text("data: [unclosed\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_config(bad)
+
+
+def test_a_preset_can_start_from_another(tmp_path):
+    """`base:` merges the named preset underneath (nested keys kept unless overridden); loops are refused."""
+    from tpsdrive.config import ConfigError, load_config
+
+    (tmp_path / "a.yaml").write_text("data:\n  n_scenes: 7\n  seed: 3\nstage2:\n  steps: 11\n")
+    (tmp_path / "b.yaml").write_text("base: a.yaml\ndata:\n  n_scenes: 9\n")
+    cfg = load_config(tmp_path / "b.yaml", ["stage2.steps=13"])
+    assert (cfg.data.n_scenes, cfg.data.seed, cfg.stage2.steps) == (9, 3, 13)
+    (tmp_path / "c.yaml").write_text("base: c.yaml\n")
+    with pytest.raises(ConfigError, match="loops back"):
+        load_config(tmp_path / "c.yaml")
+    (tmp_path / "d.yaml").write_text("base: missing.yaml\n")
+    with pytest.raises(ConfigError, match="missing.yaml does not exist"):
+        load_config(tmp_path / "d.yaml")
+    learn = load_config("configs/learn.yaml")
+    assert learn.stage2.variants == ("tps_drive_ego",) and learn.stage0 == load_config("configs/demo.yaml").stage0

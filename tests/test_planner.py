@@ -395,3 +395,72 @@ def test_bad_inputs_fail_with_one_line_errors():
         with pytest.raises(ValueError, match=match) as e:
             call()
         assert "\n" not in str(e.value)
+
+
+# --- the ego-status token (TPS-Drive*) and several noisings per step -------------------------------
+def ego_vectors(speed: torch.Tensor) -> torch.Tensor:
+    """(N,) m/s -> (N, 5) kinematics (vx = speed, the rest 0)."""
+    return torch.stack([speed, *[torch.zeros_like(speed)] * 4], 1)
+
+
+def test_noise_samples_average_m_independent_noisings():
+    """train_noise_samples = m: the per-sample loss is the mean of m single-noising losses (rows j B + i)."""
+    one = fitted_planner(seed=3)
+    many = DiffusionPlanner(tiny_config(train_noise_samples=3))
+    many.load_state_dict(one.state_dict())
+    x = loss_inputs(4)
+    gen = torch.Generator().manual_seed(5)
+    noise, steps = torch.randn(12, T, 4, generator=gen), torch.randint(0, 100, (12,), generator=gen)
+    got = many(x["cond"], x["cond_mask"], x["trajectory"], noise=noise, timesteps=steps)[OUT_PER_SAMPLE_LOSS]
+    want = torch.stack([one(x["cond"], x["cond_mask"], x["trajectory"], noise=noise[j * 4:(j + 1) * 4],
+                            timesteps=steps[j * 4:(j + 1) * 4])[OUT_PER_SAMPLE_LOSS] for j in range(3)]).mean(0)
+    torch.testing.assert_close(got, want)
+    with pytest.raises(ValueError, match=r"noise must be \(12, 8, 4\)"):
+        many(x["cond"], x["cond_mask"], x["trajectory"], noise=x["noise"], timesteps=steps)
+
+
+def test_ego_token_is_fitted_saved_required_and_reaches_the_output(tmp_path):
+    speed = torch.linspace(2, 12, 16)
+    planner = DiffusionPlanner(tiny_config(ego_dim=5)).fit_normalizer(arcs(speed, torch.zeros(16)), ego=ego_vectors(speed))
+    torch.testing.assert_close(planner.ego_mean, ego_vectors(speed).mean(0))
+    assert float(planner.ego_std[0]) == pytest.approx(float(speed.std(unbiased=False)), rel=1e-5)
+    assert float(planner.ego_std[1]) == pytest.approx(1e-3)  # constant inputs: the floor, not a division by 0
+    cond, mask = condition(2, seed=4)
+    noise = torch.randn(2, T, 4, generator=torch.Generator().manual_seed(0))
+    slow = planner.sample(cond, mask, noise=noise, ego=ego_vectors(torch.tensor([2.0, 2.0])))
+    fast = planner.sample(cond, mask, noise=noise, ego=ego_vectors(torch.tensor([12.0, 12.0])))
+    assert not torch.allclose(slow, fast)  # the same f_t and noise, another speed: another plan
+    planner.save_pretrained(tmp_path / "p")
+    loaded = DiffusionPlanner.from_pretrained(tmp_path / "p")
+    torch.testing.assert_close(loaded.ego_std, planner.ego_std)
+    assert torch.equal(loaded.sample(cond, mask, noise=noise, ego=ego_vectors(torch.tensor([2.0, 2.0]))), slow)
+    with pytest.raises(ValueError, match="reads the ego status"):
+        planner.sample(cond, mask, noise=noise)
+    with pytest.raises(ValueError, match=r"rows \[1\] are not finite"):
+        planner.sample(cond, mask, noise=noise, ego=torch.tensor([[1.0, 0, 0, 0, 0], [float("nan"), 0, 0, 0, 0]]))
+    with pytest.raises(ValueError, match="needs the training kinematics"):
+        DiffusionPlanner(tiny_config(ego_dim=5)).fit_normalizer(arcs(speed, torch.zeros(16)))
+    with pytest.raises(ValueError, match="ego_dim=0"):
+        fitted_planner().sample(cond, mask, noise=noise, ego=ego_vectors(torch.tensor([2.0, 2.0])))
+
+
+def test_ego_token_lets_one_condition_plan_many_speeds():
+    """With f_t identical for every sample, only the ego token tells a 3 m/s plan from a 11 m/s one."""
+    torch.manual_seed(0)
+    speed = torch.tensor([3.0, 5.0, 7.0, 9.0, 11.0])
+    traj = arcs(speed, torch.zeros(5))
+    cond, mask = condition(1, seed=6)
+    cond, mask = cond.expand(5, -1, -1), mask.expand(5, -1)
+    planner = DiffusionPlanner(tiny_config(ego_dim=5, prediction_type="sample", train_noise_samples=8))
+    planner.fit_normalizer(traj, ego=ego_vectors(speed))
+    opt = torch.optim.Adam(planner.parameters(), lr=3e-3)
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(150):
+        loss = planner(cond, mask, traj, generator=gen, ego=ego_vectors(speed))[OUT_LOSS]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    out = planner.sample(cond, mask, noise=torch.randn(5, T, 4, generator=gen), ego=ego_vectors(speed))
+    err = mean_l2(out, traj)
+    spread_of_targets = mean_l2(traj, traj.mean(0, keepdim=True).expand_as(traj))  # the best plan blind to speed
+    assert float(err.mean()) < 0.25 * float(spread_of_targets.mean()), (err, spread_of_targets)

@@ -299,3 +299,83 @@ def test_qwen2_5_vl_decodes_the_same_with_and_without_cache():
     plain = generate(dec, batch, max_scene_tokens=90, use_cache=False)
     assert torch.equal(cached.generated, plain.generated)
     torch.testing.assert_close(cached.world_hidden, plain.world_hidden, atol=1e-4, rtol=1e-4)
+
+
+# -- the M-RoPE grid layout of the two maps (positions.py) -----------------------------------------
+GRID = (4, 4)  # N = 16 cells
+
+
+def map_prompts(bb, texts=TEXTS[:2], images: bool = True):
+    """Prompts that hold a current map `<bev>` z_1..z_N `</bev>` (different codes per row) before <scene>."""
+    rng = np.random.default_rng(5)
+    maps = ["<bev>" + "".join(f"<bev_{int(c)}>" for c in rng.integers(0, K, N)) + "</bev>" for _ in texts]
+    strings = [(IMAGE_PLACEHOLDER if images else "") + m + t + SCENE_OPEN for m, t in zip(maps, texts)]
+    return bb.processor(strings, images=[image(i) for i in range(len(texts))] if images else None)
+
+
+@pytest.fixture()
+def grid_bb(bb):
+    bb.spatial_grid = GRID
+    yield bb
+    bb.spatial_grid = None
+
+
+def test_grid_positions_put_both_maps_on_one_frame_grid(grid_bb):
+    """Cell (r, c) of the forecast sits at (P + 1, P + r, P + c), of the present at (P, P + r, P + c)."""
+    from tpsdrive.vlm.vocab import BEV_OPEN
+
+    bb = grid_bb
+    dec = ConstrainedDecoder(bb, N)
+    out = generate(dec, map_prompts(bb, images=False), max_scene_tokens=90)
+    pos, _ = bb.rope_index(out.sequences, None, out.attention_mask)
+    bb.spatial_grid = None
+    text, _ = bb.rope_index(out.sequences, None, out.attention_mask)
+    bb.spatial_grid = GRID
+    r, c = torch.arange(N) // GRID[1], torch.arange(N) % GRID[1]
+    t = out.prompt_length
+    for i in range(out.sequences.shape[0]):
+        cur = int((out.sequences[i] == bb.vocab.marker_id(BEV_OPEN)).nonzero()[0]) + 1
+        p = int(text[0, i, cur])
+        assert torch.equal(pos[:, i, cur:cur + N], torch.stack([torch.full((N,), p), p + r, p + c]))
+        w = t + int(out.scene_lengths[i]) + 2
+        assert torch.equal(pos[:, i, w:w + N], torch.stack([torch.full((N,), p + 1), p + r, p + c]))
+        others = torch.ones(pos.shape[2], dtype=torch.bool)
+        others[cur:cur + N] = others[w:w + N] = False
+        assert torch.equal(pos[:, i, others], text[:, i, others])  # every other token keeps its text position
+
+
+def test_grid_decoding_matches_a_full_forward_and_the_recompute_path(grid_bb):
+    """Decoded log-probs and hidden states equal a teacher-forced pass of the sequences (same positions)."""
+    bb = grid_bb
+    dec = ConstrainedDecoder(bb, N)
+    batch = map_prompts(bb, TEXTS[:2])
+    for seed in range(20):  # a draw where the rows open <world> at different steps
+        out = generate(dec, batch, greedy=False, temperature=0.8, max_scene_tokens=120,
+                       generator=torch.Generator().manual_seed(seed))
+        if out.scene_lengths[0] != out.scene_lengths[1]:
+            break
+    assert out.scene_lengths[0] != out.scene_lengths[1]
+    check_structure(dec, out, N)
+    with torch.no_grad():
+        full = bb(input_ids=out.sequences, attention_mask=out.attention_mask, pixel_values=batch["pixel_values"],
+                  image_grid_thw=batch["image_grid_thw"])
+    t, g = out.prompt_length, out.generated.shape[1]
+    lp = masked_logprobs(full.logits[:, t - 1: t - 1 + g], dec.allowed_masks(out, full_vocab=True), temperature=0.8)
+    lp = lp.gather(2, out.generated[..., None])[..., 0]
+    m = out.generated_mask
+    torch.testing.assert_close(lp[m], out.logprobs[m], atol=1e-4, rtol=1e-4)
+    for i in range(out.generated.shape[0]):
+        s = int(out.scene_lengths[i])
+        torch.testing.assert_close(out.world_hidden[i], full.hidden_states[i, t + s + 2: t + s + 2 + N],
+                                   atol=1e-4, rtol=1e-4)
+    plain = generate(dec, batch, greedy=False, temperature=0.8, max_scene_tokens=120, use_cache=False,
+                     generator=torch.Generator().manual_seed(seed))
+    assert torch.equal(plain.generated, out.generated)
+    torch.testing.assert_close(plain.world_hidden, out.world_hidden, atol=1e-4, rtol=1e-4)
+    # and the grid changes the model's states: text positions give other hidden states
+    bb.spatial_grid = None
+    with torch.no_grad():
+        other = bb(input_ids=out.sequences, attention_mask=out.attention_mask, pixel_values=batch["pixel_values"],
+                   image_grid_thw=batch["image_grid_thw"])
+    bb.spatial_grid = GRID
+    assert not torch.allclose(other.hidden_states[0, t:], full.hidden_states[0, t:], atol=1e-3)

@@ -455,3 +455,25 @@ def test_save_load_round_trip_gives_identical_losses(base_model, tmp_path):
     again = TPSDriveModel.from_pretrained(tmp_path / "tps", trainable=True)
     n_trainable = sum(p.numel() for p in again.parameters() if p.requires_grad)
     assert n_trainable == sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+def test_ego_status_variant_feeds_the_planner_the_kinematics():
+    """TPS-Drive*: prompt.ego_status sets planner.ego_dim = 5; L_plan then needs and reads EGO_STATUS."""
+    from tpsdrive.vlm.prompt import EGO_STATUS
+
+    assert model_cfg().planner.ego_dim == 0
+    cfg = model_cfg(prompt=PromptConfig(cameras=(), ego_status=True))
+    assert cfg.planner.ego_dim == 5
+    assert model_cfg(prompt=PromptConfig(cameras=(), ego_status=True), planner_ego_status=False).planner.ego_dim == 0
+    torch.manual_seed(0)
+    model = TPSDriveModel(cfg)
+    batch, _ = make_batch(model, seed=3)
+    ego = torch.randn(4, 5, generator=torch.Generator().manual_seed(0)) * 3
+    model.fit_planner_normalizer(batch["trajectory"], ego)
+    with pytest.raises(KeyError, match="ego_status"):
+        model(batch)
+    gen = torch.Generator().manual_seed(1)
+    noise, steps = torch.randn(4, HORIZON, 4, generator=gen), torch.randint(0, 20, (4,), generator=gen)
+    a = model({**batch, EGO_STATUS: ego}, noise=noise, timesteps=steps)[OUT_L_PLAN]
+    b = model({**batch, EGO_STATUS: ego * 2}, noise=noise, timesteps=steps)[OUT_L_PLAN]
+    assert torch.isfinite(a) and not torch.equal(a, b)

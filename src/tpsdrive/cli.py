@@ -65,7 +65,8 @@ def _cmd_train(args) -> int:
 
         if not dataroot:
             raise ConfigError("no dataset: pass --dataroot DIR or set data.dataroot in the config")
-        train_sft(cfg, make_reader(cfg, dataroot, cfg.data.train_split), args.tokenizer, out, resume=not args.restart)
+        train_sft(cfg, make_reader(cfg, dataroot, cfg.data.train_split), args.tokenizer, out, resume=not args.restart,
+                  detector_dir=args.detector, head_dir=args.head)
         print(f"wrote {out}/{MODEL_DIR}")
     else:
         from .training.stage1_tokenizer import train_tokenizer
@@ -146,7 +147,9 @@ def _cmd_plan(args) -> int:
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
-    cfg = load_config(args.config, args.set)
+    from .demo import QUICK_OVERRIDES
+
+    cfg = load_config(args.config, [*(QUICK_OVERRIDES if args.quick else []), *args.set])
     run_demo(cfg, Path(args.out))
     return 0
 
@@ -188,6 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
     tt.add_argument("--primary", default=None, help="phase-primary output dir (phase residual)")
     ts = tsub.add_parser("sft", help="Stage 2: SFT of the VLM world model and diffusion planner")
     ts.add_argument("--tokenizer", required=True, help="Stage-1 output dir (phase residual), or its tokenizer/ dir")
+    ts.add_argument("--detector", default=None, help="Stage-0 detector dir that inference reads (run_config.json)")
+    ts.add_argument("--head", default=None, help="head fine-tuned on decoded features, for the forecast boxes")
     for q in (td, tt, ts):
         q.add_argument("--out", required=True)
         q.add_argument("--dataroot", default=None, help="default: data.dataroot of the config")
@@ -250,6 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="the full method on the synthetic world (CPU, minutes)")
     d.add_argument("--out", default="runs/demo")
+    d.add_argument("--quick", action="store_true",
+                   help="a 2-minute smoke run: 5 scenes and a few steps per stage (demo.QUICK_OVERRIDES; --set wins)")
     common(d)
     d.set_defaults(func=_cmd_demo)
     return p

@@ -75,6 +75,9 @@ class Stage1Config:
             raise ValueError(f"{self.heatmap_weight=} and {self.box_weight=} must be >= 0")
 
 
+STAGE2_VARIANTS = ("tps_drive", "tps_drive_ego")
+
+
 @dataclass(frozen=True)
 class Stage2Config(TrainConfig):
     """Stage 2, supervised fine-tuning of the world model and planner (L_scene + L_world + L_plan).
@@ -87,6 +90,8 @@ class Stage2Config(TrainConfig):
         code sizes (num_codes, num_cells, num_residual_levels, residual_codebook_size) must
         equal the Stage-1 tokenizer's (K_1, H' x W', L - 1, K_l); checked when training starts.
     encode_batch_size: BEV maps per tokenizer forward while the codes are precomputed.
+    variants: which models `tpsdrive demo` trains from this section: "tps_drive" (no ego
+        status) and / or "tps_drive_ego" (TPS-Drive*: `model.prompt.ego_status` switched on).
     """
 
     steps: int = 300
@@ -95,11 +100,16 @@ class Stage2Config(TrainConfig):
     mixed_precision: str = "auto"
     model: WorldModelConfig = field(default_factory=WorldModelConfig)
     encode_batch_size: int = 16
+    variants: tuple[str, ...] = STAGE2_VARIANTS
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.encode_batch_size < 1:
             raise ValueError(f"{self.encode_batch_size=} must be >= 1")
+        object.__setattr__(self, "variants", tuple(self.variants))
+        bad = [v for v in self.variants if v not in STAGE2_VARIANTS]
+        if bad or not self.variants or len(set(self.variants)) != len(self.variants):
+            raise ValueError(f"stage2.variants={list(self.variants)}: expected a non-empty subset of {list(STAGE2_VARIANTS)}")
 
 
 @dataclass(frozen=True)
@@ -210,19 +220,40 @@ def _set_dotted(tree: dict, dotted: str, raw: str) -> None:
     node[keys[-1]] = yaml.safe_load(raw)
 
 
+BASE_KEY = "base"  # a preset may start from another: `base: demo.yaml` (path relative to the preset)
+
+
+def _deep_merge(base: dict, top: dict) -> dict:
+    """`top` over `base`, recursively for nested mappings (lists and scalars are replaced)."""
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _read_tree(p: Path, seen: tuple[Path, ...] = ()) -> dict:
+    """The mapping of a YAML preset, its `base:` chain merged underneath."""
+    if not p.is_file():
+        raise ConfigError(f"config file {p} does not exist")
+    if p.resolve() in seen:
+        raise ConfigError(f"config file {p}: its {BASE_KEY}: chain loops back to itself")
+    try:
+        tree = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"config file {p} is not valid YAML: {str(e).splitlines()[0]}") from None
+    if not isinstance(tree, dict):
+        raise ConfigError(f"config file {p}: expected a mapping at the top level, got {type(tree).__name__}")
+    base = tree.pop(BASE_KEY, None)
+    if base is None:
+        return tree
+    if not isinstance(base, str):
+        raise ConfigError(f"config file {p}: {BASE_KEY}: {base!r} must be a file name")
+    return _deep_merge(_read_tree(p.parent / base, (*seen, p.resolve())), tree)
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None, cls=TPSDriveConfig):
-    """Defaults <- YAML file <- `key.sub=value` overrides (values parsed as YAML)."""
-    tree: dict = {}
-    if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"config file {p} does not exist")
-        try:
-            tree = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise ConfigError(f"config file {p} is not valid YAML: {str(e).splitlines()[0]}") from None
-        if not isinstance(tree, dict):
-            raise ConfigError(f"config file {p}: expected a mapping at the top level, got {type(tree).__name__}")
+    """Defaults <- YAML file (after the presets its `base:` names) <- `key.sub=value` overrides (YAML values)."""
+    tree: dict = _read_tree(Path(path)) if path is not None else {}
     for item in overrides or []:
         if "=" not in item:
             raise ConfigError(f"override {item!r}: expected key.sub=value")

@@ -3,17 +3,21 @@
 Steps: generate the world (nuScenes format), read it back through the one reader with the
 privileged raster BEV, draw pictures; Stage 0 (the CenterPoint head on the BEV, then frozen);
 Stage 1 (the task-guided primary codebook, then the residual codebooks); score the frozen head
-on raw and on tokenized val BEV with the devkit; Stage 2 (SFT of the VLM world model and the
-diffusion planner); then every evaluation on the val split — TPS-Drive's row (L2 / CR under
-ST-P3 and UniAD, future-frame NDS / mAP, PDMS, EPDMS), the forecasting persistence baseline and
-the planning baselines — into ``report.md`` and ``metrics.json``. Each training step resumes
-from its checkpoint, so a second run reuses what the first one trained. Stage 3 (refinement)
-and the ego-status variant TPS-Drive* append their steps here when they land.
+on raw and on tokenized val BEV with the devkit, and fine-tune a copy of it on decoded
+training features (the head the forecast is scored with, as in the paper); Stage 2 (SFT of
+the VLM world model and the diffusion planner) twice, TPS-Drive and the ego-status variant
+TPS-Drive*; then every evaluation on the val split -- each variant's row (L2 / CR under
+ST-P3 and UniAD, future-frame NDS / mAP, PDMS, EPDMS), the forecasting persistence baseline
+and the planning baselines -- into ``report.md`` and ``metrics.json``. Each training step
+resumes from its checkpoint, so a second run reuses what the first one trained. Stage 3
+(refinement) appends its steps here when it lands.
 """
 
 from __future__ import annotations
 
 import collections
+import copy
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -23,6 +27,10 @@ import numpy as np
 from .config import TPSDriveConfig, to_dict
 from .data.world.ensure import ensure_world
 from .constants import COMMANDS, DETECTION_CLASSES
+
+# `tpsdrive demo --quick`: the whole pipeline in about two minutes (tests, smoke runs); numbers meaningless.
+QUICK_OVERRIDES = ("data.n_scenes=5", "stage0.steps=3", "stage1_primary.steps=3", "stage1_residual.steps=3",
+                   "head_finetune.steps=3", "stage2.steps=2", "stage2.save_every=2", "stage2.warmup_steps=0")
 
 PRIVILEGED_BEV_NOTE = ("The BEV is a privileged, simulated perception output (ground-truth map and agents of the "
                        "present frame plus a perception-noise model), standing in for BEVFormer features.")
@@ -78,7 +86,7 @@ def run_demo(cfg: TPSDriveConfig, out: Path) -> Path:
     ]
     lines += _stages(cfg, dataroot, out)
     report.write_text("\n".join(lines))  # Stage 0 / 1 results are kept even if a later stage fails
-    lines += _stage2(cfg, dataroot, out)
+    lines += _stage2(cfg, dataroot, out, out / HEAD_DIR)
     report.write_text("\n".join(lines))
     print(f"[demo] wrote {report} and {len(pictures)} pictures")
     return report
@@ -89,7 +97,7 @@ def _stages(cfg: TPSDriveConfig, dataroot: Path, out: Path) -> list[str]:
     from nuscenes.nuscenes import NuScenes
 
     from .data.datasets import BEVFrames, make_reader
-    from .experiments.tokenizer_ablation import code_statistics, decode_all, score_head, stack_bev
+    from .experiments.tokenizer_ablation import DecodedFrames, code_statistics, decode_all, score_head, stack_bev
     from .training.stage0_detector import train_detector
     from .training.stage1_tokenizer import train_tokenizer
 
@@ -109,22 +117,38 @@ def _stages(cfg: TPSDriveConfig, dataroot: Path, out: Path) -> list[str]:
         dec = decode_all(tokenizer, val_bev, levels)
         rows.append((f"tokenized, {levels} level(s)", score_head(nusc, cfg.data.val_split, head, val_frames, dec,
                                                                out / "eval" / f"tokenized_L{levels}")))
+    # the head that scores forecasts: a copy of the frozen one, fine-tuned on decoded (all-level) training maps
+    print("[demo] fine-tuning a copy of the head on decoded training features (it scores the forecasts)")
+    levels = cfg.tokenizer.num_levels
+    tuned = copy.deepcopy(head).unfreeze()
+    train_detector(cfg, DecodedFrames(train_frames, decode_all(tokenizer, stack_bev(train_frames), levels)),
+                   out / HEAD_DIR, head=tuned, train_cfg=cfg.head_finetune)
+    rows.append((f"tokenized, {levels} level(s), head fine-tuned on decoded features",
+                 score_head(nusc, cfg.data.val_split, tuned, val_frames, dec, out / "eval" / f"tokenized_L{levels}_finetuned")))
     codes = tokenizer.encode(val_bev, levels=1)[:, 0]
     usage, perplexity = code_statistics(codes, cfg.tokenizer.codebook_size)
     lines = ["## Stage 0 and Stage 1", "",
-             f"Frozen Stage-0 head on {cfg.data.val_split} ({len(val_frames)} keyframes), devkit DetectionEval:", "",
+             f"Stage-0 head on {cfg.data.val_split} ({len(val_frames)} keyframes), devkit DetectionEval (frozen unless "
+             "the row says otherwise):", "",
              "| input | NDS | mAP |", "|---|---|---|", *[f"| {n} | {r['nds']:.4f} | {r['map']:.4f} |" for n, r in rows], "",
              f"Primary codebook on val: {usage:.1%} of {cfg.tokenizer.codebook_size} codes used, perplexity {perplexity:.1f}. "
              f"Tokens per frame: {codes.shape[1]} x {codes.shape[2]}.", ""]
     return lines
 
 
+HEAD_DIR = "stage1_head"  # the head fine-tuned on decoded features
+STAGE2_DIRS = {"tps_drive": "stage2", "tps_drive_ego": "stage2_ego"}
+ROW_KEYS = ("stp3", "uniad", "nds", "map", "nds_frozen_head", "map_frozen_head", "pdms", "epdms")
+
 BASELINE_KEYS = {"Constant velocity": "constant_velocity", "Constant velocity + yaw rate": "constant_velocity_yaw_rate",
                  "Ego status MLP": "ego_status_mlp", "Human (expert)": "expert"}
 
 
-def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path) -> list[str]:
-    """Stage 2 SFT, then TPS-Drive, persistence and the baselines on the val split; writes metrics.json."""
+VARIANTS = (("tps_drive", "TPS-Drive", False), ("tps_drive_ego", "TPS-Drive*", True))  # key, name, ego status
+
+
+def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> list[str]:
+    """Stage 2 SFT of both variants, then them, persistence and the baselines on the val split; metrics.json."""
     from .data.datasets import make_reader
     from .eval.baseline_tables import run_baselines
     from .eval.report import pdm_table, planning_table
@@ -132,37 +156,55 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path) -> list[str]:
     from .training.stage2_sft import train_sft
     from .vlm.inference import TPSDrive
 
+    train = make_reader(cfg, dataroot, cfg.data.train_split)
+    rows, names, results, runtime = {}, {}, {}, {}
+    planner = None
+    variants = [v for v in VARIANTS if v[0] in cfg.stage2.variants]
+    for key, name, ego in variants:
+        vcfg = dataclasses.replace(cfg, stage2=dataclasses.replace(cfg.stage2, model=dataclasses.replace(
+            cfg.stage2.model, prompt=dataclasses.replace(cfg.stage2.model.prompt, ego_status=ego))))
+        t0 = time.perf_counter()
+        print(f"[demo] Stage 2: SFT of {name} (the VLM world model and the diffusion planner)")
+        train_sft(vcfg, train, out / "stage1_residual", out / STAGE2_DIRS[key], detector_dir=out / "stage0",
+                  head_dir=head_dir)
+        runtime[f"stage2_sft_{key}"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        print(f"[demo] evaluating {name} on {cfg.data.val_split}")
+        planner = TPSDrive.from_pretrained(out / STAGE2_DIRS[key])
+        val = planner.make_reader(dataroot, cfg.data.val_split)
+        results[key] = evaluate_tpsdrive(planner, val, out / "eval" / key, workers=2)
+        rows[key] = {k: results[key][k] for k in ROW_KEYS if k in results[key]}
+        names[key] = name
+        runtime[f"evaluation_{key}"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    print("[demo] Stage 2: SFT of the VLM world model and the diffusion planner")
-    train_sft(cfg, make_reader(cfg, dataroot, cfg.data.train_split), out / "stage1_residual", out / "stage2")
-    t_sft = time.perf_counter() - t0
-    print("[demo] evaluating TPS-Drive, the persistence forecast and the planning baselines on", cfg.data.val_split)
-    planner = TPSDrive.from_pretrained(out / "stage2")
-    val = planner.make_reader(dataroot, cfg.data.val_split)
-    tps = evaluate_tpsdrive(planner, val, out / "eval" / "tps_drive", workers=2)
     persistence = persistence_row(planner, val, out / "eval" / "persistence")
+    rows["persistence"] = {k: persistence[k] for k in ("nds", "map", "nds_frozen_head", "map_frozen_head")
+                           if k in persistence}
     base = run_baselines(lambda root, split: make_reader(cfg, root, split), str(dataroot), out / "eval" / "baselines",
                          cfg.data.train_split, cfg.data.val_split, workers=2)
-    keep = ("stp3", "uniad", "nds", "map", "pdms", "epdms")
-    rows = {"tps_drive": {k: tps[k] for k in keep if k in tps},
-            "persistence": {k: persistence[k] for k in ("nds", "map")}}
     for r in base["rows"]:
         rows[BASELINE_KEYS[r["name"]]] = {"stp3": r["stp3"], "uniad": r["uniad"], "pdms": r["v1"]["pdms"],
                                           "epdms": r["v2"]["epdms"]}
-    (out / "metrics.json").write_text(json.dumps({"rows": rows, "runtime_s": {"stage2_sft": t_sft,
-                                                                              "evaluation": time.perf_counter() - t0 - t_sft}},
-                                                 indent=1, default=float))
-    plan_rows = [{"name": "TPS-Drive", "stp3": tps["stp3"], "uniad": tps["uniad"]}]
+    runtime["baselines"] = time.perf_counter() - t0
+    (out / "metrics.json").write_text(json.dumps({"rows": rows, "runtime_s": runtime}, indent=1, default=float))
+    tps = [(names[k], results[k]) for k, _, _ in variants]
+    plan_rows = [{"name": n, "stp3": r["stp3"], "uniad": r["uniad"]} for n, r in tps]
     plan_rows += [{"name": r["name"], "stp3": r["stp3"], "uniad": r["uniad"]} for r in base["rows"]]
-    pdm_rows = [("TPS-Drive", tps["pdm_v1"], tps["pdm_v2"])] + [(r["name"], r["v1"], r["v2"]) for r in base["rows"]]
+    pdm_rows = [(n, r["pdm_v1"], r["pdm_v2"]) for n, r in tps] + [(r["name"], r["v1"], r["v2"]) for r in base["rows"]]
+    forecasts = [*tps, ("Persistence (current codes)", persistence)]
+    first = results[variants[0][0]]
     return ["## Stage 2 and the evaluation", "",
-            f"Stage 2 SFT: {cfg.stage2.steps} steps in {t_sft:.0f} s (0 = reused); evaluation on {cfg.data.val_split}: "
-            f"{tps['n_keyframes']} keyframes, {tps['n_forecast']} with a forecast; detection head: {tps['head']}; "
-            f"planning latency {tps['latency_s_per_sample']:.2f} s per sample.", "",
+            *[f"Stage 2 SFT of {names[k]}: {cfg.stage2.steps} steps in {runtime[f'stage2_sft_{k}']:.0f} s "
+              f"(0 = reused); evaluation {runtime[f'evaluation_{k}']:.0f} s, planning latency "
+              f"{results[k]['latency_s_per_sample']:.2f} s per sample." for k, _, _ in variants], "",
+            f"Evaluation on {cfg.data.val_split}: {first['n_keyframes']} keyframes, {first['n_forecast']} with a "
+            f"forecast. TPS-Drive* reads the ego status (prompt and planner); TPS-Drive does not.", "",
             "Open-loop planning (L2 m, CR %):", "", planning_table(plan_rows),
-            "Future-frame detection (t+Δt, devkit):", "",
-            "| forecast | NDS | mAP |", "|---|---|---|",
-            *[f"| {n} | {r['nds']:.4f} | {r['map']:.4f} |" for n, r in (("TPS-Drive", tps), ("Persistence (current codes)", persistence))],
+            "Future-frame detection (t+Δt, devkit; head fine-tuned on decoded features, the frozen Stage-0 head "
+            "beside it):", "",
+            "| forecast | NDS | mAP | NDS (frozen head) | mAP (frozen head) |", "|---|---|---|---|---|",
+            *[f"| {n} | {r['nds']:.4f} | {r['map']:.4f} | {r.get('nds_frozen_head', r['nds']):.4f} | "
+              f"{r.get('map_frozen_head', r['map']):.4f} |" for n, r in forecasts],
             "",
             "NAVSIM v1:", "", pdm_table([{"name": n, "result": v1} for n, v1, _ in pdm_rows], "v1"),
             "NAVSIM v2:", "", pdm_table([{"name": n, "result": v2} for n, _, v2 in pdm_rows], "v2"),

@@ -231,6 +231,10 @@ class EgoKinematics:
     def speed(self) -> float:
         return float(np.linalg.norm(self.velocity))
 
+    def vector(self) -> np.ndarray:
+        """(5,) float32 (vx, vy, ax, ay, yaw rate): the planner's ego-status input (TPS-Drive*)."""
+        return np.array([*self.velocity, *self.acceleration, self.yaw_rate], dtype=np.float32)
+
 
 @dataclass
 class Sample:

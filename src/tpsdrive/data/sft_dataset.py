@@ -245,10 +245,11 @@ class SFTDataset(torch.utils.data.Dataset):
                 TRAJ: torch.from_numpy(s.trajectory[i]), TRAJ_VALID: torch.from_numpy(s.trajectory_valid[i]), INDEX: i}
 
     def collate(self, items: list[dict]) -> dict:
-        """prompt.py's batch (RESIDUAL_CODES, TRAJECTORY, TRAJECTORY_VALID included) + INDEX (B,) long."""
+        """prompt.py's batch (RESIDUAL_CODES, TRAJECTORY, TRAJECTORY_VALID, EGO_STATUS included) + INDEX (B,) long."""
         batch = self.builder.collate([it[SEQUENCE] for it in items],
                                      residual_codes=torch.stack([it[RESIDUAL] for it in items]),
                                      trajectory=torch.stack([it[TRAJ] for it in items]),
-                                     trajectory_valid=torch.stack([it[TRAJ_VALID] for it in items]))
+                                     trajectory_valid=torch.stack([it[TRAJ_VALID] for it in items]),
+                                     ego_status=torch.from_numpy(self.samples.kinematics[[it[INDEX] for it in items]]))
         batch[INDEX] = torch.tensor([it[INDEX] for it in items], dtype=torch.long)
         return batch

@@ -57,6 +57,14 @@ class PlannerConfig:
         with K = 100, 10 steps would start at k = 90 (alpha_bar = 0.02, a mismatch).
     eta: default DDIM eta of `sample` (0 = deterministic DDIM, 1 = DDPM-like variance);
         Stage 3 rollouts pass eta > 0 (or use scheduler="ddpm") for stochastic trajectories.
+    ego_dim: 0 (default: the condition is f_t alone), or the width of the ego kinematics the
+        planner also reads (5 = vx, vy, ax, ay, yaw rate; TPS-Drive*, the ego-status
+        variant): they are standardised with statistics fitted beside the trajectory
+        normaliser and embedded (MLP) as one more memory token after f_t.
+    train_noise_samples: m, noisings of every trajectory per training step (independent
+        noise and k; the per-sample loss is their mean). The planner is detached from the
+        VLM, so m > 1 multiplies its training signal for the cost of m small forward passes
+        of the denoiser, not of the backbone.
     detach_condition: when True (the paper: the planner is trained "independently of the
         backbone"), `forward` detaches f_t so L_plan trains the planner only; False lets
         L_plan back-propagate into the VLM (end to end).
@@ -79,11 +87,15 @@ class PlannerConfig:
     clip_sample_range: float = 1.0
     timestep_spacing: str = "trailing"
     eta: float = 0.0
+    ego_dim: int = 0
+    train_noise_samples: int = 1
     detach_condition: bool = True
 
     def __post_init__(self) -> None:
+        if isinstance(self.ego_dim, bool) or not isinstance(self.ego_dim, int) or self.ego_dim < 0:
+            raise ValueError(f"PlannerConfig: ego_dim={self.ego_dim!r} must be an integer >= 0")
         for name in ("cond_dim", "horizon", "d_model", "n_layers", "n_heads", "ffn_mult",
-                     "num_train_timesteps", "num_inference_steps"):
+                     "num_train_timesteps", "num_inference_steps", "train_noise_samples"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"PlannerConfig: {name}={value!r} must be an integer >= 1")

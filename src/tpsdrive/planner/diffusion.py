@@ -14,10 +14,15 @@ position holds a real hidden state and False (0) at padding, as Hugging Face att
 Padded positions are zeroed and excluded from cross-attention, so their content never
 reaches the output.
 
+Ego status (`ego_dim` > 0, TPS-Drive*). The kinematics k_t (B, ego_dim) are standardised
+with the mean / std fitted by `fit_normalizer` and embedded as one more memory token, so the
+planner reads the speed as a number rather than only through the digits of the prompt.
+
 Network (`DenoisingTransformer`).
 
     tokens = in_proj(tau^k) + pos_emb + time_mlp(sinusoid(k))        (B, T, d_model)
     memory = cond_proj(LayerNorm(f_t))                                (B, S, d_model)
+             [, ego_mlp((k_t - mean) / std)]                          (B, S + 1, d_model) with ego_dim
     n_layers x [self-attn over pose tokens, cross-attn to memory (padding masked), FFN]  (pre-norm)
     out = out_proj(LayerNorm(tokens))                                 (B, T, F)
 
@@ -83,6 +88,8 @@ class DenoisingTransformer(nn.Module):
             for _ in range(config.n_layers))
         self.out_norm = nn.LayerNorm(d)
         self.out_proj = nn.Linear(d, FEATURE_DIM)
+        if config.ego_dim:
+            self.ego_mlp = nn.Sequential(nn.Linear(config.ego_dim, d), nn.GELU(), nn.Linear(d, d))
 
     def encode_condition(self, cond: torch.Tensor, cond_mask: torch.Tensor) -> torch.Tensor:
         """(B, S, cond_dim) hidden states, (B, S) bool mask (True = real) -> (B, S, d) memory.
@@ -114,6 +121,9 @@ class DiffusionPlanner(nn.Module):
         self.config = config or PlannerConfig()
         self.normalizer = TrajectoryNormalizer(self.config.horizon, FEATURE_DIM)
         self.denoiser = DenoisingTransformer(self.config)
+        if self.config.ego_dim:  # standardisation of the ego kinematics (fitted with the trajectories)
+            self.register_buffer("ego_mean", torch.zeros(self.config.ego_dim))
+            self.register_buffer("ego_std", torch.ones(self.config.ego_dim))
         kwargs = self.config.scheduler_kwargs()
         # add_noise reads only the fixed schedule tables, so `sample(scheduler="ddpm")` may
         # set_timesteps on this same instance.
@@ -121,10 +131,18 @@ class DiffusionPlanner(nn.Module):
         self.inference_scheduler = DDIMScheduler(**kwargs, set_alpha_to_one=True)
 
     # --- normalisation -------------------------------------------------------------------------
-    def fit_normalizer(self, trajectories: torch.Tensor) -> DiffusionPlanner:
-        """Fit the normaliser on training trajectories (N, T, 3) ego-frame poses; returns self."""
+    def fit_normalizer(self, trajectories: torch.Tensor, ego: torch.Tensor | None = None) -> DiffusionPlanner:
+        """Fit the normaliser on training trajectories (N, T, 3) ego-frame poses (and, with ego_dim,
+        the ego standardisation on their kinematics (N, ego_dim)); returns self."""
         self._check_trajectory(trajectories, "trajectories", batch=None)
         self.normalizer.fit(poses_to_features(trajectories.float()))
+        if self.config.ego_dim:
+            if ego is None:
+                raise ValueError(f"fit_normalizer: ego_dim={self.config.ego_dim} needs the training kinematics (N, "
+                                 f"{self.config.ego_dim})")
+            ego = self._check_ego(ego, trajectories.shape[0])
+            self.ego_mean.copy_(ego.mean(0))
+            self.ego_std.copy_(ego.std(0, unbiased=False).clamp_min(1e-3))
         return self
 
     # --- input checks ----------------------------------------------------------------------------
@@ -135,8 +153,20 @@ class DiffusionPlanner(nn.Module):
             want = f"({'N' if batch is None else batch}, {t}, {POSE_DIM})"
             raise ValueError(f"{name} must be {want} (x, y, heading) poses, got {tuple(trajectory.shape)}")
 
-    def _encode(self, cond: torch.Tensor, cond_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Checked condition -> (memory (B, S, d), padding (B, S) True = pad)."""
+    def _check_ego(self, ego: torch.Tensor, batch: int) -> torch.Tensor:
+        e = self.config.ego_dim
+        if ego.dim() != 2 or tuple(ego.shape) != (batch, e):
+            raise ValueError(f"ego must be ({batch}, {e}) kinematics (vx, vy, ax, ay, yaw rate), got {tuple(ego.shape)}")
+        ego = ego.float()
+        if not bool(torch.isfinite(ego).all()):
+            rows = (~torch.isfinite(ego).all(1)).nonzero().flatten().tolist()
+            raise ValueError(f"ego kinematics of rows {rows[:8]} are not finite (NaN / inf); expected finite m/s, "
+                             f"m/s^2, rad/s")
+        return ego
+
+    def _encode(self, cond: torch.Tensor, cond_mask: torch.Tensor,
+                ego: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Checked condition -> (memory (B, S[+1], d), padding (B, S[+1]) True = pad); the ego token last."""
         if cond.dim() != 3 or cond.shape[-1] != self.config.cond_dim:
             raise ValueError(f"cond must be (B, S, {self.config.cond_dim}), got {tuple(cond.shape)}")
         if tuple(cond_mask.shape) != tuple(cond.shape[:2]):
@@ -144,7 +174,18 @@ class DiffusionPlanner(nn.Module):
         mask = cond_mask.to(device=cond.device, dtype=torch.bool)
         if not mask.any(dim=1).all():
             raise ValueError(f"cond_mask: rows {mask.any(dim=1).logical_not().nonzero().flatten().tolist()} hold no real position")
-        return self.denoiser.encode_condition(cond, mask), ~mask
+        memory = self.denoiser.encode_condition(cond, mask)
+        if not self.config.ego_dim:
+            if ego is not None:
+                raise ValueError("ego kinematics were given to a planner built with ego_dim=0")
+            return memory, ~mask
+        if ego is None:
+            raise ValueError(f"this planner reads the ego status (ego_dim={self.config.ego_dim}): pass ego (B, "
+                             f"{self.config.ego_dim})")
+        ego = self._check_ego(ego, cond.shape[0]).to(memory.device)
+        token = self.denoiser.ego_mlp(((ego - self.ego_mean) / self.ego_std).to(memory.dtype))  # (B, d)
+        memory = torch.cat([memory, token[:, None]], 1)
+        return memory, torch.cat([~mask, mask.new_zeros(mask.shape[0], 1)], 1)
 
     def _noise_like(self, shape: tuple[int, ...], noise: torch.Tensor | None, generator: torch.Generator | None,
                     device: torch.device) -> torch.Tensor:
@@ -158,33 +199,40 @@ class DiffusionPlanner(nn.Module):
     def forward(self, cond: torch.Tensor, cond_mask: torch.Tensor, trajectory: torch.Tensor,
                 noise: torch.Tensor | None = None, timesteps: torch.Tensor | None = None,
                 generator: torch.Generator | None = None, weights: torch.Tensor | None = None,
-                valid: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                valid: torch.Tensor | None = None, ego: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Denoising loss L_plan (Eq. 5) on a batch.
 
         cond: (B, S, cond_dim) f_t; cond_mask: (B, S) True = real position.
         trajectory: (B, T, 3) target poses tau^0, ego frame (unnormalised).
-        noise: (B, T, 4) eps in normalised feature space; drawn from `generator` if None.
-        timesteps: (B,) int k in [0, K); drawn uniformly from `generator` if None (after noise).
+        noise: (m B, T, 4) eps in normalised feature space (m = train_noise_samples, noising j of
+            sample i at row j B + i); drawn from `generator` if None.
+        timesteps: (m B,) int k in [0, K); drawn uniformly from `generator` if None (after noise).
+        ego: (B, ego_dim) kinematics, required iff the config has ego_dim > 0.
         weights: (B,) per-sample weights w_i (Stage 3's reward weights); None = all 1.
         valid: (B, T) bool, False where the target pose is padding (scene ended); those poses
             are left out of the loss. None = all valid.
         Returns {OUT_LOSS: () mean_i w_i * l_i, OUT_PER_SAMPLE_LOSS: (B,) l_i}, l_i the MSE of
         sample i over its valid poses and the F features (of eps, or of tau^0 when
-        prediction_type == "sample").
+        prediction_type == "sample"), averaged over its m noisings.
         """
         cfg = self.config
         if cfg.detach_condition:
             cond = cond.detach()
-        memory, padding = self._encode(cond, cond_mask)
+        memory, padding = self._encode(cond, cond_mask, ego)
         b, device = memory.shape[0], memory.device
         self._check_trajectory(trajectory, "trajectory", batch=b)
+        m = cfg.train_noise_samples
         x0 = self.normalizer.normalize(poses_to_features(trajectory.to(device=device, dtype=torch.float32)))  # (B, T, F)
+        if m > 1:  # row j B + i = noising j of sample i
+            memory, padding, x0 = memory.repeat(m, 1, 1), padding.repeat(m, 1), x0.repeat(m, 1, 1)
+            valid = None if valid is None else valid.repeat(m, 1)
+        b_all = x0.shape[0]
         noise = self._noise_like(tuple(x0.shape), noise, generator, device)
         if timesteps is None:
-            timesteps = torch.randint(0, cfg.num_train_timesteps, (b,), generator=generator,
+            timesteps = torch.randint(0, cfg.num_train_timesteps, (b_all,), generator=generator,
                                       device=generator.device if generator is not None else device)
-        if tuple(timesteps.shape) != (b,) or timesteps.is_floating_point():
-            raise ValueError(f"timesteps must be ({b},) integers, got {tuple(timesteps.shape)} {timesteps.dtype}")
+        if tuple(timesteps.shape) != (b_all,) or timesteps.is_floating_point():
+            raise ValueError(f"timesteps must be ({b_all},) integers, got {tuple(timesteps.shape)} {timesteps.dtype}")
         timesteps = timesteps.to(device)
         if timesteps.min() < 0 or timesteps.max() >= cfg.num_train_timesteps:
             raise ValueError(f"timesteps must lie in [0, {cfg.num_train_timesteps}), got {timesteps.tolist()}")
@@ -193,12 +241,13 @@ class DiffusionPlanner(nn.Module):
         target = noise if cfg.prediction_type == "epsilon" else x0
         err = (prediction - target).square()  # (B, T, F)
         if valid is None:
-            per_sample = err.mean(dim=(1, 2))  # (B,)
+            per_sample = err.mean(dim=(1, 2))  # (m B,)
         else:
-            if tuple(valid.shape) != (b, cfg.horizon):
-                raise ValueError(f"valid must be ({b}, {cfg.horizon}), got {tuple(valid.shape)}")
-            v = valid.to(device=device, dtype=err.dtype)[..., None]  # (B, T, 1)
+            if tuple(valid.shape) != (b_all, cfg.horizon):
+                raise ValueError(f"valid must be ({b}, {cfg.horizon}), got {tuple(valid.shape[1:])}")
+            v = valid.to(device=device, dtype=err.dtype)[..., None]  # (m B, T, 1)
             per_sample = (err * v).sum(dim=(1, 2)) / (v.sum(dim=(1, 2)) * FEATURE_DIM).clamp_min(1.0)
+        per_sample = per_sample.view(m, b).mean(0)  # (B,)
         if weights is None:
             loss = per_sample.mean()
         else:
@@ -211,10 +260,10 @@ class DiffusionPlanner(nn.Module):
     @torch.no_grad()
     def sample(self, cond: torch.Tensor, cond_mask: torch.Tensor, num_inference_steps: int | None = None,
                generator: torch.Generator | None = None, noise: torch.Tensor | None = None,
-               eta: float | None = None, scheduler: str = "ddim") -> torch.Tensor:
+               eta: float | None = None, scheduler: str = "ddim", ego: torch.Tensor | None = None) -> torch.Tensor:
         """Trajectories (B, T, 3) (x, y, heading), ego frame, denoised from tau^K = noise.
 
-        cond: (B, S, cond_dim); cond_mask: (B, S) True = real position.
+        cond: (B, S, cond_dim); cond_mask: (B, S) True = real position; ego: (B, ego_dim) with ego_dim.
         scheduler: "ddim" (default; `num_inference_steps` defaults to the config's, `eta` to
             `config.eta`) or "ddpm" (ancestral sampling, stochastic; steps default to K;
             `eta` does not apply).
@@ -238,7 +287,7 @@ class DiffusionPlanner(nn.Module):
         steps = default_steps if num_inference_steps is None else int(num_inference_steps)
         if not 1 <= steps <= cfg.num_train_timesteps:
             raise ValueError(f"num_inference_steps={steps} must be in [1, {cfg.num_train_timesteps}]")
-        memory, padding = self._encode(cond, cond_mask)
+        memory, padding = self._encode(cond, cond_mask, ego)
         b, device = memory.shape[0], memory.device
         x = self._noise_like((b, cfg.horizon, FEATURE_DIM), noise, generator, device)  # (B, T, F)
         was_training = self.denoiser.training

@@ -85,7 +85,8 @@ def build_model(cfg: TPSDriveConfig, samples: SFTSamples) -> TPSDriveModel:
     """The Stage-2 model of the config (deterministic initialisation), normaliser fitted on `samples`."""
     model = TPSDriveModel(cfg.stage2.model)
     freeze_unfed_parts(model)
-    return model.fit_planner_normalizer(torch.from_numpy(samples.trajectory))  # (M, 8, 3)
+    return model.fit_planner_normalizer(torch.from_numpy(samples.trajectory),  # (M, 8, 3)
+                                        torch.from_numpy(samples.kinematics))  # (M, 5)
 
 
 def sft_samples(cfg: TPSDriveConfig, reader, tokenizer_dir: str | Path, cache_dir: str | Path,
@@ -110,12 +111,16 @@ def sft_samples(cfg: TPSDriveConfig, reader, tokenizer_dir: str | Path, cache_di
 
 
 def train_sft(cfg: TPSDriveConfig, data, tokenizer_dir: str | Path, out: str | Path, resume: bool = True,
-              progress: bool = True, stop_at: int | None = None, image_reader=None) -> TPSDriveModel:
+              progress: bool = True, stop_at: int | None = None, image_reader=None,
+              detector_dir: str | Path | None = None, head_dir: str | Path | None = None) -> TPSDriveModel:
     """Train Stage 2; saves `<out>/model` and returns the model (on the CPU, eval mode).
 
     data: a NuScenesReader of the training split (encoded + cached under `<out>/sft_cache`), or
         ready SFTSamples (e.g. a subset; then `image_reader` supplies cameras if the prompt has any).
     tokenizer_dir: the Stage-1 (phase residual) output dir, or its `tokenizer/` dir.
+    detector_dir / head_dir: the frozen Stage-0 detector and the head fine-tuned on decoded
+        features that inference should detect forecast boxes with; recorded in run_config.json
+        (`TPSDrive.from_pretrained` reads them). Must exist when given.
     """
     out = Path(out)
     s2 = cfg.stage2
@@ -136,6 +141,11 @@ def train_sft(cfg: TPSDriveConfig, data, tokenizer_dir: str | Path, out: str | P
     dataset = SFTDataset(samples, model.builder, image_reader if s2.model.prompt.cameras else None)
     run_config = {"stage": "sft", "upstream_sha256": tok_hash, "samples": len(samples), "data": to_dict(cfg.data),
                   "bev": to_dict(cfg.bev), "stage2": to_dict(s2)}
+    for key, d in (("detector_dir", detector_dir), ("head_dir", head_dir)):
+        if d is not None:
+            if not Path(d).is_dir():
+                raise FileNotFoundError(f"{key}={d}: no such directory (a saved detection head was expected)")
+            run_config[key] = str(Path(d).resolve())
     _write_run_config(out, run_config, tokenizer_dir)
     # -- train ---------------------------------------------------------------------------------
     log = ScalarLog(out)

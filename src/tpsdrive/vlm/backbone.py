@@ -46,6 +46,7 @@ import torch
 from torch import nn
 
 from .configuration import VLMConfig
+from .positions import grid_position_ids
 from .processor import VLMProcessor, load_processor, tiny_image_processor
 from .tiny_tokenizer import (
     IMAGE_PAD,
@@ -54,7 +55,7 @@ from .tiny_tokenizer import (
     VISION_START,
     build_tiny_tokenizer,
 )
-from .vocab import SpatialVocab, add_spatial_tokens, init_new_rows
+from .vocab import BEV_OPEN, WORLD_OPEN, SpatialVocab, add_spatial_tokens, init_new_rows
 
 LM_LAYERS = "model.language_model.layers."
 VISION_BLOCKS = "model.visual.blocks."
@@ -109,6 +110,9 @@ class Backbone(nn.Module):
     hf_model: the transformers ...ForConditionalGeneration inside (LoRA layers injected in place).
     tokenizer / processor: see processor.py. vocab: the SpatialVocab, or None.
     hidden_size: D of the LM.
+    spatial_grid: (H', W') when the `<bev_*>` spans take the M-RoPE grid layout of
+        positions.py (set by TPSDriveModel from PromptConfig.bev_positions = "grid"); None
+        keeps transformers' text positions. `rope_index` and `forward` apply it.
     """
 
     def __init__(self, cfg: VLMConfig, model: nn.Module, tokenizer, processor: VLMProcessor,
@@ -119,6 +123,7 @@ class Backbone(nn.Module):
         self.tokenizer = tokenizer
         self.processor = processor
         self.vocab = vocab
+        self.spatial_grid: tuple[int, int] | None = None
 
     # -- structure ----------------------------------------------------------------------------
 
@@ -178,6 +183,8 @@ class Backbone(nn.Module):
             inner.rope_deltas = None  # transformers caches M-RoPE offsets between calls; a fresh pass recomputes
         if mm_token_type_ids is None and input_ids is not None and image_grid_thw is not None:
             mm_token_type_ids = self.processor.mm_token_type_ids(input_ids)
+        if position_ids is None and cache is None and self.spatial_grid is not None and input_ids is not None:
+            position_ids, _ = self.rope_index(input_ids, image_grid_thw, attention_mask)
         kwargs = {}
         if cache is not None:
             kwargs["cache"] = cache
@@ -211,9 +218,17 @@ class Backbone(nn.Module):
 
     def rope_index(self, input_ids: torch.Tensor, image_grid_thw: torch.Tensor | None = None,
                    attention_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """M-RoPE positions (3, B, T) of a prompt and the per-row offset (B, 1) that continues them."""
-        return self.hf_model.model.get_rope_index(input_ids, mm_token_type_ids=self.processor.mm_token_type_ids(input_ids),
-                                                  image_grid_thw=image_grid_thw, attention_mask=attention_mask)
+        """M-RoPE positions (3, B, T) of a sequence and the per-row offset (B, 1) that continues them.
+
+        With `spatial_grid` set, the `<bev_*>` cells after `<bev>` and `<world>` take the grid
+        layout of positions.py (text positions and the offset are unchanged).
+        """
+        pos, deltas = self.hf_model.model.get_rope_index(input_ids, mm_token_type_ids=self.processor.mm_token_type_ids(input_ids),
+                                                         image_grid_thw=image_grid_thw, attention_mask=attention_mask)
+        if self.spatial_grid is not None:
+            pos = grid_position_ids(pos, input_ids, self.vocab.marker_id(BEV_OPEN), self.vocab.marker_id(WORLD_OPEN),
+                                    self.spatial_grid)
+        return pos, deltas
 
     # -- parameters ---------------------------------------------------------------------------
 
@@ -410,8 +425,10 @@ def tiny_hf_config(family: str, t, tokenizer):
                     linear_value_head_dim=t.linear_head_dim, linear_conv_kernel_dim=4,
                     layer_types=["full_attention" if (i + 1) % t.full_attention_interval == 0 else "linear_attention"
                                  for i in range(t.num_layers)],
-                    rope_parameters={"rope_type": "default", "rope_theta": 1e7, "partial_rotary_factor": 0.25,
-                                     "mrope_section": _mrope_section(t.head_dim // 4), "mrope_interleaved": True})
+                    rope_parameters={"rope_type": "default", "rope_theta": 1e7,
+                                     "partial_rotary_factor": min(t.rotary_dim, t.head_dim) / t.head_dim,
+                                     "mrope_section": _mrope_section(min(t.rotary_dim, t.head_dim)),
+                                     "mrope_interleaved": True})
         vision.update(num_position_embeddings=t.vision_position_grid ** 2)
     elif family == "qwen3_vl":
         text.update(head_dim=t.head_dim,

@@ -84,6 +84,10 @@ class TinyVLMConfig:
     num_heads / num_kv_heads: full-attention query / key-value heads (GQA).
     head_dim: per-head width of full attention (Qwen3 families; Qwen2.5-VL uses
         hidden_size // num_heads). M-RoPE sections are derived from it.
+    rotary_dim: qwen3_5 only: channels of each head that rotate (at most head_dim). Qwen3.5
+        rotates a quarter of its 256-wide heads, i.e. 64 channels; the default gives the
+        tiny model the same 64 (32 frequencies), where a quarter of 64 (16 channels) would
+        leave the grid's w axis two frequencies of at most 0.018 rad per cell.
     full_attention_interval: qwen3_5 only: every n-th layer is full attention, the others
         Gated DeltaNet (linear attention), the real models' 3:1 pattern for n = 4.
     linear_num_key_heads / linear_num_value_heads / linear_head_dim: qwen3_5 only: Gated
@@ -109,6 +113,7 @@ class TinyVLMConfig:
     num_heads: int = 4
     num_kv_heads: int = 2
     head_dim: int = 64
+    rotary_dim: int = 64
     full_attention_interval: int = 4
     linear_num_key_heads: int = 2
     linear_num_value_heads: int = 4
@@ -129,7 +134,7 @@ class TinyVLMConfig:
     max_pixels: int = 256 * 256
 
     def __post_init__(self) -> None:
-        for name in ("hidden_size", "num_layers", "intermediate_size", "num_heads", "num_kv_heads", "head_dim",
+        for name in ("hidden_size", "num_layers", "intermediate_size", "num_heads", "num_kv_heads", "head_dim", "rotary_dim",
                      "full_attention_interval", "linear_num_key_heads", "linear_num_value_heads", "linear_head_dim",
                      "vision_depth", "vision_hidden_size", "vision_num_heads", "vision_intermediate_size",
                      "patch_size", "temporal_patch_size", "spatial_merge_size", "vision_position_grid",

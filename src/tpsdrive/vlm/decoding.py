@@ -43,6 +43,12 @@ temperature) of the chosen token (1.0 for greedy) -- the distribution `masked_lo
 recomputes; the nucleus truncation is not part of it (exact when top_p = 1). Forced tokens have
 one allowed entry: log-prob 0.
 
+Positions. The prompt's M-RoPE positions come from `Backbone.rope_index` (with the backbone's
+`spatial_grid`, the current map's cells on the grid of positions.py); generated text continues
+each row's prompt one position per step; when a row closes `</scene>` at step s, its world
+cells (steps s + 2 .. s + 1 + N) are rewritten to the forecast frame of that grid and the
+rotary tables refreshed, so a full forward of `out.sequences` sees the same positions.
+
 Cache (`use_cache=True`, the default). Prefill: one pass of the full backbone (ViT, M-RoPE
 positions from `Backbone.rope_index`, deepstack) into a transformers `StaticCache` sized
 T + G_max, which holds preallocated key/value tensors for the full-attention layers and, for
@@ -78,8 +84,10 @@ import torch
 import torch.nn.functional as F
 
 from ..data.scene_labels import SceneTemplate
+from .positions import world_grid_positions
 from .vocab import (
     ACTION,
+    BEV_OPEN,
     SCENE_CLOSE,
     SCENE_OPEN,
     WORLD_CLOSE,
@@ -512,6 +520,9 @@ class _RecomputeStepper:
     def prefill(self) -> torch.Tensor:
         return self._run(self.t)
 
+    def refresh(self) -> None:
+        """The positions tensor was updated in place; it is read at every step."""
+
     def step(self, token_ids: torch.Tensor, s: int) -> torch.Tensor:
         self.ids[:, self.t + s] = token_ids
         return self._run(self.t + s + 1)
@@ -547,8 +558,14 @@ class _CachedStepper:
         self.keys[:, :t] = mask.bool()
         self.key_mask = self.keys[:, None, None, :]
         # rotary tables of every decode step (positions (3, B, T + G): the text continues each row's prompt)
-        dummy = embed_rows[:1, None].expand(b, gen_max, -1)
-        self.cos, self.sin = self.lm.rotary_emb(dummy, positions[:, :, t:])
+        self.positions = positions
+        self.refresh()
+
+    def refresh(self) -> None:
+        """(Re)build the rotary tables of the decode steps from the positions tensor (updated in place)."""
+        b, g = self.positions.shape[1], self.positions.shape[2] - self.t
+        dummy = self.embed_rows[:1, None].expand(b, g, -1)
+        self.cos, self.sin = self.lm.rotary_emb(dummy, self.positions[:, :, self.t:])
 
     def prefill(self) -> torch.Tensor:
         ids, mask, positions, pv, thw, mm = self.inputs
@@ -670,6 +687,12 @@ class ConstrainedDecoder:
         start = positions.masked_fill(~mask.bool()[None], 0).amax(dim=(0, 2)) + 1  # (B,) next text position
         positions = torch.cat([positions, (start[:, None] + torch.arange(gen_max, device=device))[None].expand(3, b, -1)
                                .to(positions.dtype)], 2)
+        grid = bb.spatial_grid
+        if grid is not None:  # the world cells join the current map's M-RoPE grid (positions.py)
+            bev_at = (ids == self.vocab.marker_id(BEV_OPEN)).float().argmax(1) + 1  # (B,) first current cell
+            if not bool((ids == self.vocab.marker_id(BEV_OPEN)).any(1).all()):
+                raise ValueError(f"bev_positions='grid': every prompt must hold its current map after {BEV_OPEN}")
+            grid_base = positions[0, torch.arange(b, device=device), bev_at]  # (B,) P
         if pixel_values is not None:
             pixel_values = pixel_values.to(device)
         if image_grid_thw is not None:
@@ -738,6 +761,12 @@ class ConstrainedDecoder:
                         state = torch.where(in_scene & (tok < tb.close_col), nxt, state)
                         close_step = torch.where(in_scene & (tok == tb.close_col), torch.full_like(close_step, s),
                                                  close_step)
+                        if grid is not None and bool((close_step == s).any()):
+                            # z_1..z_N of these rows come at steps s + 2 .. s + 1 + N
+                            rows = (close_step == s).nonzero(as_tuple=True)[0]
+                            at = ids.shape[1] + s + 2 + torch.arange(n, device=device)
+                            positions[:, rows[:, None], at] = world_grid_positions(grid_base[rows], grid)
+                            stepper.refresh()
                         if bool((close_step >= 0).all()):
                             lo, hi = int(close_step.max()), int(close_step.min())
                             end = int(tb.gen_length(lo))

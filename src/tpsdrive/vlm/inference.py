@@ -257,7 +257,12 @@ class TPSDrive:
         t_det = clock()
         cond, mask = out.condition()
         noise = self._noise([s.token for s in samples], generator)
-        traj = self.model.planner.sample(cond, mask, generator=generator, noise=noise.to(cond.device)).cpu()
+        ego = None
+        if self.model.config.planner.ego_dim:
+            if any(s.kinematics is None for s in samples):
+                raise ValueError("TPSDrive.plan: this planner reads the ego status; a sample has no kinematics")
+            ego = torch.from_numpy(np.stack([s.kinematics.vector() for s in samples])).to(cond.device)
+        traj = self.model.planner.sample(cond, mask, generator=generator, noise=noise.to(cond.device), ego=ego).cpu()
         t_plan = clock()
         timings = {**{f"decode_{k}": v for k, v in out.timings.items()}, "encode": t_enc - t0,
                    "decode": t_dec - t_enc, "residual_heads": t_res - t_dec, "detect": t_det - t_res,

@@ -40,7 +40,9 @@ VLM objective over the whole vocabulary (it also pushes text logits down at worl
 which the constrained decoder never needs).
 
 Planner condition f_t = hidden states at [world_positions, scene span, action positions]
-(COND_POSITIONS, per row packed, padded under COND_MASK) -> (B, S, D). With
+(COND_POSITIONS, per row packed, padded under COND_MASK) -> (B, S, D); with
+`planner.ego_dim` (TPS-Drive*: set it with `prompt.ego_status`) the planner also reads the
+batch's EGO_STATUS (B, 5) as one embedded memory token. With
 `detach_planner_condition` (default, the paper trains the planner "independently of the
 backbone") L_plan trains the planner only.
 
@@ -71,6 +73,7 @@ from .prompt import (
     ATTENTION_MASK,
     COND_MASK,
     COND_POSITIONS,
+    EGO_STATUS,
     IGNORE_INDEX,
     IMAGE_GRID_THW,
     INPUT_IDS,
@@ -89,6 +92,7 @@ from .prompt import (
 )
 
 PRIMARY_LOGITS = ("spatial", "full")
+EGO_DIM = 5  # vx, vy, ax, ay, yaw rate (EgoKinematics.vector)
 FORMAT = "tpsdrive.world_model/1"
 META_NAME = "world_model.json"
 HEADS_NAME = "residual_heads.safetensors"
@@ -126,6 +130,9 @@ class WorldModelConfig:
     primary_logits: "spatial" (CE over the K <bev_k> logits) | "full" (whole vocabulary); see
         the module docstring.
     detach_planner_condition: stop L_plan's gradient at f_t (the paper); False = end to end.
+    planner_ego_status: in the ego-status variant (prompt.ego_status, TPS-Drive*) the planner
+        also reads the kinematics as a number (planner.ego_dim is set to 5 from these two;
+        0 otherwise). False = they enter through the prompt text only.
     seed: seed of the residual heads' initialisation (the backbone has vlm.seed; the planner
         is seeded from this + 1).
     """
@@ -145,6 +152,7 @@ class WorldModelConfig:
     lambda_markers: float = 1.0
     primary_logits: str = "spatial"
     detach_planner_condition: bool = True
+    planner_ego_status: bool = True
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -166,6 +174,9 @@ class WorldModelConfig:
         if self.planner.detach_condition != self.detach_planner_condition:
             object.__setattr__(self, "planner", dataclasses.replace(
                 self.planner, detach_condition=self.detach_planner_condition))
+        ego_dim = EGO_DIM if (self.prompt.ego_status and self.planner_ego_status) else 0
+        if self.planner.ego_dim != ego_dim:
+            object.__setattr__(self, "planner", dataclasses.replace(self.planner, ego_dim=ego_dim))
 
 
 class ResidualHeads(nn.Module):
@@ -239,6 +250,13 @@ class TPSDriveModel(nn.Module):
             raise ValueError(f"TPSDriveModel: planner config {planner.config} != config.planner {cfg.planner}")
         self.planner = planner
         self.builder = SequenceBuilder.from_backbone(self.backbone, cfg.prompt, cfg.num_cells)
+        self.backbone.spatial_grid = None
+        if cfg.prompt.bev_positions == "grid":
+            side = math.isqrt(cfg.num_cells)
+            if side * side != cfg.num_cells:
+                raise ValueError(f"TPSDriveModel: prompt.bev_positions='grid' needs a square map, num_cells="
+                                 f"{cfg.num_cells} is not a square (set bev_positions: text)")
+            self.backbone.spatial_grid = (side, side)
 
     # -- pieces shared with inference ---------------------------------------------------------
 
@@ -268,9 +286,11 @@ class TPSDriveModel(nn.Module):
             cond = cond.detach()
         return cond, cond_mask.bool()
 
-    def fit_planner_normalizer(self, trajectories: torch.Tensor) -> TPSDriveModel:
-        """Fit the planner's trajectory normaliser on (M, 8, 3) training trajectories; returns self."""
-        self.planner.fit_normalizer(torch.as_tensor(trajectories).float())
+    def fit_planner_normalizer(self, trajectories: torch.Tensor, kinematics: torch.Tensor | None = None) -> TPSDriveModel:
+        """Fit the planner's trajectory normaliser on (M, 8, 3) training trajectories (and its ego
+        standardisation on their (M, 5) kinematics when the planner reads the ego status); returns self."""
+        ego = torch.as_tensor(kinematics).float() if kinematics is not None and self.config.planner.ego_dim else None
+        self.planner.fit_normalizer(torch.as_tensor(trajectories).float(), ego=ego)
         return self
 
     # -- losses -------------------------------------------------------------------------------
@@ -348,8 +368,14 @@ class TPSDriveModel(nn.Module):
             if TRAJECTORY not in batch:
                 raise KeyError(f"batch[{TRAJECTORY!r}] (B, 8, 3) is required with lambda_plan={cfg.lambda_plan}")
             cond, cond_mask = self.planner_condition(hidden, batch[COND_POSITIONS], batch[COND_MASK])
+            ego = None
+            if cfg.planner.ego_dim:
+                if EGO_STATUS not in batch:
+                    raise KeyError(f"batch[{EGO_STATUS!r}] (B, {cfg.planner.ego_dim}) is required: the planner reads "
+                                   "the ego status (planner.ego_dim > 0)")
+                ego = batch[EGO_STATUS]
             l_plan = self.planner(cond, cond_mask, batch[TRAJECTORY], noise=noise, timesteps=timesteps,
-                                  generator=generator, valid=batch.get(TRAJECTORY_VALID))[PLANNER_LOSS]
+                                  generator=generator, valid=batch.get(TRAJECTORY_VALID), ego=ego)[PLANNER_LOSS]
 
         loss = (cfg.lambda_scene * l_scene + cfg.lambda_world * l_world + cfg.lambda_plan * l_plan
                 + cfg.lambda_markers * l_markers)

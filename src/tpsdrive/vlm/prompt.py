@@ -68,6 +68,8 @@ PAD_POSITION under a False mask.
     COND_POSITIONS / COND_MASK             (B, N + S + A) f_t = [world, scene, action], per row packed
     RESIDUAL_CODES                         (B, L-1, N) long  targets of the residual heads (optional)
     TRAJECTORY / TRAJECTORY_VALID          (B, 8, 3) float / (B, 8) bool (optional)
+    EGO_STATUS                             (B, 5) float (vx, vy, ax, ay, yaw rate), the planner's ego
+                                           input with PlannerConfig.ego_dim = 5 (optional)
 """
 
 from __future__ import annotations
@@ -83,6 +85,7 @@ from PIL import Image
 from ..constants import CAMERA_CHANNELS, COMMANDS
 from ..data.scene_labels import STRUCT_VALUES, SceneStruct, SceneTemplate
 from ..types import CameraImage, EgoKinematics, Sample
+from .positions import BEV_POSITIONS
 from .tiny_tokenizer import IM_END, IM_START
 from .vocab import (
     ACTION,
@@ -112,6 +115,7 @@ MARKER_POSITIONS, MARKER_MASK = "marker_positions", "marker_mask"
 COND_POSITIONS, COND_MASK = "cond_positions", "cond_mask"
 RESIDUAL_CODES = "residual_codes"
 TRAJECTORY, TRAJECTORY_VALID = "trajectory", "trajectory_valid"
+EGO_STATUS = "ego_status"
 
 DEFAULT_TASK_PROMPT = ("You are the planner of an autonomous vehicle. First describe the scene, then forecast the "
                        "world, then plan the action.")
@@ -134,6 +138,10 @@ class PromptConfig:
     camera_labels: a "front: " label before each image.
     action_prompt: text after `<action>` (the action start prompt p_start); "" = the marker alone.
     supervise_markers: supervise `</scene> <world> </world> <action>` (see module docstring).
+    bev_positions: M-RoPE positions of the two maps' cells: "grid" (default) puts the current
+        and the forecast map on one (t, h, w) grid as two frames of a video; "text" keeps
+        consecutive text positions (positions.py). The square root of N must be an integer
+        for "grid" (the map is H' = W').
     """
 
     cameras: tuple[str, ...] = CAMERA_CHANNELS
@@ -144,8 +152,11 @@ class PromptConfig:
     camera_labels: bool = True
     action_prompt: str = ""
     supervise_markers: bool = True
+    bev_positions: str = "grid"
 
     def __post_init__(self) -> None:
+        if self.bev_positions not in BEV_POSITIONS:
+            raise ValueError(f"PromptConfig: bev_positions={self.bev_positions!r} must be one of {BEV_POSITIONS}")
         object.__setattr__(self, "cameras", tuple(self.cameras))
         bad = [c for c in self.cameras if c not in CAMERA_CHANNELS]
         if bad:
@@ -509,11 +520,13 @@ def _pad_index(rows: Sequence[torch.Tensor], offsets: Sequence[int]) -> tuple[to
 
 def collate(seqs: Sequence[EncodedSequence], pad_token_id: int, padding_side: str = "right",
             residual_codes: torch.Tensor | None = None, trajectory: torch.Tensor | None = None,
-            trajectory_valid: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+            trajectory_valid: torch.Tensor | None = None, ego_status: torch.Tensor | None = None
+            ) -> dict[str, torch.Tensor]:
     """Pad a batch (see the module docstring for the keys and shapes); nothing is shifted.
 
     residual_codes: (B, L-1, N) long targets of the residual heads; trajectory: (B, T, 3)
-    ego-frame poses; trajectory_valid: (B, T) bool. Each is added under its key when given.
+    ego-frame poses; trajectory_valid: (B, T) bool; ego_status: (B, 5) kinematics. Each is
+    added under its key when given.
     """
     if not seqs:
         raise ValueError("collate: empty batch")
@@ -565,4 +578,9 @@ def collate(seqs: Sequence[EncodedSequence], pad_token_id: int, padding_side: st
             raise ValueError(f"collate: trajectory_valid must be (B, T) beside a trajectory, got "
                              f"{tuple(trajectory_valid.shape)}")
         batch[TRAJECTORY_VALID] = trajectory_valid
+    if ego_status is not None:
+        ego_status = torch.as_tensor(ego_status).float()
+        if ego_status.dim() != 2 or ego_status.shape[0] != b:
+            raise ValueError(f"collate: ego_status must be ({b}, 5), got {tuple(ego_status.shape)}")
+        batch[EGO_STATUS] = ego_status
     return batch

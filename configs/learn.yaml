@@ -1,0 +1,20 @@
+# tpsdrive demo --config configs/learn.yaml --out runs/learn
+#
+# The demo scaled up until TPS-Drive learns on a CPU (issue 5's "TPS-Drive learns" check): four
+# times the world (40 scenes: ~1,250 training keyframes, 8 val scenes), Stage 2 trained for 800
+# steps, and the ego-status variant TPS-Drive* only (the synthetic BEV shows no ego motion, so
+# without the ego status no planner can know the speed; see the README). The backbone keeps
+# the demo's 4 x 256 tiny Qwen3.5 but alternates Gated DeltaNet and full attention (2:2
+# instead of 3:1), so two layers can attend across the maps. Runtime in the README.
+base: demo.yaml
+data:
+  n_scenes: 40
+stage2:
+  steps: 800
+  log_every: 20
+  save_every: 100
+  variants: [tps_drive_ego]
+  model:
+    vlm:
+      tiny:
+        full_attention_interval: 2
