@@ -19,9 +19,9 @@ def test_quick_demo_writes_the_report_and_every_metrics_row(tmp_path):
     report = (out / "report.md").read_text()
     assert "## Stage 0 and Stage 1" in report and "## Stage 2 and the evaluation" in report
     rows = json.loads((out / "metrics.json").read_text())["rows"]
-    assert set(rows) == {"tps_drive", "tps_drive_ego", "persistence", "constant_velocity", "constant_velocity_yaw_rate",
+    assert set(rows) == {"tps_drive", "tps_drive_stage3", "tps_drive_ego", "persistence", "constant_velocity", "constant_velocity_yaw_rate",
                          "ego_status_mlp", "expert"}
-    for key in ("tps_drive", "tps_drive_ego"):
+    for key in ("tps_drive", "tps_drive_stage3", "tps_drive_ego"):
         assert {"stp3", "uniad", "nds", "map", "nds_frozen_head", "map_frozen_head", "pdms", "epdms"} <= set(rows[key])
     assert set(rows["persistence"]) == {"nds", "map", "nds_frozen_head", "map_frozen_head"}
     # each variant recorded the heads inference reads, and TPS-Drive* reads the ego status
@@ -31,4 +31,7 @@ def test_quick_demo_writes_the_report_and_every_metrics_row(tmp_path):
         assert rc["stage2"]["model"]["prompt"]["ego_status"] is ego
         assert rc["stage2"]["model"]["planner"]["ego_dim"] == (5 if ego else 0)
     assert "head fine-tuned on decoded features" in report and "TPS-Drive*" in report
+    assert "Stage 2 vs Stage 3" in report and (out / "stage3" / "model").is_dir()
+    assert set(json.loads((out / "metrics.json").read_text())["runtime_s"]) >= {
+        "stage2_sft_tps_drive", "stage3_grpo_tps_drive", "evaluation_tps_drive_stage3"}
     assert rows["expert"]["stp3"]["L2"]["avg"] == 0.0

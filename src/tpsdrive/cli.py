@@ -68,6 +68,15 @@ def _cmd_train(args) -> int:
         train_sft(cfg, make_reader(cfg, dataroot, cfg.data.train_split), args.tokenizer, out, resume=not args.restart,
                   detector_dir=args.detector, head_dir=args.head)
         print(f"wrote {out}/{MODEL_DIR}")
+    elif args.stage == "grpo":
+        from .data.datasets import make_reader
+        from .training.stage2_sft import MODEL_DIR
+        from .training.stage3_grpo import train_grpo
+
+        if not dataroot:
+            raise ConfigError("no dataset: pass --dataroot DIR or set data.dataroot in the config")
+        train_grpo(cfg, make_reader(cfg, dataroot, cfg.data.train_split), args.sft, out, resume=not args.restart)
+        print(f"wrote {out}/{MODEL_DIR}")
     else:
         from .training.stage1_tokenizer import train_tokenizer
 
@@ -193,7 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_argument("--tokenizer", required=True, help="Stage-1 output dir (phase residual), or its tokenizer/ dir")
     ts.add_argument("--detector", default=None, help="Stage-0 detector dir that inference reads (run_config.json)")
     ts.add_argument("--head", default=None, help="head fine-tuned on decoded features, for the forecast boxes")
-    for q in (td, tt, ts):
+    tg = tsub.add_parser("grpo", help="Stage 3: reward-driven refinement (GRPO) of a Stage-2 model")
+    tg.add_argument("--sft", required=True, help="the `train sft` output dir to refine (its model and run_config)")
+    for q in (td, tt, ts, tg):
         q.add_argument("--out", required=True)
         q.add_argument("--dataroot", default=None, help="default: data.dataroot of the config")
         q.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")

@@ -21,6 +21,7 @@ import yaml
 from .data.bev import BEVGridConfig, PerceptionNoiseConfig
 from .data.world.generate import WorldConfig
 from .perception.centerpoint import CenterPointConfig
+from .rl.rewards import RewardConfig
 from .tokenizer.configuration import TokenizerConfig
 from .training.loop import TrainConfig
 from .vlm.model import WorldModelConfig
@@ -112,6 +113,74 @@ class Stage2Config(TrainConfig):
             raise ValueError(f"stage2.variants={list(self.variants)}: expected a non-empty subset of {list(STAGE2_VARIANTS)}")
 
 
+SCHEDULERS = ("ddim", "ddpm")
+
+
+@dataclass(frozen=True)
+class Stage3Config(TrainConfig):
+    """Stage 3, reward-driven refinement (GRPO over world tokens, reward-weighted denoising for the planner).
+
+    TrainConfig's fields: `steps` counts optimizer steps = rounds x inner_epochs; `batch_size`
+    is the prompts per round (global; each gets `group_size` rollouts); `save_every` must be a
+    multiple of inner_epochs (checkpoints fall between rounds, so a resume regenerates the same
+    rollouts); grad_accum_steps must be 1.
+    group_size: G rollouts per prompt (>= 2: advantages are relative within the group).
+    inner_epochs: mu, optimizer steps over one batch of rollouts (>= 2 by default, so the
+        clipped ratio acts).
+    clip_eps: epsilon of the clipped importance ratio.
+    kl_weight: weight of the k3 KL of the world tokens to the frozen Stage-2 reference.
+    temperature / top_p / max_scene_tokens: the rollouts' constrained sampling (DecodingConfig).
+    planner_scheduler / planner_eta: stochastic trajectory sampling: "ddim" with eta > 0, or "ddpm".
+    planner_beta: beta of the planner's reward weights w = G softmax(A / beta) within a group.
+    bc_weight: weight of the plain denoising loss on the GT trajectory (behaviour cloning
+        toward the Stage-2 data: the guard against reward hacking of the planner).
+    world_weight / plan_weight: weights of the two branches in the total loss.
+    reward: the offline reward's terms and weights (rl/rewards.py).
+    """
+
+    steps: int = 20
+    batch_size: int = 2
+    lr: float = 1e-4
+    save_every: int = 10
+    log_every: int = 2
+    group_size: int = 4
+    inner_epochs: int = 2
+    clip_eps: float = 0.2
+    kl_weight: float = 0.05
+    temperature: float = 1.0
+    top_p: float = 1.0
+    max_scene_tokens: int = 160
+    planner_scheduler: str = "ddim"
+    planner_eta: float = 1.0
+    planner_beta: float = 1.0
+    bc_weight: float = 0.5
+    world_weight: float = 1.0
+    plan_weight: float = 1.0
+    reward: RewardConfig = field(default_factory=RewardConfig)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.group_size < 2:
+            raise ValueError(f"stage3.group_size={self.group_size} must be >= 2 (advantages are relative within a group)")
+        if self.inner_epochs < 1:
+            raise ValueError(f"stage3.inner_epochs={self.inner_epochs} must be >= 1")
+        if self.steps % self.inner_epochs or (self.save_every and self.save_every % self.inner_epochs):
+            raise ValueError(f"stage3.steps={self.steps} and save_every={self.save_every} must be multiples of "
+                             f"inner_epochs={self.inner_epochs}")
+        if self.grad_accum_steps != 1:
+            raise ValueError(f"stage3.grad_accum_steps={self.grad_accum_steps}: Stage 3 supports 1 only")
+        for name in ("clip_eps", "planner_beta", "temperature"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"stage3.{name}={getattr(self, name)} must be > 0")
+        for name in ("kl_weight", "bc_weight", "world_weight", "plan_weight"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"stage3.{name}={getattr(self, name)} must be a finite number >= 0")
+        if self.planner_scheduler not in SCHEDULERS:
+            raise ValueError(f"stage3.planner_scheduler={self.planner_scheduler!r} must be one of {SCHEDULERS}")
+        if not 0.0 < self.planner_eta <= 1.0 and self.planner_scheduler == "ddim":
+            raise ValueError(f"stage3.planner_eta={self.planner_eta} must be in (0, 1] (stochastic DDIM)")
+
+
 @dataclass(frozen=True)
 class TPSDriveConfig:
     """The whole project's configuration."""
@@ -128,6 +197,7 @@ class TPSDriveConfig:
     # fine-tuning a copy of the frozen head on a tokenizer's decoded features (the ablation's fair comparison)
     head_finetune: TrainConfig = field(default_factory=lambda: TrainConfig(steps=150, batch_size=8, lr=1e-3))
     stage2: Stage2Config = field(default_factory=Stage2Config)
+    stage3: Stage3Config = field(default_factory=Stage3Config)
 
     def __post_init__(self) -> None:
         # One BEV grid: the detector reads bev.grid (a detector.grid of its own must agree).

@@ -30,7 +30,8 @@ from .constants import COMMANDS, DETECTION_CLASSES
 
 # `tpsdrive demo --quick`: the whole pipeline in about two minutes (tests, smoke runs); numbers meaningless.
 QUICK_OVERRIDES = ("data.n_scenes=5", "stage0.steps=3", "stage1_primary.steps=3", "stage1_residual.steps=3",
-                   "head_finetune.steps=3", "stage2.steps=2", "stage2.save_every=2", "stage2.warmup_steps=0")
+                   "head_finetune.steps=3", "stage2.steps=2", "stage2.save_every=2", "stage2.warmup_steps=0",
+                   "stage3.steps=2", "stage3.save_every=2")
 
 PRIVILEGED_BEV_NOTE = ("The BEV is a privileged, simulated perception output (ground-truth map and agents of the "
                        "present frame plus a perception-noise model), standing in for BEVFormer features.")
@@ -138,7 +139,8 @@ def _stages(cfg: TPSDriveConfig, dataroot: Path, out: Path) -> list[str]:
 
 HEAD_DIR = "stage1_head"  # the head fine-tuned on decoded features
 STAGE2_DIRS = {"tps_drive": "stage2", "tps_drive_ego": "stage2_ego"}
-ROW_KEYS = ("stp3", "uniad", "nds", "map", "nds_frozen_head", "map_frozen_head", "pdms", "epdms")
+STAGE3_DIRS = {"tps_drive": "stage3", "tps_drive_ego": "stage3_ego"}
+ROW_KEYS = ("stp3", "uniad", "nds", "map", "nds_frozen_head", "map_frozen_head", "pdms", "epdms", "reward_mean")
 
 BASELINE_KEYS = {"Constant velocity": "constant_velocity", "Constant velocity + yaw rate": "constant_velocity_yaw_rate",
                  "Ego status MLP": "ego_status_mlp", "Human (expert)": "expert"}
@@ -148,19 +150,32 @@ VARIANTS = (("tps_drive", "TPS-Drive", False), ("tps_drive_ego", "TPS-Drive*", T
 
 
 def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> list[str]:
-    """Stage 2 SFT of both variants, then them, persistence and the baselines on the val split; metrics.json."""
+    """Stage 2 SFT of the variants, Stage 3 of the first; all of them, persistence and the baselines on val."""
     from .data.datasets import make_reader
     from .eval.baseline_tables import run_baselines
     from .eval.report import pdm_table, planning_table
     from .eval.tpsdrive_eval import evaluate_tpsdrive, persistence_row
     from .training.stage2_sft import train_sft
+    from .training.stage3_grpo import train_grpo
     from .vlm.inference import TPSDrive
 
     train = make_reader(cfg, dataroot, cfg.data.train_split)
-    rows, names, results, runtime = {}, {}, {}, {}
-    planner = None
+    rows, names, results, runtime, trained = {}, {}, {}, {}, []
+    planner = val = None
+
+    def evaluate(key: str, name: str, directory: Path) -> None:
+        nonlocal planner, val
+        t0 = time.perf_counter()
+        print(f"[demo] evaluating {name} on {cfg.data.val_split}")
+        planner = TPSDrive.from_pretrained(directory)
+        val = planner.make_reader(dataroot, cfg.data.val_split)
+        results[key] = evaluate_tpsdrive(planner, val, out / "eval" / key, workers=2, reward_config=cfg.stage3.reward)
+        rows[key] = {k: results[key][k] for k in ROW_KEYS if k in results[key]}
+        names[key] = name
+        runtime[f"evaluation_{key}"] = time.perf_counter() - t0
+
     variants = [v for v in VARIANTS if v[0] in cfg.stage2.variants]
-    for key, name, ego in variants:
+    for i, (key, name, ego) in enumerate(variants):
         vcfg = dataclasses.replace(cfg, stage2=dataclasses.replace(cfg.stage2, model=dataclasses.replace(
             cfg.stage2.model, prompt=dataclasses.replace(cfg.stage2.model.prompt, ego_status=ego))))
         t0 = time.perf_counter()
@@ -168,14 +183,15 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
         train_sft(vcfg, train, out / "stage1_residual", out / STAGE2_DIRS[key], detector_dir=out / "stage0",
                   head_dir=head_dir)
         runtime[f"stage2_sft_{key}"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        print(f"[demo] evaluating {name} on {cfg.data.val_split}")
-        planner = TPSDrive.from_pretrained(out / STAGE2_DIRS[key])
-        val = planner.make_reader(dataroot, cfg.data.val_split)
-        results[key] = evaluate_tpsdrive(planner, val, out / "eval" / key, workers=2)
-        rows[key] = {k: results[key][k] for k in ROW_KEYS if k in results[key]}
-        names[key] = name
-        runtime[f"evaluation_{key}"] = time.perf_counter() - t0
+        trained.append((key, f"Stage 2 SFT of {name}", cfg.stage2.steps, f"stage2_sft_{key}"))
+        evaluate(key, name, out / STAGE2_DIRS[key])
+        if i == 0:  # Stage 3 refines the first variant
+            t0 = time.perf_counter()
+            print(f"[demo] Stage 3: reward-driven refinement of {name}")
+            train_grpo(vcfg, train, out / STAGE2_DIRS[key], out / STAGE3_DIRS[key])
+            runtime[f"stage3_grpo_{key}"] = time.perf_counter() - t0
+            trained.append((f"{key}_stage3", f"Stage 3 GRPO of {name}", cfg.stage3.steps, f"stage3_grpo_{key}"))
+            evaluate(f"{key}_stage3", f"{name} + Stage 3", out / STAGE3_DIRS[key])
     t0 = time.perf_counter()
     persistence = persistence_row(planner, val, out / "eval" / "persistence")
     rows["persistence"] = {k: persistence[k] for k in ("nds", "map", "nds_frozen_head", "map_frozen_head")
@@ -187,18 +203,31 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
                                           "epdms": r["v2"]["epdms"]}
     runtime["baselines"] = time.perf_counter() - t0
     (out / "metrics.json").write_text(json.dumps({"rows": rows, "runtime_s": runtime}, indent=1, default=float))
-    tps = [(names[k], results[k]) for k, _, _ in variants]
+    tps = [(names[k], results[k]) for k in results]
     plan_rows = [{"name": n, "stp3": r["stp3"], "uniad": r["uniad"]} for n, r in tps]
     plan_rows += [{"name": r["name"], "stp3": r["stp3"], "uniad": r["uniad"]} for r in base["rows"]]
     pdm_rows = [(n, r["pdm_v1"], r["pdm_v2"]) for n, r in tps] + [(r["name"], r["v1"], r["v2"]) for r in base["rows"]]
     forecasts = [*tps, ("Persistence (current codes)", persistence)]
     first = results[variants[0][0]]
-    return ["## Stage 2 and the evaluation", "",
-            *[f"Stage 2 SFT of {names[k]}: {cfg.stage2.steps} steps in {runtime[f'stage2_sft_{k}']:.0f} s "
-              f"(0 = reused); evaluation {runtime[f'evaluation_{k}']:.0f} s, planning latency "
-              f"{results[k]['latency_s_per_sample']:.2f} s per sample." for k, _, _ in variants], "",
+    k2, k3 = variants[0][0], f"{variants[0][0]}_stage3"
+    compare = [("mean reward (val, deterministic policy)", "reward_mean", "{:.3f}"),
+               ("L2 ST-P3 Avg (m)", ("stp3", "L2"), "{:.2f}"), ("CR ST-P3 Avg (%)", ("stp3", "CR"), "{:.2f}"),
+               ("EPDMS", "epdms", "{:.3f}"), ("future NDS", "nds", "{:.4f}")]
+
+    def value(r: dict, key) -> float:
+        return r[key[0]][key[1]]["avg"] if isinstance(key, tuple) else r[key]
+
+    return ["## Stage 2, Stage 3 and the evaluation", "",
+            *[f"{what}: {steps} steps in {runtime[rt]:.0f} s (0 = reused); evaluation {runtime[f'evaluation_{k}']:.0f} s, "
+              f"planning latency {results[k]['latency_s_per_sample']:.2f} s per sample." for k, what, steps, rt in trained],
+            "",
             f"Evaluation on {cfg.data.val_split}: {first['n_keyframes']} keyframes, {first['n_forecast']} with a "
-            f"forecast. TPS-Drive* reads the ego status (prompt and planner); TPS-Drive does not.", "",
+            f"forecast. TPS-Drive* reads the ego status (prompt and planner); TPS-Drive does not. Deterministic "
+            "policy: greedy world tokens, DDIM with fixed noise.", "",
+            f"Stage 2 vs Stage 3 ({names[k2]}):", "",
+            "| metric | Stage 2 | Stage 3 |", "|---|---|---|",
+            *[f"| {label} | {fmt.format(value(results[k2], key))} | {fmt.format(value(results[k3], key))} |"
+              for label, key, fmt in compare], "",
             "Open-loop planning (L2 m, CR %):", "", planning_table(plan_rows),
             "Future-frame detection (t+Δt, devkit; head fine-tuned on decoded features, the frozen Stage-0 head "
             "beside it):", "",

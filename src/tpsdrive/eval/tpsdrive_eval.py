@@ -2,6 +2,7 @@
 
     row = evaluate_tpsdrive(TPSDrive.from_pretrained(d), reader, out_dir)   # reader: with the raster BEV
         {"stp3": {"L2", "CR", ...}, "uniad": {...},   nuScenes open-loop L2 / CR of the first 6 poses
+         "reward_mean", "reward_terms",               Stage 3's offline reward of the plans (rl/rewards.py)
          "nds", "map",                                future-frame (t+dt) detection, devkit, forecast head
          "nds_frozen_head", "map_frozen_head",        the same with the frozen Stage-0 head (when another is used)
          "pdms", "epdms", "pdm_v1", "pdm_v2",    NAVSIM v1 / v2 on the exported PDM scenes (all 8 poses)
@@ -94,13 +95,21 @@ def _detection_rows(planner, reader, codes_by_future: dict, poses: dict, out_dir
 
 
 def evaluate_tpsdrive(planner, reader, out_dir: str | Path, max_samples: int | None = None, batch_size: int = 8,
-                      workers: int = 1, generator=None, pdm_config: PDMEvalConfig | None = None) -> dict:
-    """One metrics row of `planner` (a TPSDrive) on `reader`'s keyframes (module docstring)."""
+                      workers: int = 1, generator=None, pdm_config: PDMEvalConfig | None = None,
+                      reward_config=None) -> dict:
+    """One metrics row of `planner` (a TPSDrive) on `reader`'s keyframes (module docstring).
+
+    reward_config: the RewardConfig of "reward_mean" (default: RewardConfig()).
+    """
+    import torch
+
+    from ..rl.rewards import RewardConfig, reward
+
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     indices = _indices(reader, max_samples)
-    plans, codes_by_future, poses = {}, {}, {}
+    plans, codes_by_future, poses, gt_traj = {}, {}, {}, {}
     plan_s = 0.0
     for items in _batches(reader, indices, batch_size):
         tp = time.perf_counter()
@@ -109,6 +118,7 @@ def evaluate_tpsdrive(planner, reader, out_dir: str | Path, max_samples: int | N
         plan_s += time.perf_counter() - tp
         for o, (s, t) in zip(outs, items):
             plans[s.token] = o.trajectory
+            gt_traj[s.token] = (t.trajectory.poses, t.trajectory.valid)
             if t.future_token is not None:
                 codes_by_future[t.future_token] = o.world_codes
                 poses[t.future_token] = t.future_ego_pose
@@ -120,6 +130,13 @@ def evaluate_tpsdrive(planner, reader, out_dir: str | Path, max_samples: int | N
     pred = np.stack([plans[tokens[i]][:NUSCENES_FUTURE_STEPS, :2] for i in indices])
     inputs = dataclasses.replace(_subset(gt_inputs, indices), pred=np.nan_to_num(pred))
     row["stp3"], row["uniad"] = evaluate_planning(inputs, "stp3"), evaluate_planning(inputs, "uniad")
+    # Stage 3's reward of the plans against the GT trajectory (all 8 poses, valid ones for L2)
+    order = [tokens[i] for i in indices]
+    total, terms = reward(torch.from_numpy(np.stack([plans[k] for k in order])).float(),
+                          torch.from_numpy(np.stack([gt_traj[k][0] for k in order])).float(),
+                          torch.from_numpy(np.stack([gt_traj[k][1] for k in order])), reward_config or RewardConfig())
+    row["reward_mean"] = float(total.mean())
+    row["reward_terms"] = {k: float(v.mean()) for k, v in terms.items()}
     # PDMS / EPDMS (all 8 poses) on the exported scenes of the planned keyframes
     scenes = [s for s in export_scenes(reader.dataroot, reader.split, version=reader.version, reader=gt_reader)
               if s.token in plans]

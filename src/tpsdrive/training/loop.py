@@ -77,15 +77,19 @@ class StepBatchSampler(torch.utils.data.Sampler):
     """Index batches for steps start..steps-1: epoch e is the permutation default_rng([seed, e])."""
 
     def __init__(self, n: int, batch_size: int, steps: int, seed: int, start_step: int = 0,
-                 rank: int = 0, world: int = 1, micro: int = 1) -> None:
+                 rank: int = 0, world: int = 1, micro: int = 1, repeat: int = 1) -> None:
+        if repeat < 1:
+            raise ValueError(f"{repeat=} must be >= 1")
         if n < 1:
             raise ValueError("the training set is empty")
         if batch_size < world * micro:
             raise ValueError(f"{batch_size=} is smaller than processes x micro-batches ({world} x {micro})")
         self.n, self.batch_size, self.steps, self.seed, self.start = n, batch_size, steps, seed, start_step
-        self.rank, self.world, self.micro = rank, world, micro
+        self.rank, self.world, self.micro, self.repeat = rank, world, micro, repeat
 
     def batch(self, step: int) -> list[int]:
+        """The global batch of `step`; with `repeat` = m, steps jm .. jm + m - 1 share batch j."""
+        step //= self.repeat
         per_epoch = max(1, self.n // self.batch_size)
         epoch, k = divmod(step, per_epoch)
         perm = np.random.default_rng([self.seed, epoch]).permutation(self.n)
@@ -140,7 +144,7 @@ def _lr_factor(step: int, cfg: TrainConfig) -> float:
 def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run_config: dict,
           collate: Callable | None = None, resume: bool = True, progress: bool = True,
           on_save: Callable[[Path], None] | None = None, stop_at: int | None = None,
-          on_log: Callable[[dict], None] | None = None) -> list[dict]:
+          on_log: Callable[[dict], None] | None = None, repeat: int = 1) -> list[dict]:
     """Train `module` for cfg.steps steps (continuing from `out_dir/checkpoint-last` if present).
 
     Returns the per-step logs of the whole run (resumed part included). Only parameters with
@@ -148,7 +152,8 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
     (e.g. `save_pretrained`) next to the checkpoint. `stop_at` ends this call early (after a
     checkpoint) at that step, as an interruption would; calling again resumes. `on_log(record)`
     (main process only) receives the step's record every `log_every` steps and at the last one
-    (e.g. TensorBoard scalars).
+    (e.g. TensorBoard scalars). `repeat` = m hands every global batch to m consecutive steps
+    (Stage 3: m inner epochs over one batch of rollouts).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -174,7 +179,7 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
             return logs
     rank, world, micro = accelerator.process_index, accelerator.num_processes, cfg.grad_accum_steps
     sampler = StepBatchSampler(len(dataset), cfg.batch_size, cfg.steps, cfg.seed, start,
-                               rank=rank, world=world, micro=micro)
+                               rank=rank, world=world, micro=micro, repeat=repeat)
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate)
     # The loader is not prepared: the sampler already shards each global batch by rank.
     module, optimizer = accelerator.prepare(module, optimizer)

@@ -50,7 +50,7 @@ from ..frames import Pose
 from ..perception.centerpoint import CenterPointHead
 from ..tokenizer.model import AgentCentricTokenizer
 from ..types import Boxes, Sample
-from .decoding import ConstrainedDecoder, DecodingConfig
+from .decoding import DecodingConfig
 from .model import META_NAME, TPSDriveModel
 from .prompt import ATTENTION_MASK, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
 
@@ -144,11 +144,7 @@ class TPSDrive:
         self.run_config = run_config or {}
         self.decoding = decoding or DecodingConfig()
         self.builder = model.builder
-        action = [self.builder.action]
-        if cfg.prompt.action_prompt:
-            action += list(self.builder.tokenizer(cfg.prompt.action_prompt, add_special_tokens=False)["input_ids"])
-        self.decoder = ConstrainedDecoder(model.backbone, num_world_tokens=cfg.num_cells, action_ids=action,
-                                          template=self.builder.template)
+        self.decoder = model.decoder()
         self.grid_shape = (tc.input_size[0] // tc.downsample, tc.input_size[1] // tc.downsample)
 
     @classmethod

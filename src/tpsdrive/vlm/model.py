@@ -269,6 +269,16 @@ class TPSDriveModel(nn.Module):
         """
         return world_positions
 
+    def decoder(self):
+        """The constrained decoder of this model's sequence (N world codes, the action prompt teacher-forced)."""
+        from .decoding import ConstrainedDecoder
+
+        action = [self.builder.action]
+        if self.config.prompt.action_prompt:
+            action += list(self.builder.tokenizer(self.config.prompt.action_prompt, add_special_tokens=False)["input_ids"])
+        return ConstrainedDecoder(self.backbone, num_world_tokens=self.config.num_cells, action_ids=action,
+                                  template=self.builder.template)
+
     def lm_head_weight(self) -> torch.Tensor:
         """(V, D) effective LM head matrix (trained new-token rows swapped in; differentiable in them)."""
         return _effective_weight(self.backbone.hf_model.lm_head)

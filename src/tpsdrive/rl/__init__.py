@@ -1,0 +1,22 @@
+"""Stage 3, reward-driven refinement (paper §3): offline rewards and the GRPO-style objective.
+
+`rewards`: the offline reward of planned trajectories (geometric error + motion smoothness).
+`objective`: group-relative advantages, reward weights, the clipped-ratio surrogate and the k3 KL.
+"""
+
+from .objective import clipped_ratio_loss, group_advantages, k3_kl, reward_weights, sequence_mean
+from .rewards import CURVATURE_MIN_STEP_M, TERMS, RewardConfig, oriented_boxes_overlap, reward, reward_terms
+
+__all__ = [
+    "CURVATURE_MIN_STEP_M",
+    "TERMS",
+    "RewardConfig",
+    "clipped_ratio_loss",
+    "group_advantages",
+    "k3_kl",
+    "oriented_boxes_overlap",
+    "reward",
+    "reward_terms",
+    "reward_weights",
+    "sequence_mean",
+]

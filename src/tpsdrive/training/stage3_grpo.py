@@ -1,0 +1,213 @@
+"""Stage 3: reward-driven refinement (paper Sec. 3.4, Stage 3), on the shared training loop.
+
+    tpsdrive train grpo --sft runs/demo/stage2 --config configs/demo.yaml --out runs/demo/stage3
+
+A round (every `inner_epochs` = mu optimizer steps; the loop hands the same prompt batch to the
+mu steps of a round, `train(..., repeat=mu)`):
+
+1. rollouts (no gradient, the policy as it is at the round's start = pi_old): per prompt, G
+   samples of s_t and the N world codes under the constrained decoding of inference
+   (temperature / top-p of the config), then a stochastic trajectory from the planner
+   (stochastic DDIM or DDPM) conditioned on that rollout's hidden states (rl/rollouts.py);
+2. reward r_i from ground truth (rl/rewards.py: L2 to the GT trajectory, jerk, curvature, yaw
+   rate, reversing; collision optional), group-normalised advantages A_i (no value network);
+3. pi_old and the frozen Stage-2 reference pi_ref score the sampled world codes once
+   (teacher-forced, `world_logprobs`); both are cached for the round.
+
+Every step of the round then minimises
+
+    world_weight * [ L_clip(ratio = pi / pi_old, A, clip_eps) + kl_weight * KL_k3(pi || pi_ref) ]
+  + plan_weight  * [ sum_i w_i l_denoise(tau_i | f_i) / R + bc_weight * l_denoise(tau_GT | f_i) ]
+
+with w_i = G softmax(A_i / planner_beta) within the group (equal rewards: w = 1, the plain
+denoising loss on the rollouts' own trajectories) and f_i the rollout's condition from the
+current policy's teacher-forced pass (detached unless stage2.model.detach_planner_condition is
+False). The world objective trains what Stage 2 trained in the backbone (LoRA, the new token
+rows); the residual heads take no part in a rollout's likelihood and are frozen here; the
+planner trains through its two terms. The reference is a frozen copy of the Stage-2 model held
+outside the module (not optimised, not checkpointed: it is rebuilt from `--sft`).
+
+Rollout randomness: round j samples from a generator seeded by (seed, j), so a run resumed at a
+round boundary (checkpoints fall there: save_every is a multiple of mu) repeats its rollouts.
+Logged every step: reward mean / std, each reward term, |A|, KL, clip fraction, ratio mean,
+the loss terms.
+
+Writes `<out>/model` (TPSDriveModel.save_pretrained) and `<out>/run_config.json` (the Stage-2
+run config's tokenizer / detector / head dirs, so `TPSDrive.from_pretrained(<out>)` works).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from ..config import ConfigError, TPSDriveConfig, to_dict
+from ..data.datasets import INDEX
+from ..data.sft_dataset import SFTSamples
+from ..planner import OUT_LOSS as PLANNER_LOSS
+from ..rl.objective import clipped_ratio_loss, group_advantages, k3_kl, reward_weights
+from ..rl.rewards import reward
+from ..rl.rollouts import generate_rollouts, world_logprobs
+from ..vlm.decoding import DecodingConfig
+from ..vlm.model import TPSDriveModel
+from ..vlm.prompt import TRAJECTORY, TRAJECTORY_VALID
+from .loop import train
+from .scalars import ScalarLog
+from .stage2_sft import MODEL_DIR, RUN_CONFIG, freeze_unfed_parts, sft_samples
+
+__all__ = ["GRPOModule", "PromptDataset", "frozen_in_stage3", "train_grpo"]
+
+
+class PromptDataset(torch.utils.data.Dataset):
+    """The Stage-2 samples as Stage-3 prompts: item i -> the prefix (up to `<scene>`), GT trajectory, kinematics."""
+
+    def __init__(self, samples: SFTSamples, builder, image_reader=None) -> None:
+        if builder.config.cameras and image_reader is None:
+            raise ValueError(f"PromptDataset: the prompt's cameras {builder.config.cameras} need the image_reader")
+        self.samples, self.builder, self.image_reader = samples, builder, image_reader
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, i: int) -> dict:
+        s = self.samples
+        current = torch.as_tensor(s.current_codes[i])
+        if self.builder.config.cameras:
+            sample, _ = self.image_reader[int(s.reader_index[i])]
+            prefix = self.builder.prefix_from_sample(sample, current)
+        else:
+            prefix = self.builder.build_prefix(None, current, int(s.command[i]), s.kinematics_of(i))
+        return {"prefix": prefix, INDEX: i}
+
+    def collate(self, items: list[dict]) -> dict:
+        idx = [it[INDEX] for it in items]
+        s = self.samples
+        batch = self.builder.collate([it["prefix"] for it in items], padding_side="left",
+                                     trajectory=torch.from_numpy(s.trajectory[idx]),
+                                     trajectory_valid=torch.from_numpy(s.trajectory_valid[idx]),
+                                     ego_status=torch.from_numpy(s.kinematics[idx]))
+        batch[INDEX] = torch.tensor(idx, dtype=torch.long)
+        return batch
+
+
+def frozen_in_stage3(model: TPSDriveModel) -> list[str]:
+    """Freeze what Stage 3 does not train (the residual heads); returns their names."""
+    names = [f"residual_heads.{n}" for n, p in model.residual_heads.named_parameters() if p.requires_grad]
+    model.residual_heads.requires_grad_(False)
+    return names
+
+
+class GRPOModule(nn.Module):
+    """The Stage-3 objective as a module for the shared loop: forward(prompt batch) -> {loss, logs}."""
+
+    def __init__(self, model: TPSDriveModel, reference: TPSDriveModel, cfg: TPSDriveConfig) -> None:
+        super().__init__()
+        self.model = model
+        self._reference = [reference.eval().requires_grad_(False)]  # a list: not a submodule
+        self.s3 = cfg.stage3
+        self.seed = cfg.stage3.seed
+        self.decoder = model.decoder()
+        self.decoding = DecodingConfig(greedy=False, temperature=self.s3.temperature, top_p=self.s3.top_p,
+                                       max_scene_tokens=self.s3.max_scene_tokens)
+        self.register_buffer("calls", torch.zeros((), dtype=torch.long))  # forward calls so far (restored on resume)
+        self._round: dict | None = None
+
+    @property
+    def reference(self) -> TPSDriveModel:
+        return self._reference[0]
+
+    # -- a round's rollouts ----------------------------------------------------------------------
+
+    @torch.no_grad()
+    def _new_round(self, batch: dict) -> dict:
+        s3 = self.s3
+        g = s3.group_size
+        gen = torch.Generator().manual_seed(self.seed * 1_000_003 + int(self.calls) // s3.inner_epochs)
+        ro = generate_rollouts(self.model, self.decoder, batch, g, self.decoding, planner_eta=s3.planner_eta,
+                               planner_scheduler=s3.planner_scheduler, generator=gen)
+        b = batch[TRAJECTORY].shape[0]
+        plans = ro.trajectories.view(b, g, *ro.trajectories.shape[1:])
+        total, terms = reward(plans, batch[TRAJECTORY][:, None], batch[TRAJECTORY_VALID][:, None], s3.reward)
+        adv = group_advantages(total)  # (B, G)
+        args = (ro.sequences, ro.attention_mask, ro.world_positions, ro.world_codes, s3.temperature,
+                ro.pixel_values, ro.image_grid_thw)
+        logp_old, _ = world_logprobs(self.model, *args)
+        logp_ref, _ = world_logprobs(self.reference, *args)
+        return {"ro": ro, "reward": total, "terms": terms, "adv": adv,
+                "weights": reward_weights(adv, s3.planner_beta), "logp_old": logp_old, "logp_ref": logp_ref,
+                "gt": batch[TRAJECTORY].repeat_interleave(g, 0), "valid": batch[TRAJECTORY_VALID].repeat_interleave(g, 0)}
+
+    # -- one step --------------------------------------------------------------------------------
+
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        s3 = self.s3
+        if self._round is None or int(self.calls) % s3.inner_epochs == 0:
+            self._round = self._new_round(batch)
+        self.calls += 1
+        rd, ro = self._round, self._round["ro"]
+        mask = torch.ones_like(ro.world_codes, dtype=torch.bool)  # (R, N): every world code is an action
+        logp, hidden = world_logprobs(self.model, ro.sequences, ro.attention_mask, ro.world_positions, ro.world_codes,
+                                      s3.temperature, ro.pixel_values, ro.image_grid_thw)
+        l_clip, stats = clipped_ratio_loss(logp, rd["logp_old"], rd["adv"].reshape(-1), mask, s3.clip_eps)
+        kl = k3_kl(logp, rd["logp_ref"], mask)
+        cond, cond_mask = self.model.planner_condition(hidden, ro.cond_positions, ro.cond_mask)
+        planner = self.model.planner
+        l_rl = planner(cond, cond_mask, ro.trajectories, weights=rd["weights"].reshape(-1), ego=ro.ego)[PLANNER_LOSS]
+        l_bc = planner(cond, cond_mask, rd["gt"], valid=rd["valid"], ego=ro.ego)[PLANNER_LOSS]
+        loss = s3.world_weight * (l_clip + s3.kl_weight * kl) + s3.plan_weight * (l_rl + s3.bc_weight * l_bc)
+        out = {"loss": loss, "l_clip": l_clip, "kl": kl, "l_plan_rl": l_rl, "l_bc": l_bc,
+               "clip_fraction": stats["clip_fraction"], "ratio_mean": stats["ratio_mean"],
+               "reward_mean": rd["reward"].mean(), "reward_std": rd["reward"].std(dim=1, unbiased=False).mean(),
+               "advantage_abs": rd["adv"].abs().mean()}
+        out.update({f"r_{k}": v.mean() for k, v in rd["terms"].items()})
+        return out
+
+
+def _stage2_run_config(sft_dir: Path) -> dict:
+    path = sft_dir / RUN_CONFIG
+    if not path.is_file():
+        raise FileNotFoundError(f"{sft_dir}: no {RUN_CONFIG}; --sft must be a `tpsdrive train sft` output dir")
+    return json.loads(path.read_text())
+
+
+def train_grpo(cfg: TPSDriveConfig, data, sft_dir: str | Path, out: str | Path, resume: bool = True,
+               progress: bool = True, stop_at: int | None = None, image_reader=None) -> TPSDriveModel:
+    """Refine the Stage-2 model in `sft_dir` with Stage 3; saves `<out>/model`, returns the model (eval, CPU).
+
+    data: the training split's reader (its Stage-2 SFT cache under `<sft_dir>/sft_cache` is
+    reused) or ready SFTSamples.
+    """
+    sft_dir, out = Path(sft_dir), Path(out)
+    s3 = cfg.stage3
+    rc2 = _stage2_run_config(sft_dir)
+    if isinstance(data, SFTSamples):
+        samples = data
+    else:
+        samples, _ = sft_samples(cfg, data, rc2["tokenizer_dir"], sft_dir / "sft_cache", progress)
+        image_reader = image_reader or data
+    policy = TPSDriveModel.from_pretrained(sft_dir / MODEL_DIR, trainable=True)
+    reference = copy.deepcopy(policy)
+    if policy.config.prompt.cameras and image_reader is None:
+        raise ConfigError("the Stage-2 model reads cameras: pass the reader (image_reader)")
+    freeze_unfed_parts(policy)
+    frozen_in_stage3(policy)
+    module = GRPOModule(policy, reference, cfg)
+    dataset = PromptDataset(samples, policy.builder, image_reader if policy.config.prompt.cameras else None)
+    run_config = {"stage": "grpo", "sft_dir": str(sft_dir.resolve()), "samples": len(samples),
+                  "stage3": to_dict(s3), "data": rc2.get("data"), "bev": rc2.get("bev")}
+    doc = {k: rc2[k] for k in ("tokenizer_dir", "detector_dir", "head_dir") if k in rc2}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / RUN_CONFIG).write_text(json.dumps({**doc, **run_config}, indent=1))
+    log = ScalarLog(out)
+    try:
+        train(module, dataset, s3, out, run_config, collate=dataset.collate, resume=resume, progress=progress,
+              stop_at=stop_at, on_log=log, on_save=lambda ckpt: policy.save_pretrained(out / MODEL_DIR),
+              repeat=s3.inner_epochs)
+    finally:
+        log.close()
+    return policy.eval()
+

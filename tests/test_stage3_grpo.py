@@ -1,0 +1,116 @@
+"""Stage 3 (GRPO refinement) end to end on the session world: what a 2-step run trains and freezes, exact resume.
+
+The Stage-2 model it refines is a 2-step SFT run of test_stage2_sft.py's tiny setup (random
+tokenizer, smallest tiny Qwen3.5-VL, no cameras).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from test_stage2_sft import MODEL, SPLIT, STEPS, TINY, sets
+
+from tpsdrive.cli import main
+from tpsdrive.config import load_config
+from tpsdrive.training.checkpoint import load_checkpoint
+from tpsdrive.training.loop import LAST
+from tpsdrive.vlm.model import TPSDriveModel
+
+GRPO = ["stage3.steps=2", "stage3.batch_size=2", "stage3.group_size=2", "stage3.inner_epochs=2", "stage3.save_every=2",
+        "stage3.max_scene_tokens=120", "stage3.lr=0.001"]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config(None, TINY + MODEL + STEPS + GRPO)
+
+
+@pytest.fixture(scope="module")
+def sft_dir(world, cfg, tmp_path_factory) -> Path:
+    """A Stage-2 output (model + run_config + SFT cache) of 2 SFT steps on a random tokenizer."""
+    from tpsdrive.data.datasets import make_reader
+    from tpsdrive.tokenizer.model import AgentCentricTokenizer
+    from tpsdrive.training.stage2_sft import train_sft
+
+    root = tmp_path_factory.mktemp("grpo")
+    torch.manual_seed(0)
+    AgentCentricTokenizer(cfg.tokenizer).save_pretrained(str(root / "stage1" / "tokenizer"))
+    train_sft(cfg, make_reader(cfg, world.dataroot, SPLIT), root / "stage1", root / "stage2", progress=False)
+    return root / "stage2"
+
+
+def logs(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_two_step_grpo_run_trains_the_policy_and_freezes_the_rest(world, sft_dir, tmp_path):
+    out = tmp_path / "s3"
+    assert main(["train", "grpo", "--sft", str(sft_dir), "--out", str(out), "--dataroot", world.dataroot,
+                 *sets(TINY + MODEL + STEPS + GRPO)]) == 0
+    before = dict(TPSDriveModel.from_pretrained(sft_dir / "model").named_parameters())
+    after = dict(TPSDriveModel.from_pretrained(out / "model").named_parameters())
+    assert before.keys() == after.keys()
+    changed = sorted(n for n in before if not torch.equal(before[n], after[n]))
+    same = sorted(n for n in before if torch.equal(before[n], after[n]))
+    # trained: the LM's LoRA, the new token rows (tied embedding / head delta) and the whole planner
+    lora = [n for n in before if "lora_" in n and ".visual." not in n]
+    rows = [n for n in before if "trainable_tokens_delta" in n]
+    planner = [n for n in before if n.startswith("planner.")]
+    assert lora and rows and planner
+    assert set(changed) == set(lora) | set(rows) | set(planner), sorted(set(changed) ^ (set(lora) | set(rows) | set(planner)))[:6]
+    # frozen: the base weights, the vision tower (no cameras: nothing feeds it), the residual heads
+    assert any(n.startswith("residual_heads.") for n in same)
+    assert any(".visual." in n for n in same)
+    assert any("embed_tokens" in n and "delta" not in n for n in same)
+    assert not [n for n in same if n in lora or n in rows or n in planner]
+    # the logs: rollouts and the objective's diagnostics; the first inner epoch has ratio exactly 1
+    first, second = logs(out)
+    for k in ("reward_mean", "reward_std", "advantage_abs", "kl", "clip_fraction", "ratio_mean", "l_clip",
+              "l_plan_rl", "l_bc", "r_l2", "r_jerk", "r_curvature", "r_yaw_rate", "r_reverse"):
+        assert k in first and torch.isfinite(torch.tensor(first[k])), k
+    assert first["ratio_mean"] == pytest.approx(1.0, abs=1e-6) and first["clip_fraction"] == 0.0
+    assert first["kl"] == pytest.approx(0.0, abs=1e-6)  # the policy starts at the reference
+    assert second["reward_mean"] == first["reward_mean"]  # mu = 2: the same rollouts in both steps
+    assert second["ratio_mean"] != first["ratio_mean"]  # after one update the ratio moved
+    rc = json.loads((out / "run_config.json").read_text())
+    assert rc["tokenizer_dir"] == json.loads((sft_dir / "run_config.json").read_text())["tokenizer_dir"]
+
+
+def test_resume_at_a_round_boundary_reproduces_the_run(world, cfg, sft_dir, tmp_path):
+    from tpsdrive.data.datasets import make_reader
+    from tpsdrive.training.stage3_grpo import train_grpo
+
+    c = dataclasses.replace(cfg, stage3=dataclasses.replace(cfg.stage3, steps=4, save_every=2))
+    reader = make_reader(c, world.dataroot, SPLIT)
+    train_grpo(c, reader, sft_dir, tmp_path / "full", progress=False)
+    train_grpo(c, reader, sft_dir, tmp_path / "resumed", progress=False, stop_at=2)
+    assert load_checkpoint(tmp_path / "resumed" / LAST)[2]["step"] == 2
+    train_grpo(c, reader, sft_dir, tmp_path / "resumed", progress=False)
+    assert logs(tmp_path / "resumed") == logs(tmp_path / "full")
+    first, _, third, _ = logs(tmp_path / "full")
+    assert third["reward_mean"] != first["reward_mean"]  # round 2: new rollouts
+
+
+def test_stage3_config_errors_name_the_value():
+    for override, fragment in (("stage3.group_size=1", "group_size=1"), ("stage3.steps=3", "multiples of inner_epochs"),
+                               ("stage3.planner_scheduler=euler", "planner_scheduler='euler'"),
+                               ("stage3.reward.l2=-1", "l2")):
+        with pytest.raises(Exception, match=fragment):
+            load_config(None, [override])
