@@ -9,6 +9,8 @@
 base: demo.yaml
 data:
   n_scenes: 40
+stage1_residual:
+  steps: 200
 stage2:
   steps: 800
   log_every: 20
@@ -18,3 +20,6 @@ stage2:
     vlm:
       tiny:
         full_attention_interval: 2
+stage3:
+  steps: 8                # 4 rounds of 2 prompts x 4 rollouts (about 2 minutes a round on 2 cores at N = 625)
+  save_every: 2

@@ -17,13 +17,14 @@ def test_quick_demo_writes_the_report_and_every_metrics_row(tmp_path):
     out = tmp_path / "demo"
     assert main(["demo", "--config", "configs/demo.yaml", "--out", str(out), "--quick"]) == 0
     report = (out / "report.md").read_text()
-    assert "## Stage 0 and Stage 1" in report and "## Stage 2 and the evaluation" in report
+    assert "## Stage 0 and Stage 1" in report and "## Stage 2, Stage 3 and the evaluation" in report
     rows = json.loads((out / "metrics.json").read_text())["rows"]
-    assert set(rows) == {"tps_drive", "tps_drive_stage3", "tps_drive_ego", "persistence", "constant_velocity", "constant_velocity_yaw_rate",
-                         "ego_status_mlp", "expert"}
+    assert set(rows) == {"tps_drive", "tps_drive_stage3", "tps_drive_ego", "persistence", "oracle_future_codes",
+                         "constant_velocity", "constant_velocity_yaw_rate", "ego_status_mlp", "expert"}
     for key in ("tps_drive", "tps_drive_stage3", "tps_drive_ego"):
         assert {"stp3", "uniad", "nds", "map", "nds_frozen_head", "map_frozen_head", "pdms", "epdms"} <= set(rows[key])
-    assert set(rows["persistence"]) == {"nds", "map", "nds_frozen_head", "map_frozen_head"}
+    assert set(rows["persistence"]) == set(rows["oracle_future_codes"]) == {"nds", "map", "nds_frozen_head",
+                                                                           "map_frozen_head"}
     # each variant recorded the heads inference reads, and TPS-Drive* reads the ego status
     for d, ego in (("stage2", False), ("stage2_ego", True)):
         rc = json.loads((out / d / "run_config.json").read_text())

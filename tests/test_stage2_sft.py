@@ -81,7 +81,8 @@ def tok_dir(cfg, tmp_path_factory) -> Path:
 
     d = tmp_path_factory.mktemp("stage1")
     torch.manual_seed(0)
-    AgentCentricTokenizer(cfg.tokenizer).save_pretrained(str(d / "tokenizer"))  # random init: no Stage 1 needed
+    # random init in the residual phase (all L levels trained, as after Stage 1): no Stage 1 needed
+    AgentCentricTokenizer(cfg.tokenizer).set_phase("residual").save_pretrained(str(d / "tokenizer"))
     return d
 
 

@@ -51,7 +51,8 @@ def sft_dir(world, cfg, tmp_path_factory) -> Path:
 
     root = tmp_path_factory.mktemp("grpo")
     torch.manual_seed(0)
-    AgentCentricTokenizer(cfg.tokenizer).save_pretrained(str(root / "stage1" / "tokenizer"))
+    AgentCentricTokenizer(cfg.tokenizer).set_phase("residual").save_pretrained(  # a finished Stage 1: all L levels
+        str(root / "stage1" / "tokenizer"))
     train_sft(cfg, make_reader(cfg, world.dataroot, SPLIT), root / "stage1", root / "stage2", progress=False)
     return root / "stage2"
 

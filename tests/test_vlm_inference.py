@@ -61,7 +61,8 @@ def run_dir(cfg, tmp_path_factory) -> Path:
 
     root = tmp_path_factory.mktemp("tpsdrive_run")
     torch.manual_seed(0)
-    AgentCentricTokenizer(cfg.tokenizer).save_pretrained(str(root / "stage1" / "tokenizer"))
+    AgentCentricTokenizer(cfg.tokenizer).set_phase("residual").save_pretrained(  # a finished Stage 1: all L levels
+        str(root / "stage1" / "tokenizer"))
     head = CenterPointHead(cfg.detector)
     save_pretrained(head, head.config, root / "stage0" / "detector")
     model = TPSDriveModel(cfg.stage2.model)
@@ -170,3 +171,27 @@ def test_a_finetuned_head_is_used_and_the_frozen_one_reported_beside_it(run_dir,
     row = persistence_row(tuned, reader, tmp_path / "p", max_samples=3)
     assert row["head"] == HEAD_FINETUNED and {"nds", "map", "nds_frozen_head", "map_frozen_head"} <= set(row)
     assert row["nds"] == pytest.approx(row["nds_frozen_head"])  # the same weights score the same
+
+
+def test_oracle_row_scores_the_codes_of_the_true_future_map(planner, reader, tmp_path, monkeypatch):
+    """oracle_row's codes for keyframe t's future are the codes of B_{t+dt} itself: what persistence gives t+dt."""
+    import tpsdrive.eval.tpsdrive_eval as te
+
+    seen = {}
+
+    def capture(planner_, reader_, codes_by_future, poses, out_dir, prefix=""):
+        seen[prefix] = dict(codes_by_future)
+        return {"nds": 0.0, "map": 0.0, "n_forecast": len(codes_by_future)}
+
+    monkeypatch.setattr(te, "_detection_rows", capture)
+    te.oracle_row(planner, reader, tmp_path / "o", max_samples=3)
+    te.persistence_row(planner, reader, tmp_path / "p", max_samples=4)
+    tokens = list(reader.sample_tokens)
+    futures = {tokens[i]: reader[i][1].future_token for i in range(4)}
+    checked = 0
+    for i in range(3):
+        f = futures[tokens[i]]
+        if f is not None and f == tokens[i + 1] and futures[tokens[i + 1]] is not None:
+            assert (seen["oracle_"][f] == seen["persistence_"][futures[tokens[i + 1]]]).all()
+            checked += 1
+    assert checked >= 1

@@ -95,6 +95,15 @@ def _cmd_experiment(args) -> int:
     return 0
 
 
+def _cmd_ablation(args) -> int:
+    from .experiments.method_ablation import run_ablation
+
+    cfg = load_config(args.config, args.set)
+    res = run_ablation(cfg, Path(args.out), seeds=tuple(args.seeds))
+    print(f"wrote {args.out}/results.json and table.md ({res['runtime_s']:.0f} s)")
+    return 0
+
+
 def _cmd_eval_planning(args) -> int:
     from .eval.planning import run_eval_planning
 
@@ -217,6 +226,11 @@ def build_parser() -> argparse.ArgumentParser:
     ta.add_argument("--out", required=True)
     common(ta)
     ta.set_defaults(func=_cmd_experiment)
+    ab = esub.add_parser("ablation", help="the paper's Table 4: recon-only / task-guided / + residual / + Stage 3")
+    ab.add_argument("--out", required=True)
+    ab.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    common(ab)
+    ab.set_defaults(func=_cmd_ablation)
 
     from .eval.planning import PROTOCOLS as PLANNING_PROTOCOLS
 

@@ -154,7 +154,7 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
     from .data.datasets import make_reader
     from .eval.baseline_tables import run_baselines
     from .eval.report import pdm_table, planning_table
-    from .eval.tpsdrive_eval import evaluate_tpsdrive, persistence_row
+    from .eval.tpsdrive_eval import evaluate_tpsdrive, oracle_row, persistence_row
     from .training.stage2_sft import train_sft
     from .training.stage3_grpo import train_grpo
     from .vlm.inference import TPSDrive
@@ -194,8 +194,9 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
             evaluate(f"{key}_stage3", f"{name} + Stage 3", out / STAGE3_DIRS[key])
     t0 = time.perf_counter()
     persistence = persistence_row(planner, val, out / "eval" / "persistence")
-    rows["persistence"] = {k: persistence[k] for k in ("nds", "map", "nds_frozen_head", "map_frozen_head")
-                           if k in persistence}
+    oracle = oracle_row(planner, val, out / "eval" / "oracle")
+    for key, r in (("persistence", persistence), ("oracle_future_codes", oracle)):
+        rows[key] = {k: r[k] for k in ("nds", "map", "nds_frozen_head", "map_frozen_head") if k in r}
     base = run_baselines(lambda root, split: make_reader(cfg, root, split), str(dataroot), out / "eval" / "baselines",
                          cfg.data.train_split, cfg.data.val_split, workers=2)
     for r in base["rows"]:
@@ -207,7 +208,8 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
     plan_rows = [{"name": n, "stp3": r["stp3"], "uniad": r["uniad"]} for n, r in tps]
     plan_rows += [{"name": r["name"], "stp3": r["stp3"], "uniad": r["uniad"]} for r in base["rows"]]
     pdm_rows = [(n, r["pdm_v1"], r["pdm_v2"]) for n, r in tps] + [(r["name"], r["v1"], r["v2"]) for r in base["rows"]]
-    forecasts = [*tps, ("Persistence (current codes)", persistence)]
+    forecasts = [*tps, ("Persistence (current codes)", persistence),
+                 ("Oracle (tokenizer codes of the true B_t+Δt: the ceiling)", oracle)]
     first = results[variants[0][0]]
     k2, k3 = variants[0][0], f"{variants[0][0]}_stage3"
     compare = [("mean reward (val, deterministic policy)", "reward_mean", "{:.3f}"),

@@ -145,7 +145,7 @@ def encode_split(reader, tokenizer, labeler=None, labels: Mapping[str, object] |
 
     def flush() -> None:
         bev = torch.from_numpy(np.stack([b for _, b in pending])).to(device)  # (b, C, H, W)
-        z = tokenizer.encode(bev).cpu().numpy()  # (b, L, H', W')
+        z = tokenizer.encode(bev, levels=tokenizer.default_levels).cpu().numpy()  # (b, L, H', W'), the trained levels
         for (i, _), zi in zip(pending, z):
             codes[i] = zi
         pending.clear()

@@ -8,6 +8,8 @@
          "pdms", "epdms", "pdm_v1", "pdm_v2",    NAVSIM v1 / v2 on the exported PDM scenes (all 8 poses)
          "head", "n_keyframes", "n_forecast", "runtime_s", "latency_s_per_sample"}
     persistence_row(planner, reader, out_dir)  -> {"nds", "map", ...}: future codes = current codes
+    oracle_row(planner, reader, out_dir)       -> {"nds", "map", ...}: future codes = the tokenizer's codes
+                                                  of the TRUE B_{t+dt} (the ceiling of any forecast)
 
 Scored the way `baseline_tables.run_baselines` scores the baselines: `build_planning_npz` on the
 reader (GT boxes of t+1..t+6 in the ego frame at t) with the plans' first 6 (x, y) as `pred`,
@@ -36,7 +38,7 @@ from .pdm.evaluate import SCORE_NAME, PDMEvalConfig, references, score_scenes
 from .pdm.export import export_scenes
 from .planning import PlanningInputs, build_planning_npz, evaluate_planning
 
-__all__ = ["evaluate_tpsdrive", "persistence_row"]
+__all__ = ["evaluate_tpsdrive", "oracle_row", "persistence_row"]
 
 
 def _gt_reader(reader):
@@ -156,9 +158,13 @@ def evaluate_tpsdrive(planner, reader, out_dir: str | Path, max_samples: int | N
 
 
 def persistence_row(planner, reader, out_dir: str | Path, max_samples: int | None = None,
-                    batch_size: int = 16) -> dict:
-    """The forecasting persistence baseline: the codes of B_t stand in for B_{t+dt}; decoded and detected alike."""
+                    batch_size: int = 16, oracle: bool = False) -> dict:
+    """The forecasting persistence baseline: the codes of B_t stand in for B_{t+dt}; decoded and detected alike.
+
+    oracle: use the codes of the true B_{t+dt} instead (`oracle_row`).
+    """
     t0 = time.perf_counter()
+    index = {tok: i for i, tok in enumerate(reader.sample_tokens)}
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     codes_by_future, poses = {}, {}
@@ -168,11 +174,17 @@ def persistence_row(planner, reader, out_dir: str | Path, max_samples: int | Non
             continue
         if any(s.bev is None for s, _ in keep):
             raise ValueError("persistence_row needs a reader with a bev_source (TPSDrive.make_reader)")
-        codes = planner.encode([s.bev for s, _ in keep]).numpy()  # (b, L, H', W')
+        bevs = [reader[index[t.future_token]][0].bev for _, t in keep] if oracle else [s.bev for s, _ in keep]
+        codes = planner.encode(bevs).numpy()  # (b, L, H', W')
         for (s, t), c in zip(keep, codes):
             codes_by_future[t.future_token] = c
             poses[t.future_token] = t.future_ego_pose
-    row = _detection_rows(planner, reader, codes_by_future, poses, out_dir, prefix="persistence_")
+    row = _detection_rows(planner, reader, codes_by_future, poses, out_dir, prefix="oracle_" if oracle else "persistence_")
     row["head"] = planner.head_kind
     row["runtime_s"] = time.perf_counter() - t0
     return row
+
+
+def oracle_row(planner, reader, out_dir: str | Path, max_samples: int | None = None, batch_size: int = 16) -> dict:
+    """The forecast ceiling: the tokenizer's codes of the true B_{t+dt}, decoded and detected as a forecast is."""
+    return persistence_row(planner, reader, out_dir, max_samples, batch_size, oracle=True)

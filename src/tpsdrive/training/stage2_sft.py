@@ -59,15 +59,16 @@ def resolve_tokenizer_dir(directory: str | Path) -> Path:
 def check_code_sizes(model_cfg: WorldModelConfig, tokenizer: AgentCentricTokenizer) -> None:
     """The world model's code sizes must be the tokenizer's; ConfigError (one line) naming the overrides."""
     t = tokenizer.config
+    levels = tokenizer.default_levels  # 1 for a primary-phase tokenizer (its residual codebooks never trained)
     h, w = (s // t.downsample for s in t.input_size)
-    want = {"num_codes": t.codebook_size, "num_cells": h * w, "num_residual_levels": t.num_levels - 1}
-    if t.num_levels > 1:
+    want = {"num_codes": t.codebook_size, "num_cells": h * w, "num_residual_levels": levels - 1}
+    if levels > 1:
         want["residual_codebook_size"] = t.residual_codebook_size
     bad = {k: v for k, v in want.items() if getattr(model_cfg, k) != v}
     if bad:
         fix = " ".join(f"stage2.model.{k}={v}" for k, v in bad.items())
         raise ConfigError(f"stage2.model disagrees with the tokenizer ({h} x {w} cells, K_1={t.codebook_size}, "
-                          f"L={t.num_levels}): set {fix}")
+                          f"L={levels}): set {fix}")
 
 
 def freeze_unfed_parts(model: TPSDriveModel) -> list[str]:

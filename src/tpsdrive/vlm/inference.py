@@ -133,10 +133,11 @@ class TPSDrive:
         cfg = model.config
         tc = tokenizer.config
         cells = (tc.input_size[0] // tc.downsample) * (tc.input_size[1] // tc.downsample)
-        if (cfg.num_codes, cfg.num_cells, cfg.num_residual_levels) != (tc.codebook_size, cells, tc.num_levels - 1):
+        levels = tokenizer.default_levels  # the trained levels (1 for a primary-phase tokenizer)
+        if (cfg.num_codes, cfg.num_cells, cfg.num_residual_levels) != (tc.codebook_size, cells, levels - 1):
             raise ValueError(f"TPSDrive: the model's codes (K={cfg.num_codes}, N={cfg.num_cells}, "
                              f"L-1={cfg.num_residual_levels}) differ from the tokenizer's (K={tc.codebook_size}, "
-                             f"N={cells}, L-1={tc.num_levels - 1})")
+                             f"N={cells}, L-1={levels - 1})")
         self.model, self.tokenizer = model.eval(), tokenizer.eval()
         self.frozen_head = frozen_head.eval()
         self.head = (head if head is not None else frozen_head).eval()
@@ -192,9 +193,10 @@ class TPSDrive:
 
     @torch.no_grad()
     def encode(self, bevs: Sequence[np.ndarray]) -> torch.Tensor:
-        """(B,) (C, H, W) BEV maps -> (B, L, H', W') int64 codes of every level."""
+        """(B,) (C, H, W) BEV maps -> (B, L, H', W') int64 codes of every trained level."""
         dev = next(self.tokenizer.parameters()).device
-        return self.tokenizer.encode(torch.from_numpy(np.stack(bevs)).float().to(dev)).cpu()
+        return self.tokenizer.encode(torch.from_numpy(np.stack(bevs)).float().to(dev),
+                                     levels=self.tokenizer.default_levels).cpu()
 
     @torch.no_grad()
     def decode(self, codes: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,163 @@
+"""The paper's Table 4: what each component adds, end to end (issue 6 item 4).
+
+    tpsdrive experiment ablation --config configs/demo.yaml --out DIR [--seeds 0 1 2]
+
+Rows (the paper's variant without ego status; same data and budget for every row):
+
+    recon_only             primary codebook trained on reconstruction only -> Stage 2 SFT
+    task_guided            primary codebook with the frozen CenterPoint head's losses -> SFT
+    task_guided_residual   + the L - 1 residual codebooks (primary frozen) -> SFT
+    reward_refined         task_guided_residual's SFT model + Stage 3 (GRPO)
+
+Checkpoints are shared where rows share them: per seed one Stage-0 head, one task-guided
+primary (rows 2-4), one residual tokenizer and its SFT (rows 3-4). A primary-phase tokenizer
+has one trained level, so rows 1-2 train the world model without residual heads. Each
+tokenizer row gets a copy of the head fine-tuned on its decoded training features (the head
+the forecasts are scored with). Every row is scored on the val split with the deterministic
+policy (greedy world tokens, DDIM with fixed noise): future-frame NDS, L2 and CR (ST-P3 Avg),
+EPDMS, and Stage 3's mean reward.
+
+Seeds: every random initialisation and data order of a seed's run (Stage 0, both Stage-1
+phases, the head fine-tuning, Stage 2's model and loop, Stage 3) is seeded with it; the world
+is shared. `DIR/results.json`:
+
+    {"rows": [{"name", "seeds", "nds", "l2", "cr", "epdms", "reward"}, ...],   metric = {"mean", "std", "per_seed"}
+     "n_val_keyframes", "cr_step_percent", "runtime_s", "config"}
+
+`cr_step_percent` = 100 / n_val_keyframes: how far one collision at one horizon moves that
+horizon's CR (the ST-P3 Avg moves by a third of it). `DIR/table.md` is the markdown table.
+Resumable: every stage resumes from its checkpoint under `DIR/seed<k>/`.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..config import Stage1Config, TPSDriveConfig, to_dict
+
+ROWS = ("recon_only", "task_guided", "task_guided_residual", "reward_refined")
+LABELS = {"recon_only": "Reconstruction-only tokenizer", "task_guided": "Task-guided primary tokenizer",
+          "task_guided_residual": "+ residual layers", "reward_refined": "+ reward-driven refinement"}
+METRICS = ("nds", "l2", "cr", "epdms", "reward")
+
+__all__ = ["LABELS", "METRICS", "ROWS", "markdown_table", "run_ablation", "seeded", "summarise"]
+
+
+def seeded(cfg: TPSDriveConfig, seed: int) -> TPSDriveConfig:
+    """`cfg` with every training seed (and the backbone / heads initialisation) set to `seed`."""
+    r = dataclasses.replace
+    s2 = cfg.stage2
+    model = r(s2.model, seed=seed, vlm=r(s2.model.vlm, seed=seed))
+    return r(cfg, stage0=r(cfg.stage0, seed=seed), stage1_primary=r(cfg.stage1_primary, seed=seed),
+             stage1_residual=r(cfg.stage1_residual, seed=seed), head_finetune=r(cfg.head_finetune, seed=seed),
+             stage2=r(s2, seed=seed, model=model), stage3=r(cfg.stage3, seed=seed))
+
+
+def _no_ego(cfg: TPSDriveConfig, residual_levels: int) -> TPSDriveConfig:
+    r = dataclasses.replace
+    m = cfg.stage2.model
+    model = r(m, prompt=r(m.prompt, ego_status=False), num_residual_levels=residual_levels)
+    return r(cfg, stage2=r(cfg.stage2, model=model))
+
+
+def summarise(per_seed: list[float]) -> dict:
+    """{"mean", "std" (population), "per_seed"} of one metric over the seeds."""
+    a = np.asarray(per_seed, dtype=float)
+    return {"mean": float(a.mean()), "std": float(a.std()), "per_seed": [float(x) for x in a]}
+
+
+def markdown_table(rows: list[dict]) -> str:
+    head = "| Method | seeds | future NDS | L2 ST-P3 Avg (m) | CR ST-P3 Avg (%) | EPDMS | reward |"
+    lines = [head, "|:---|---:|---:|---:|---:|---:|---:|"]
+    for row in rows:
+        cells = [f"{row[m]['mean']:.3f} ± {row[m]['std']:.3f}" if m != "cr" else
+                 f"{row[m]['mean']:.2f} ± {row[m]['std']:.2f}" for m in METRICS]
+        lines.append(f"| {LABELS[row['name']]} | {len(row['seeds'])} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("Per seed: " + "; ".join(
+        f"{row['name']}: " + ", ".join(f"{m} {row[m]['per_seed']}" for m in METRICS) for row in rows))
+    return "\n".join(lines) + "\n"
+
+
+def _score(planner, val, out: Path, reward_config) -> dict:
+    from ..eval.tpsdrive_eval import evaluate_tpsdrive
+
+    r = evaluate_tpsdrive(planner, val, out, workers=2, reward_config=reward_config)
+    return {"nds": r["nds"], "l2": r["stp3"]["L2"]["avg"], "cr": r["stp3"]["CR"]["avg"], "epdms": r["epdms"],
+            "reward": r["reward_mean"], "n_keyframes": r["n_keyframes"]}
+
+
+def _one_seed(cfg: TPSDriveConfig, dataroot: Path, out: Path, progress: bool) -> dict[str, dict]:
+    """The four rows of one seed (module docstring); returns {row: metrics}."""
+    from ..data.datasets import BEVFrames, make_reader
+    from ..training.stage0_detector import train_detector
+    from ..training.stage1_tokenizer import train_tokenizer
+    from ..training.stage2_sft import train_sft
+    from ..training.stage3_grpo import train_grpo
+    from ..vlm.inference import TPSDrive
+    from .tokenizer_ablation import DecodedFrames, decode_all, stack_bev
+
+    train_reader = make_reader(cfg, dataroot, cfg.data.train_split)
+    frames = BEVFrames(train_reader, progress=progress)
+    head = train_detector(cfg, frames, out / "stage0", progress=progress)
+    head.freeze()
+    tokenizers = {
+        "recon_only": train_tokenizer(cfg, frames, out / "recon_only" / "stage1", "primary", head=None,
+                                      guidance=Stage1Config(0.0, 0.0), progress=progress),
+        "task_guided": train_tokenizer(cfg, frames, out / "task_guided" / "stage1", "primary", head=head,
+                                       progress=progress)}
+    tokenizers["task_guided_residual"] = train_tokenizer(cfg, frames, out / "task_guided_residual" / "stage1",
+                                                         "residual", primary_dir=out / "task_guided" / "stage1",
+                                                         progress=progress)
+    bev = stack_bev(frames)
+    scores, val = {}, None
+    for name, tok in tokenizers.items():
+        levels = tok.default_levels
+        tuned = copy.deepcopy(head).unfreeze()
+        train_detector(cfg, DecodedFrames(frames, decode_all(tok, bev, levels)), out / name / "head", head=tuned,
+                       train_cfg=cfg.head_finetune, progress=progress)
+        rcfg = _no_ego(cfg, levels - 1)
+        train_sft(rcfg, train_reader, out / name / "stage1", out / name / "stage2", progress=progress,
+                  detector_dir=out / "stage0", head_dir=out / name / "head")
+        planner = TPSDrive.from_pretrained(out / name / "stage2")
+        val = val or planner.make_reader(dataroot, cfg.data.val_split)
+        scores[name] = _score(planner, val, out / name / "eval", cfg.stage3.reward)
+        if name == "task_guided_residual":
+            train_grpo(rcfg, train_reader, out / name / "stage2", out / "reward_refined", progress=progress)
+            planner = TPSDrive.from_pretrained(out / "reward_refined")
+            scores["reward_refined"] = _score(planner, val, out / "reward_refined" / "eval", cfg.stage3.reward)
+    return scores
+
+
+def run_ablation(cfg: TPSDriveConfig, out: str | Path, seeds: tuple[int, ...] = (0, 1, 2),
+                 progress: bool = True) -> dict:
+    """Train and score the four rows for every seed; writes results.json and table.md (module docstring)."""
+    from ..data.world.ensure import ensure_world
+
+    t0 = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if not seeds:
+        raise ValueError("run_ablation: no seeds")
+    dataroot = Path(cfg.data.dataroot) if cfg.data.dataroot else out / "data"
+    if cfg.data.version == "v1.0-synthetic":
+        ensure_world(cfg, dataroot)
+    per_seed = {}
+    for seed in seeds:
+        print(f"[ablation] seed {seed}")
+        per_seed[seed] = _one_seed(seeded(cfg, seed), dataroot, out / f"seed{seed}", progress)
+    rows = [{"name": name, "seeds": list(seeds),
+             **{m: summarise([per_seed[s][name][m] for s in seeds]) for m in METRICS}} for name in ROWS]
+    n = per_seed[seeds[0]][ROWS[0]]["n_keyframes"]
+    result = {"rows": rows, "n_val_keyframes": n, "cr_step_percent": 100.0 / n,
+              "runtime_s": time.perf_counter() - t0, "config": to_dict(cfg)}
+    (out / "results.json").write_text(json.dumps(result, indent=1, default=float))
+    (out / "table.md").write_text(markdown_table(rows) + f"\nsynthetic val: {n} keyframes (one collision at one "
+                                  f"horizon moves its CR by {100.0 / n:.2f} %); runtime {result['runtime_s']:.0f} s\n")
+    return result

@@ -1,0 +1,65 @@
+"""The Table-4 ablation (tpsdrive.experiments.method_ablation): seeding, the summary, and a slow end-to-end run."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+import json
+
+import pytest
+import torch
+
+from tpsdrive.config import load_config
+from tpsdrive.experiments.method_ablation import METRICS, ROWS, markdown_table, seeded, summarise
+
+
+def test_seeded_sets_every_training_seed_and_nothing_else():
+    cfg = load_config("configs/demo.yaml")
+    s = seeded(cfg, 7)
+    seeds = [s.stage0.seed, s.stage1_primary.seed, s.stage1_residual.seed, s.head_finetune.seed, s.stage2.seed,
+             s.stage2.model.seed, s.stage2.model.vlm.seed, s.stage3.seed]
+    assert seeds == [7] * len(seeds)
+    assert s.data == cfg.data and s.stage2.steps == cfg.stage2.steps and s.tokenizer == cfg.tokenizer
+
+
+def test_summary_is_mean_population_std_and_every_seed():
+    got = summarise([1.0, 2.0, 4.0])
+    assert got["per_seed"] == [1.0, 2.0, 4.0]
+    assert got["mean"] == pytest.approx(7 / 3) and got["std"] == pytest.approx(((16 + 1 + 25) / 9 / 3) ** 0.5)
+    rows = [{"name": n, "seeds": [0, 1], **{m: summarise([0.5, 1.5]) for m in METRICS}} for n in ROWS]
+    table = markdown_table(rows)
+    assert table.count("\n| ") == len(ROWS) and "1.000 ± 0.500" in table and "+ reward-driven refinement" in table
+
+
+@pytest.mark.slow
+def test_ablation_end_to_end_on_a_tiny_setup(tmp_path):
+    """Two seeds of the four rows on a 5-scene world with tiny models: results.json has the documented form."""
+    from test_stage2_sft import MODEL, TINY
+
+    from tpsdrive.cli import main
+
+    torch.set_num_threads(1)
+    steps = ["stage0.steps=2", "stage1_primary.steps=2", "stage1_residual.steps=2", "head_finetune.steps=2",
+             "stage2.steps=2", "stage2.warmup_steps=0", "stage2.batch_size=2", "stage3.steps=2",
+             "stage3.save_every=2", "stage3.batch_size=2",
+             "stage3.group_size=2", "stage3.max_scene_tokens=120", "data.n_scenes=5"]
+    sets = [a for o in TINY + [m for m in MODEL if "num_residual_levels" not in m] + steps for a in ("--set", o)]
+    assert main(["experiment", "ablation", "--config", "configs/demo.yaml", "--out", str(tmp_path),
+                 "--seeds", "0", "1", *sets]) == 0
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert [r["name"] for r in res["rows"]] == list(ROWS)
+    for r in res["rows"]:
+        assert r["seeds"] == [0, 1]
+        for m in METRICS:
+            assert len(r[m]["per_seed"]) == 2 and set(r[m]) == {"mean", "std", "per_seed"}
+    assert res["cr_step_percent"] == pytest.approx(100.0 / res["n_val_keyframes"])
+    # rows 3 and 4 share the residual tokenizer and its SFT: row 4 starts from row 3's model
+    rc = json.loads((tmp_path / "seed0" / "reward_refined" / "run_config.json").read_text())
+    assert rc["sft_dir"] == str((tmp_path / "seed0" / "task_guided_residual" / "stage2").resolve())
+    # a primary-only tokenizer gives a world model without residual heads
+    wm = json.loads((tmp_path / "seed0" / "recon_only" / "stage2" / "model" / "world_model.json").read_text())
+    assert wm["config"]["num_residual_levels"] == 0
+    assert (tmp_path / "table.md").read_text().startswith("| Method |")
