@@ -1,0 +1,41 @@
+"""Future-frame NDS of the TEACHER-FORCED forecast: each cell's argmax given the TRUE previous cells.
+
+    .venv/bin/python scripts/diagnose_teacher_forced_nds.py runs/learn/stage2_ego configs/learn.yaml /tmp/out
+
+A diagnostic, not a forecast (it peeks at the future cells before n): it separates what the
+world model learned one step ahead from the drift of its free-running decode. Run
+scripts/diagnose_world_tokens.py first (it writes the val codes cache this script reads).
+"""
+import sys, glob, json, torch
+torch.set_num_threads(1)
+from pathlib import Path
+from tpsdrive.config import load_config
+from tpsdrive.data.sft_dataset import SFTSamples, SFTDataset
+from tpsdrive.eval import tpsdrive_eval as te
+from tpsdrive.vlm.inference import TPSDrive
+run, cfgp, out = sys.argv[1], sys.argv[2], Path(sys.argv[3])
+planner = TPSDrive.from_pretrained(run)
+model = planner.model
+samples = SFTSamples.load(glob.glob(f"{run}/sft_cache_val/*.safetensors")[0])
+val = planner.make_reader(json.load(open(f"{run}/run_config.json"))["data"]["dataroot"] or f"{run}/../data", load_config(cfgp).data.val_split)
+ds = SFTDataset(samples, model.builder)
+vocab = model.backbone.vocab
+h_, w_ = planner.grid_shape
+codes, poses = {}, {}
+for i in range(0, len(samples), 4):
+    items = [ds[j] for j in range(i, min(i + 4, len(samples)))]
+    batch = ds.collate(items)
+    with torch.no_grad():
+        hid = model.backbone(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"], compute_logits=False).hidden_states
+        w = batch["world_positions"]
+        hp = hid.gather(1, (w - 1)[..., None].expand(-1, -1, hid.shape[-1]))
+        prim = (hp @ model.lm_head_weight()[vocab.bev_start:vocab.bev_end].t()).argmax(-1)  # (b, N)
+        res = model.residual_logits(hid, w).argmax(-1)  # (b, N, L-1)
+    world = torch.cat([prim[:, None], res.permute(0, 2, 1)], 1).reshape(len(items), -1, h_, w_)
+    for k, j in enumerate(range(i, i + len(items))):
+        _, t = val[int(samples.reader_index[j])]
+        if t.future_token is not None:
+            codes[t.future_token] = world[k].numpy()
+            poses[t.future_token] = t.future_ego_pose
+row = te._detection_rows(planner, val, codes, poses, out, prefix="teacher_forced_")
+print(json.dumps({k: row[k] for k in row if k.startswith(("nds", "map", "n_"))}, indent=1))
