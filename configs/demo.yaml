@@ -45,7 +45,7 @@ stage1:
   heatmap_weight: 1.0
   box_weight: 1.0
 stage1_primary:
-  steps: 400
+  steps: 300
   batch_size: 8
   lr: 0.002
 stage1_residual:
@@ -64,7 +64,7 @@ head_finetune:
 # cameras (configs/paper.yaml), here `--set stage2.model.prompt.cameras=[CAM_FRONT]` etc. (and set
 # vision_encoder: lora, projector: full).
 stage2:
-  steps: 80               # per variant (TPS-Drive and TPS-Drive*): the 20-minute budget; configs/learn.yaml trains 800
+  steps: 60               # per variant (TPS-Drive and TPS-Drive*): the 20-minute budget; configs/learn.yaml trains 800
   batch_size: 4           # global batch (processes x micro-batches x per-micro batch)
   grad_accum_steps: 1
   lr: 0.001
@@ -92,9 +92,9 @@ stage2:
       cond_dim: 256             # = the backbone's hidden size
       train_noise_samples: 8    # noisings per trajectory per step: the detached planner's signal for little cost
 # Stage 3: tpsdrive train grpo --sft runs/demo/stage2 --config configs/demo.yaml --out runs/demo/stage3
-# 4 rounds of 2 prompts x 4 rollouts, 2 inner epochs each (about 20 s a round on 2 cores).
+# 3 rounds of 2 prompts x 4 rollouts, 2 inner epochs each (about 25 s a round on 2 cores).
 stage3:
-  steps: 8
+  steps: 6
   batch_size: 2
   group_size: 4
   inner_epochs: 2

@@ -9,6 +9,8 @@
 base: demo.yaml
 data:
   n_scenes: 40
+stage1_primary:
+  steps: 400              # the budgets runs/learn was trained with (the demo's are smaller now)
 stage1_residual:
   steps: 200
 stage2:
