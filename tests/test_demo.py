@@ -1,4 +1,4 @@
-"""`tpsdrive demo` end to end on a shrunken config (slow: about 2 minutes on 2 cores).
+"""`tpsdrive demo --quick` end to end (slow: several minutes on 2 cores).
 
     .venv/bin/python -m pytest -m slow tests/test_demo.py
 """

@@ -281,7 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="the full method on the synthetic world (CPU, minutes)")
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--quick", action="store_true",
-                   help="a 2-minute smoke run: 5 scenes and a few steps per stage (demo.QUICK_OVERRIDES; --set wins)")
+                   help="a smoke run: 5 scenes and a few steps per stage (demo.QUICK_OVERRIDES; --set wins)")
     common(d)
     d.set_defaults(func=_cmd_demo)
     return p

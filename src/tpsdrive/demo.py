@@ -28,7 +28,8 @@ from .config import TPSDriveConfig, to_dict
 from .data.world.ensure import ensure_world
 from .constants import COMMANDS, DETECTION_CLASSES
 
-# `tpsdrive demo --quick`: the whole pipeline in about two minutes (tests, smoke runs); numbers meaningless.
+# `tpsdrive demo --quick`: the whole pipeline with 5 scenes and a few steps per stage (tests, smoke runs);
+# the numbers mean nothing.
 QUICK_OVERRIDES = ("data.n_scenes=5", "stage0.steps=3", "stage1_primary.steps=3", "stage1_residual.steps=3",
                    "head_finetune.steps=3", "stage2.steps=2", "stage2.save_every=2", "stage2.warmup_steps=0",
                    "stage3.steps=2", "stage3.save_every=2")
