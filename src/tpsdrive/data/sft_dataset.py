@@ -241,7 +241,8 @@ class SFTDataset(torch.utils.data.Dataset):
             seq = self.builder.build_from_sample(sample, current, s.scene_texts[i], future[0])
         else:
             seq = self.builder.build(None, current, int(s.command[i]), s.kinematics_of(i), s.scene_texts[i], future[0])
-        return {SEQUENCE: seq, RESIDUAL: torch.from_numpy(future[1:].reshape(future.shape[0] - 1, -1)),
+        # (L-1, N): empty (0, N) for a one-level (primary-phase) tokenizer
+        return {SEQUENCE: seq, RESIDUAL: torch.from_numpy(future[1:].reshape(future.shape[0] - 1, future[0].size)),
                 TRAJ: torch.from_numpy(s.trajectory[i]), TRAJ_VALID: torch.from_numpy(s.trajectory_valid[i]), INDEX: i}
 
     def collate(self, items: list[dict]) -> dict:
