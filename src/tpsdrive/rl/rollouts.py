@@ -54,10 +54,6 @@ class Rollouts:
     image_grid_thw: torch.Tensor | None = None
     ego: torch.Tensor | None = None
 
-    @property
-    def num_rollouts(self) -> int:
-        return int(self.sequences.shape[0])
-
 
 def repeat_prompts(batch: dict, group_size: int) -> dict:
     """A left-padded prompt batch with every sample repeated G times in a row (b -> b*G .. b*G + G - 1).
