@@ -15,6 +15,7 @@ import time
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from tpsdrive.data.scene_labels import TEMPLATE_FIELDS, SceneTemplate
 from tpsdrive.planner import PlannerConfig
@@ -477,3 +478,62 @@ def test_ego_status_variant_feeds_the_planner_the_kinematics():
     a = model({**batch, EGO_STATUS: ego}, noise=noise, timesteps=steps)[OUT_L_PLAN]
     b = model({**batch, EGO_STATUS: ego * 2}, noise=noise, timesteps=steps)[OUT_L_PLAN]
     assert torch.isfinite(a) and not torch.equal(a, b)
+
+
+# -- scheduled sampling -----------------------------------------------------------------------
+
+def test_scheduled_sampling_feeds_the_teacher_forced_argmax_at_world_inputs_only(base_model):
+    model = fit(fresh(base_model))
+    batch, futures = make_batch(model, seed=31, batch_size=3)
+    vocab = model.backbone.vocab
+    world = batch["world_positions"]
+    ids, fed = model.eval().feed_own_predictions(batch, 0.5, generator=torch.Generator().manual_seed(0))
+    # Only world inputs change, only to <bev_*> ids, and a fed cell holds the argmax given the TRUE prefix.
+    outside = torch.ones_like(ids, dtype=torch.bool).scatter_(1, world, False)
+    assert torch.equal(ids[outside], batch["input_ids"][outside])
+    assert bool(vocab.is_bev(ids.gather(1, world)).all())
+    with torch.no_grad():
+        h = model.backbone(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"],
+                           compute_logits=False).hidden_states
+    head = model.lm_head_weight()[vocab.bev_start:vocab.bev_end]
+    argmax = (h.gather(1, (world - 1)[..., None].expand(-1, -1, h.shape[-1])) @ head.t()).argmax(-1)
+    assert torch.equal(ids.gather(1, world)[fed], argmax[fed] + vocab.bev_start)
+    assert torch.equal(ids.gather(1, world)[~fed], futures[~fed] + vocab.bev_start)
+    assert 0.3 < fed.float().mean().item() < 0.7  # 48 cells at p = 0.5
+    assert not torch.equal(argmax, futures)  # a random model's argmax is not the truth: the test sees a change
+
+
+def test_scheduled_sampling_losses_are_the_losses_of_the_mixed_sequence(base_model):
+    """Training mode with p > 0 == the p = 0 losses of the mixed input (primary), residual CE over unfed cells."""
+    model = fit(fresh(base_model)).train()
+    model.config = dataclasses.replace(model.config, scheduled_sampling=0.5)
+    batch, _ = make_batch(model, seed=32, batch_size=2)
+    torch.manual_seed(7)
+    out = model(batch, generator=torch.Generator().manual_seed(1))
+    torch.manual_seed(7)
+    ids, fed = model.feed_own_predictions(batch, 0.5)
+    model.config = dataclasses.replace(model.config, scheduled_sampling=0.0)
+    mixed = {**batch, "input_ids": ids}
+    ref = model(mixed, generator=torch.Generator().manual_seed(1))
+    for key in (OUT_L_WORLD_PRIMARY, OUT_L_SCENE, OUT_L_MARKERS, OUT_L_PLAN):
+        assert torch.allclose(out[key], ref[key], atol=1e-6), key
+    # Residual CE by hand over the cells whose input stayed the true code.
+    with torch.no_grad():
+        h = model.backbone(input_ids=ids, attention_mask=batch["attention_mask"], compute_logits=False).hidden_states
+        logits = model.residual_logits(h, batch["world_positions"])  # (B, N, L-1, K)
+        ce = F.cross_entropy(logits.permute(0, 3, 2, 1), batch["residual_codes"], reduction="none")  # (B, L-1, N)
+    keep = ~fed
+    want = sum(ce[:, level][keep].mean() for level in range(LEVELS))
+    assert 0 < keep.sum() < keep.numel()
+    assert torch.allclose(out[OUT_L_WORLD_RESIDUAL], want, atol=1e-5)
+    # Evaluation mode ignores it: the plain teacher-forced losses.
+    model.config = dataclasses.replace(model.config, scheduled_sampling=0.5)
+    model.eval()
+    plain = model(batch, generator=torch.Generator().manual_seed(1))
+    model.config = dataclasses.replace(model.config, scheduled_sampling=0.0)
+    assert torch.allclose(plain[OUT_L_WORLD_PRIMARY], model(batch, generator=torch.Generator().manual_seed(1))[OUT_L_WORLD_PRIMARY])
+
+
+def test_scheduled_sampling_probability_is_checked():
+    with pytest.raises(ValueError, match="scheduled_sampling=1.0"):
+        model_cfg(scheduled_sampling=1.0)

@@ -46,6 +46,17 @@ batch's EGO_STATUS (B, 5) as one embedded memory token. With
 `detach_planner_condition` (default, the paper trains the planner "independently of the
 backbone") L_plan trains the planner only.
 
+Scheduled sampling (`scheduled_sampling` = p > 0, training mode only; the parallel variant of
+Duckworth et al., 2019): a first no-grad pass of the same batch gives the model's argmax of
+every future primary code given the TRUE previous cells; each world INPUT token is then
+replaced by that prediction with probability p and the losses are computed on a second pass
+over the mixed sequence. The primary targets stay the true codes (labels are separate from
+input_ids), so the model learns to forecast cell n from the current map when the cells before
+it are its own, possibly wrong, codes: what a free-running decode of N = 625 cells feeds it.
+Without it a greedy decode drifts into a few frequent codes (the README's diagnosis). The
+residual CE skips the replaced cells (their targets refine the true primary code, not the
+fed one). Cost: one extra forward without gradient per step.
+
 Only the LM head rows at the positions that are scored are multiplied (`compute_logits=False`
 in the backbone pass): the forward never computes (B, T, V) logits.
 """
@@ -133,6 +144,9 @@ class WorldModelConfig:
     planner_ego_status: in the ego-status variant (prompt.ego_status, TPS-Drive*) the planner
         also reads the kinematics as a number (planner.ego_dim is set to 5 from these two;
         0 otherwise). False = they enter through the prompt text only.
+    scheduled_sampling: p in [0, 1), the probability that a world input token is the model's
+        own teacher-forced argmax instead of the true code during training (module docstring);
+        0 = plain teacher forcing.
     seed: seed of the residual heads' initialisation (the backbone has vlm.seed; the planner
         is seeded from this + 1).
     """
@@ -153,6 +167,7 @@ class WorldModelConfig:
     primary_logits: str = "spatial"
     detach_planner_condition: bool = True
     planner_ego_status: bool = True
+    scheduled_sampling: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -166,6 +181,8 @@ class WorldModelConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"WorldModelConfig: {name}={v} must be a finite number >= 0")
+        if not (0.0 <= self.scheduled_sampling < 1.0):
+            raise ValueError(f"WorldModelConfig: scheduled_sampling={self.scheduled_sampling} must be in [0, 1)")
         if self.primary_logits not in PRIMARY_LOGITS:
             raise ValueError(f"WorldModelConfig: {self.primary_logits=} must be one of {PRIMARY_LOGITS}")
         if self.vlm.is_tiny and self.planner.cond_dim != self.vlm.tiny.hidden_size:
@@ -305,6 +322,33 @@ class TPSDriveModel(nn.Module):
 
     # -- losses -------------------------------------------------------------------------------
 
+    def _primary_logits(self, h_pred: torch.Tensor, head: torch.Tensor) -> torch.Tensor:
+        """(B, N, D) states one position before the codes -> (B, N, K) or (B, N, V) logits (`primary_logits`)."""
+        vocab = self.backbone.vocab
+        return h_pred @ (head[vocab.bev_start:vocab.bev_end] if self.config.primary_logits == "spatial" else head).t()
+
+    @torch.no_grad()
+    def feed_own_predictions(self, batch: dict[str, torch.Tensor], prob: float,
+                             generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Scheduled sampling's inputs (module docstring): -> (input_ids (B, T) with world codes replaced, (B, N) bool fed).
+
+        fed[b, n] is True where the input token at world_positions[b, n] is now the model's
+        argmax <bev_k> given the true previous cells (it may equal the true code).
+        """
+        vocab = self.backbone.vocab
+        world = batch[WORLD_POSITIONS]  # (B, N)
+        hidden = self.backbone(input_ids=batch[INPUT_IDS], attention_mask=batch[ATTENTION_MASK],
+                               pixel_values=batch.get(PIXEL_VALUES), image_grid_thw=batch.get(IMAGE_GRID_THW),
+                               compute_logits=False).hidden_states
+        head = self.lm_head_weight()
+        logits = _select(hidden, world - 1) @ head[vocab.bev_start:vocab.bev_end].t()  # (B, N, K): a <bev_k> always
+        predicted = logits.argmax(-1) + vocab.bev_start  # (B, N) token ids
+        u = torch.rand(world.shape, generator=generator, device=world.device if generator is None else generator.device)
+        fed = u.to(world.device) < prob
+        input_ids = batch[INPUT_IDS].clone()
+        input_ids.scatter_(1, world, torch.where(fed, predicted, input_ids.gather(1, world)))
+        return input_ids, fed
+
     def _next_token_ce(self, hidden: torch.Tensor, labels: torch.Tensor, positions: torch.Tensor,
                        mask: torch.Tensor, head: torch.Tensor) -> torch.Tensor:
         """Mean CE of labels at (B, S) positions (under mask), predicted from the state one position earlier."""
@@ -331,6 +375,9 @@ class TPSDriveModel(nn.Module):
         cfg = self.config
         vocab = self.backbone.vocab
         input_ids, labels = batch[INPUT_IDS], batch[LABELS]  # (B, T)
+        fed = None  # (B, N) world inputs replaced by the model's own codes (scheduled sampling)
+        if self.training and cfg.scheduled_sampling > 0 and batch[WORLD_POSITIONS].shape[1]:
+            input_ids, fed = self.feed_own_predictions(batch, cfg.scheduled_sampling)
         out = self.backbone(input_ids=input_ids, attention_mask=batch[ATTENTION_MASK],
                             pixel_values=batch.get(PIXEL_VALUES), image_grid_thw=batch.get(IMAGE_GRID_THW),
                             compute_logits=False)
@@ -346,13 +393,8 @@ class TPSDriveModel(nn.Module):
         target_ids = labels.gather(1, world)  # (B, N)
         if n and not bool(vocab.is_bev(target_ids).all()):
             raise ValueError("labels at world_positions are not <bev_*> ids: the batch's indices and labels disagree")
-        h_pred = _select(hidden, world - 1)  # (B, N, D)
-        if cfg.primary_logits == "spatial":
-            logits = h_pred @ head[vocab.bev_start:vocab.bev_end].t()  # (B, N, K)
-            target = target_ids - vocab.bev_start
-        else:
-            logits = h_pred @ head.t()  # (B, N, V)
-            target = target_ids
+        logits = self._primary_logits(_select(hidden, world - 1), head)  # (B, N, K) or (B, N, V)
+        target = target_ids - vocab.bev_start if cfg.primary_logits == "spatial" else target_ids
         l_primary = F.cross_entropy(logits.reshape(b * n, -1).float(), target.reshape(-1)) if n else hidden.new_zeros(())
 
         # L_world, parallel residual: g_l read the state AT z(1)_n.
@@ -369,7 +411,11 @@ class TPSDriveModel(nn.Module):
                                  f"[0, {cfg.residual_codebook_size})")
             res_logits = self.residual_logits(hidden, world)  # (B, N, L-1, K_l)
             per_level = F.cross_entropy(res_logits.permute(0, 3, 2, 1).float(), res, reduction="none")  # (B, L-1, N)
-            l_residual = per_level.mean(dim=(0, 2)).sum()
+            if fed is None:
+                l_residual = per_level.mean(dim=(0, 2)).sum()
+            else:  # only the cells whose input is the true primary code
+                keep = (~fed).float()[:, None]  # (B, 1, N)
+                l_residual = ((per_level * keep).sum(dim=(0, 2)) / keep.sum().clamp(min=1)).sum()
         l_world = l_primary + cfg.lambda_res * l_residual
 
         # L_plan on f_t = [h_world, h_scene, h_action].
