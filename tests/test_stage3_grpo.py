@@ -115,3 +115,43 @@ def test_stage3_config_errors_name_the_value():
                                ("stage3.reward.l2=-1", "l2")):
         with pytest.raises(Exception, match=fragment):
             load_config(None, [override])
+
+
+def test_stage3_seeds_experiment_scores_stage2_once_and_every_seed(world, sft_dir, tmp_path, monkeypatch):
+    """`tpsdrive experiment stage3`: results.json's form, the verdicts follow the numbers, a re-run reads the scores."""
+    from tpsdrive.experiments import method_ablation, stage3_seeds
+    from tpsdrive.perception.centerpoint import CenterPointHead
+    from tpsdrive.pretrained import save_pretrained
+
+    cfg = load_config(None, TINY + MODEL + STEPS + GRPO)
+    stage0 = sft_dir.parent / "stage0" / "detector"  # the detector TPSDrive.from_pretrained looks for
+    if not stage0.is_dir():
+        torch.manual_seed(0)
+        head = CenterPointHead(cfg.detector)
+        save_pretrained(head, head.config, stage0)
+    out = tmp_path / "s3seeds"
+    args = ["experiment", "stage3", "--sft", str(sft_dir), "--out", str(out), "--dataroot", world.dataroot,
+            "--seeds", "0", "1", *sets(TINY + MODEL + STEPS + GRPO)]
+    assert main(args) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["seeds"] == [0, 1]
+    assert set(res["stage2"]) == set(stage3_seeds.METRICS) == set(res["stage3"]) == set(res["better"])
+    for m, s in res["stage3"].items():
+        assert len(s["per_seed"]) == 2 and s["mean"] == pytest.approx(sum(s["per_seed"]) / 2)
+        new, old = s["mean"], res["stage2"][m]
+        want = new >= old if m == "epdms" else (new > old if stage3_seeds.HIGHER_IS_BETTER[m] else new < old)
+        assert res["better"][m] == want, m
+    # each seed trained its own Stage 3 from the same checkpoint, with its own seed
+    for seed in (0, 1):
+        rc = json.loads((out / f"seed{seed}" / "run_config.json").read_text())
+        assert rc["sft_dir"] == str(sft_dir.resolve()) and rc["stage3"]["seed"] == seed
+    assert (out / "table.md").read_text().startswith("| Model |")
+
+    def no_rescoring(*a, **k):
+        raise AssertionError("a scored model was scored again")
+
+    monkeypatch.setattr(stage3_seeds, "_score", no_rescoring)
+    monkeypatch.setattr(method_ablation, "_score", no_rescoring)
+    assert main(args) == 0
+    again = json.loads((out / "results.json").read_text())
+    assert again["stage2"] == res["stage2"] and again["stage3"] == res["stage3"]

@@ -104,6 +104,16 @@ def _cmd_ablation(args) -> int:
     return 0
 
 
+def _cmd_stage3_seeds(args) -> int:
+    from .experiments.stage3_seeds import run_stage3_seeds
+
+    cfg = load_config(args.config, args.set)
+    res = run_stage3_seeds(cfg, args.sft, Path(args.out), seeds=tuple(args.seeds), dataroot=args.dataroot)
+    better = ", ".join(f"{m} {'yes' if v else 'no'}" for m, v in res["better"].items())
+    print(f"wrote {args.out}/results.json and table.md ({res['runtime_s']:.0f} s); Stage 3 better on the mean: {better}")
+    return 0
+
+
 def _cmd_eval_planning(args) -> int:
     from .eval.planning import run_eval_planning
 
@@ -231,6 +241,13 @@ def build_parser() -> argparse.ArgumentParser:
     ab.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     common(ab)
     ab.set_defaults(func=_cmd_ablation)
+    s3 = esub.add_parser("stage3", help="Stage 3 vs the Stage-2 checkpoint it starts from, over Stage-3 seeds")
+    s3.add_argument("--sft", required=True, help="the Stage-2 output dir (tpsdrive train sft --out)")
+    s3.add_argument("--out", required=True)
+    s3.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    s3.add_argument("--dataroot", default=None, help="default: data.dataroot, else the one the SFT run read")
+    common(s3)
+    s3.set_defaults(func=_cmd_stage3_seeds)
 
     from .eval.planning import PROTOCOLS as PLANNING_PROTOCOLS
 
