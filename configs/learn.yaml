@@ -8,8 +8,10 @@
 # instead of 3:1), so two layers can attend across the maps. Two choices against what the first
 # run of this preset diagnosed (README, "Does it learn?"): scheduled sampling at p = 0.5 (half
 # the world inputs are the model's own teacher-forced argmax: its free-running 625-cell greedy
-# decode had collapsed onto ~40 frequent codes) and a planner that predicts the clean
-# trajectory (prediction_type: sample; epsilon left it at 0.86 m at 1 s). Runtime in the README.
+# decode had collapsed onto ~40 frequent codes), a planner that predicts the clean trajectory
+# (prediction_type: sample; epsilon left it at 0.86 m at 1 s), and the decoder layers trained
+# in full (language_model: full): with LoRA on the random frozen base the model forecast from
+# the previous forecast cells and hardly from the current map. Runtime in the README.
 base: demo.yaml
 data:
   n_scenes: 40
@@ -25,6 +27,7 @@ stage2:
   model:
     scheduled_sampling: 0.5
     vlm:
+      language_model: full    # tiny random backbones only (LoRA adapts a pretrained base; this one is random)
       tiny:
         full_attention_interval: 2
     planner:

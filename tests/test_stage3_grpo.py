@@ -117,6 +117,7 @@ def test_stage3_config_errors_name_the_value():
             load_config(None, [override])
 
 
+@pytest.mark.slow  # ~3 min on 2 cores: three scorings of the val split and two Stage-3 runs
 def test_stage3_seeds_experiment_scores_stage2_once_and_every_seed(world, sft_dir, tmp_path, monkeypatch):
     """`tpsdrive experiment stage3`: results.json's form, the verdicts follow the numbers, a re-run reads the scores."""
     from tpsdrive.experiments import method_ablation, stage3_seeds

@@ -375,3 +375,38 @@ def test_trainable_budget_of_the_real_2b_config():
     assert b["vocab_matrix"] == 248320 * 2048
     assert b["token_rows"] == n_new * 2048  # tied: one delta serves embedding and head
     assert b["total"] < 0.2 * b["vocab_matrix"] and b["total"] < 0.05 * b["all"]
+
+
+def test_full_language_model_trains_the_tiny_decoder_layers_and_round_trips(tmp_path):
+    """`language_model: full` (tiny only): decoder base weights train, the vocabulary keeps its old rows, save/load exact."""
+    bb = build_backbone(small_cfg(language_model="full", vision_encoder="frozen", projector="frozen"), num_codes=K)
+    counts = bb.trainable_parameter_counts()
+    assert counts["lm_full"] > 5 * counts["lora_lm"] > 0 and counts["vision_full"] == counts["projector_full"] == 0
+    named = dict(bb.named_parameters())
+    layer = next(n for n in named if "layers.0." in n and n.endswith("mlp.down_proj.base_layer.weight"))
+    embed = next(n for n in named if n.endswith("embed_tokens.token_adapter.base_layer.weight")
+                 or n.endswith("embed_tokens.weight"))
+    assert named[layer].requires_grad and not named[embed].requires_grad
+    before = {n: p.detach().clone() for n, p in named.items()}
+    batch = bb.processor([prompt(bb.vocab, n_images=0)])
+    bb.train()
+    opt = torch.optim.SGD([p for p in bb.parameters() if p.requires_grad], lr=1e-1)
+    bb(**batch).logits.logsumexp(-1).mean().backward()
+    opt.step()
+    assert not torch.equal(named[layer], before[layer])  # a base weight of a decoder layer moved
+    assert torch.equal(named[embed], before[embed])  # the old vocabulary rows did not
+    bb.eval()
+    with torch.no_grad():
+        ref = bb(**batch).logits
+    bb.save_pretrained(tmp_path / "vlm")
+    re = Backbone.from_pretrained(tmp_path / "vlm")
+    with torch.no_grad():
+        assert torch.equal(re(**re.processor([prompt(re.vocab, n_images=0)])).logits, ref)
+    assert re.trainable_parameter_counts()["total"] == 0
+    again = Backbone.from_pretrained(tmp_path / "vlm", trainable=True)
+    assert again.trainable_parameter_counts() == counts
+
+
+def test_full_language_model_is_refused_for_a_pretrained_checkpoint():
+    with pytest.raises(ValueError, match="language_model='full' is for tiny random backbones"):
+        VLMConfig(pretrained_path="/models/Qwen3.5-2B", language_model="full")

@@ -26,7 +26,8 @@ is shared. `DIR/results.json`:
 
 `cr_step_percent` = 100 / n_val_keyframes: how far one collision at one horizon moves that
 horizon's CR (the ST-P3 Avg moves by a third of it). `DIR/table.md` is the markdown table.
-Resumable: every stage resumes from its checkpoint under `DIR/seed<k>/`.
+Resumable: every stage resumes from its checkpoint under `DIR/seed<k>/`, and a scored row keeps
+its `eval/score.json` (delete it to re-score).
 """
 
 from __future__ import annotations
@@ -85,6 +86,20 @@ def markdown_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+SCORE = "score.json"
+
+
+def cached_score(out: Path, compute) -> dict:
+    """`out/score.json` if a previous run wrote it, else `compute()` (written there)."""
+    path = Path(out) / SCORE
+    if path.is_file():
+        return json.loads(path.read_text())
+    score = compute()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(score, indent=1, default=float))
+    return score
+
+
 def _score(planner, val, out: Path, reward_config) -> dict:
     from ..eval.tpsdrive_eval import evaluate_tpsdrive
 
@@ -116,7 +131,16 @@ def _one_seed(cfg: TPSDriveConfig, dataroot: Path, out: Path, progress: bool) ->
                                                          "residual", primary_dir=out / "task_guided" / "stage1",
                                                          progress=progress)
     bev = stack_bev(frames)
-    scores, val = {}, None
+    scores, val = {}, []
+
+    def score(model_dir: Path, eval_dir: Path) -> dict:
+        def compute() -> dict:
+            planner = TPSDrive.from_pretrained(model_dir)
+            val[:] = val or [planner.make_reader(dataroot, cfg.data.val_split)]  # built once, by the first row
+            return _score(planner, val[0], eval_dir, cfg.stage3.reward)
+
+        return cached_score(eval_dir, compute)
+
     for name, tok in tokenizers.items():
         levels = tok.default_levels
         tuned = copy.deepcopy(head).unfreeze()
@@ -125,13 +149,10 @@ def _one_seed(cfg: TPSDriveConfig, dataroot: Path, out: Path, progress: bool) ->
         rcfg = _no_ego(cfg, levels - 1)
         train_sft(rcfg, train_reader, out / name / "stage1", out / name / "stage2", progress=progress,
                   detector_dir=out / "stage0", head_dir=out / name / "head")
-        planner = TPSDrive.from_pretrained(out / name / "stage2")
-        val = val or planner.make_reader(dataroot, cfg.data.val_split)
-        scores[name] = _score(planner, val, out / name / "eval", cfg.stage3.reward)
+        scores[name] = score(out / name / "stage2", out / name / "eval")
         if name == "task_guided_residual":
             train_grpo(rcfg, train_reader, out / name / "stage2", out / "reward_refined", progress=progress)
-            planner = TPSDrive.from_pretrained(out / "reward_refined")
-            scores["reward_refined"] = _score(planner, val, out / "reward_refined" / "eval", cfg.stage3.reward)
+            scores["reward_refined"] = score(out / "reward_refined", out / "reward_refined" / "eval")
     return scores
 
 

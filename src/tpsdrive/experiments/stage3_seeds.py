@@ -30,22 +30,11 @@ import time
 from pathlib import Path
 
 from ..config import ConfigError, TPSDriveConfig, to_dict
-from .method_ablation import METRICS, _score, summarise
+from .method_ablation import METRICS, _score, cached_score, summarise
 
 HIGHER_IS_BETTER = {"nds": True, "l2": False, "cr": False, "epdms": True, "reward": True}
-SCORE = "score.json"
 
 __all__ = ["HIGHER_IS_BETTER", "markdown_table", "run_stage3_seeds"]
-
-
-def _cached_score(planner_dir: Path, val, out: Path, reward_config, make_planner) -> dict:
-    path = out / SCORE
-    if path.is_file():
-        return json.loads(path.read_text())
-    score = _score(make_planner(planner_dir), val, out, reward_config)
-    out.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(score, indent=1, default=float))
-    return score
 
 
 def _better(metric: str, new: float, old: float) -> bool:
@@ -90,14 +79,15 @@ def run_stage3_seeds(cfg: TPSDriveConfig, sft_dir: str | Path, out: str | Path, 
     first = TPSDrive.from_pretrained(sft_dir)
     val = first.make_reader(root, cfg.data.val_split)
     reward_cfg = cfg.stage3.reward
-    stage2 = _cached_score(sft_dir, val, out / "stage2_eval", reward_cfg, lambda d: first)
+    stage2 = cached_score(out / "stage2_eval", lambda: _score(first, val, out / "stage2_eval", reward_cfg))
     per_seed = []
     for seed in seeds:
         print(f"[stage3] seed {seed}")
         scfg = dataclasses.replace(cfg, stage3=dataclasses.replace(cfg.stage3, seed=seed))
         run = out / f"seed{seed}"
         train_grpo(scfg, train_reader, sft_dir, run, progress=progress)
-        per_seed.append(_cached_score(run, val, run / "eval", reward_cfg, TPSDrive.from_pretrained))
+        per_seed.append(cached_score(run / "eval", lambda: _score(TPSDrive.from_pretrained(run), val, run / "eval",
+                                                                   reward_cfg)))
     stage3 = {m: summarise([s[m] for s in per_seed]) for m in METRICS}
     n = stage2["n_keyframes"]
     result = {"stage2": {m: stage2[m] for m in METRICS}, "stage3": stage3, "seeds": list(seeds),

@@ -315,6 +315,8 @@ class Backbone(nn.Module):
             if trainable:
                 _enable_gradient_checkpointing(model, cfg)
             model = PeftModel.from_pretrained(model, str(directory / "adapter"), is_trainable=trainable)
+            if trainable:
+                unfreeze_full_lm(model, cfg)
         if not trainable:
             model.eval()
         return cls(cfg, model, tokenizer, processor, vocab)
@@ -329,9 +331,9 @@ def _effective_weight(module: nn.Module) -> torch.Tensor:
 
 def count_by_part(model: nn.Module) -> dict[str, int]:
     """Trainable parameters by part: lora_lm, lora_vision, lora_projector, projector_full, vision_full,
-    token_rows, other, total."""
+    lm_full (decoder layers' base weights, `language_model: full`), token_rows, other, total."""
     counts = dict.fromkeys(("lora_lm", "lora_vision", "lora_projector", "projector_full", "vision_full",
-                            "token_rows", "other"), 0)
+                            "lm_full", "token_rows", "other"), 0)
     for name, p in model.named_parameters():
         if not p.requires_grad:
             continue
@@ -342,6 +344,8 @@ def count_by_part(model: nn.Module) -> dict[str, int]:
             part = "lora_projector" if projector else "lora_vision" if "visual." in name else "lora_lm"
         elif "modules_to_save" in name:
             part = "projector_full" if projector else "vision_full" if "visual." in name else "other"
+        elif LM_LAYERS in name:
+            part = "lm_full"
         else:
             part = "other"
         counts[part] += p.numel()
@@ -458,7 +462,7 @@ def lora_target_modules(model: nn.Module, cfg: VLMConfig) -> list[str]:
             continue
         leaf = name.rsplit(".", 1)[-1]
         if name.startswith(LM_LAYERS):
-            take = cfg.language_model == "lora" and leaf in lm_leaves
+            take = cfg.language_model in ("lora", "full") and leaf in lm_leaves
         elif name.startswith(VISION_BLOCKS):
             take = cfg.vision_encoder == "lora" and leaf in vision_leaves
         elif name.startswith(projector_prefixes):
@@ -514,7 +518,17 @@ def apply_training_setup(model: nn.Module, cfg: VLMConfig, vocab: SpatialVocab |
     _enable_gradient_checkpointing(model, cfg)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed + 1)  # LoRA A matrices (B starts at zero)
-        return get_peft_model(model, peft_cfg)
+        model = get_peft_model(model, peft_cfg)
+    return unfreeze_full_lm(model, cfg)
+
+
+def unfreeze_full_lm(model: nn.Module, cfg: VLMConfig) -> nn.Module:
+    """`language_model: full` (tiny backbones): the decoder layers' base weights train too (configuration.py)."""
+    if cfg.language_model == "full":
+        for name, p in model.named_parameters():
+            if LM_LAYERS in name and "lora_" not in name:
+                p.requires_grad_(True)
+    return model
 
 
 def trainable_parameter_budget(cfg: VLMConfig, hf_config, num_new_tokens: int) -> dict[str, int]:

@@ -8,7 +8,7 @@ efficiently, while the specialized projection, classification, and diffusion hea
 updated"), one config value per part:
 
     part              what it is                                     default   choices
-    language_model    the decoder layers of the LM                   "lora"    lora | frozen
+    language_model    the decoder layers of the LM                   "lora"    lora | full (tiny) | frozen
     vision_encoder    the ViT blocks (patch embedding stays frozen)  "lora"    lora | full | frozen
     projector         the vision->LM patch merger(s)                 "full"    full | lora | frozen
     new token rows    rows of <bev_k> and the segment markers in     trained   (train_new_token_rows)
@@ -17,8 +17,13 @@ updated"), one config value per part:
 
 The projector is the VLM's own "specialized projection" and is fully trained by default; the
 world model's residual heads and the diffusion planner live outside the backbone and are always
-fully trained. A full fine-tune of the LM (the whole 0.5 B-parameter vocabulary matrix
-included) is not a choice: it is not the paper's recipe.
+fully trained. A full fine-tune of a pretrained LM (the whole 0.5 B-parameter vocabulary
+matrix included) is not a choice: it is not the paper's recipe. `language_model: full` exists
+for the tiny RANDOM backbones only: LoRA adapts what pretraining learned, and a random frozen
+base has learned nothing, so a CPU run that asks whether the method learns trains the decoder
+layers themselves (their base weights, beside the LoRA branch, which then adds nothing but
+starts at zero; the vocabulary matrices still train only their new rows). Real checkpoints
+reject it (their base is not saved with the run).
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 VLM_FAMILIES = ("qwen3_5", "qwen3_vl", "qwen2_5_vl")
-LM_MODES = ("lora", "frozen")
+LM_MODES = ("lora", "full", "frozen")
 VISION_MODES = ("lora", "full", "frozen")
 PROJECTOR_MODES = ("full", "lora", "frozen")
 DTYPES = ("float32", "bfloat16", "float16")
@@ -214,6 +219,9 @@ class VLMConfig:
             raise ValueError(f"VLMConfig: {self.dtype=} must be one of {DTYPES}")
         if self.language_model not in LM_MODES:
             raise ValueError(f"VLMConfig: {self.language_model=} must be one of {LM_MODES}")
+        if self.language_model == "full" and not self.is_tiny:
+            raise ValueError(f"VLMConfig: language_model='full' is for tiny random backbones only (got pretrained_path="
+                             f"{self.pretrained_path!r}); a pretrained LM trains with 'lora'")
         if self.vision_encoder not in VISION_MODES:
             raise ValueError(f"VLMConfig: {self.vision_encoder=} must be one of {VISION_MODES}")
         if self.projector not in PROJECTOR_MODES:
@@ -235,7 +243,7 @@ class VLMConfig:
 
     @property
     def uses_lora(self) -> bool:
-        return "lora" in (self.language_model, self.vision_encoder, self.projector)
+        return self.language_model in ("lora", "full") or "lora" in (self.vision_encoder, self.projector)
 
     @property
     def is_tiny(self) -> bool:

@@ -1,0 +1,23 @@
+# tpsdrive experiment ablation --config configs/ablation.yaml --out runs/ablation --seeds 0 1 2
+#
+# The paper's Table 4 (issue 6) on a CPU: four rows x three seeds on one world. Sized so that
+# synthetic_val is >= 1,000 keyframes (one collision at one horizon moves that horizon's CR by
+# <= 0.1 %): 52 scenes, every 2nd in val -> 26 val scenes x 40 keyframes = 1,040. To pay for
+# twelve evaluations of 1,040 keyframes the map is smaller than the demo's: +-32.8 m at
+# 1.024 m (64 x 64 cells) -> 16 x 16 = 256 world tokens (the demo's 4 m token cell, the
+# paper's N = 625 needs +-51.2 m). Everything else is the demo's (configs/demo.yaml).
+base: demo.yaml
+data:
+  n_scenes: 52
+world:
+  val_every: 2
+bev:
+  grid:
+    x_extent_m: 32.768
+    y_extent_m: 32.768
+stage2:
+  steps: 200
+  log_every: 20
+  save_every: 100
+  model:
+    num_cells: 256
