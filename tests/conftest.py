@@ -22,6 +22,19 @@ from tpsdrive.data.world.capture import CaptureConfig  # noqa: E402
 from tpsdrive.data.world.generate import SceneResult, WorldConfig, generate  # noqa: E402
 from tpsdrive.data.world.sensors import CameraRigConfig, LidarConfig  # noqa: E402
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """For modules of tiny models (`pytestmark = pytest.mark.usefixtures("one_torch_thread")`): their ops
+    are per-op overhead bound, so one intra-op thread is as fast, and on a busy 2-core machine it
+    avoids OpenMP barrier stalls (measured 40 ms vs 1-2 s per SFT step)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 WORLD_SCENES = 20
 WORLD_SEED = 7
 # Smaller sensors than the default keep the session fixture to about a minute on 2 cores.

@@ -29,12 +29,7 @@ SEQ = 6  # condition length S
 T = 8  # poses
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: tiny models, one intra-op thread
 
 
 def tiny_config(**kw) -> PlannerConfig:

@@ -56,14 +56,7 @@ MODEL = ["stage2.model.num_codes=16", "stage2.model.num_cells=16", "stage2.model
 STEPS = ["stage2.steps=2", "stage2.batch_size=2", "stage2.lr=0.001", "stage2.mixed_precision=fp32"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """These tiny models are per-op overhead bound: one intra-op thread is as fast, and on a busy 2-core
-    machine avoids OpenMP barrier stalls (measured 40 ms vs 1-2 s per step)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: tiny models, one intra-op thread
 
 
 def sets(overrides: list[str]) -> list[str]:

@@ -29,12 +29,7 @@ GRPO = ["stage3.steps=2", "stage3.batch_size=2", "stage3.group_size=2", "stage3.
         "stage3.max_scene_tokens=120", "stage3.lr=0.001"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: tiny models, one intra-op thread
 
 
 @pytest.fixture(scope="module")

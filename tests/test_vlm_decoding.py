@@ -43,13 +43,7 @@ TEXTS = ("Navigation command: turn left.", "You are the planner. Navigation comm
          "Ego status: speed 3.5 m/s")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Batch-1..3 decode steps are tiny ops: a second thread only adds spin-waits (worst on a shared CPU)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: tiny models, one intra-op thread
 
 
 def backbone(family: str, seed: int = 0):

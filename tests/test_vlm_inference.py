@@ -38,12 +38,7 @@ MODEL = ["stage2.model.num_codes=16", "stage2.model.num_cells=16", "stage2.model
          "num_train_timesteps: 20, num_inference_steps: 4}"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: tiny models, one intra-op thread
 
 
 @pytest.fixture(scope="module")
