@@ -58,7 +58,8 @@ def prompt(vocab, n_images: int = 1) -> str:
 @pytest.mark.parametrize("kwargs, needle", [
     ({"family": "llava"}, "self.family='llava'"),
     ({"dtype": "int8"}, "self.dtype='int8'"),
-    ({"language_model": "full"}, "self.language_model='full'"),
+    ({"language_model": "half"}, "self.language_model='half'"),
+    ({"language_model": "full", "pretrained_path": "/models/q"}, "language_model='full' is for tiny"),
     ({"vision_encoder": "half"}, "self.vision_encoder='half'"),
     ({"pretrained_path": ""}, "self.pretrained_path=''"),
     ({"image_min_pixels": 0}, "image_min_pixels=0"),
@@ -405,8 +406,3 @@ def test_full_language_model_trains_the_tiny_decoder_layers_and_round_trips(tmp_
     assert re.trainable_parameter_counts()["total"] == 0
     again = Backbone.from_pretrained(tmp_path / "vlm", trainable=True)
     assert again.trainable_parameter_counts() == counts
-
-
-def test_full_language_model_is_refused_for_a_pretrained_checkpoint():
-    with pytest.raises(ValueError, match="language_model='full' is for tiny random backbones"):
-        VLMConfig(pretrained_path="/models/Qwen3.5-2B", language_model="full")
