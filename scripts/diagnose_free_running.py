@@ -42,13 +42,8 @@ frequent = int(np.bincount(future.reshape(-1)).argmax())
 
 
 def world_argmax(ids: torch.Tensor, batch: dict) -> np.ndarray:
-    """(B, T) input ids -> (B, N) teacher-forced argmax <bev_k> codes at the batch's world positions."""
-    with torch.no_grad():
-        h = model.backbone(input_ids=ids, attention_mask=batch["attention_mask"], compute_logits=False).hidden_states
-    w = batch["world_positions"]
-    logits = h.gather(1, (w - 1)[..., None].expand(-1, -1, h.shape[-1])) @ model.lm_head_weight()[
-        vocab.bev_start:vocab.bev_end].t()
-    return logits.argmax(-1).numpy()
+    """(B, T) input ids -> (B, N) teacher-forced argmax codes at the batch's world positions."""
+    return model.world_argmax(batch, input_ids=ids).numpy()
 
 
 # 1 + 2: greedy decode, consistency, free-running accuracy

@@ -131,15 +131,12 @@ def _one_seed(cfg: TPSDriveConfig, dataroot: Path, out: Path, progress: bool) ->
                                                          "residual", primary_dir=out / "task_guided" / "stage1",
                                                          progress=progress)
     bev = stack_bev(frames)
-    scores, val = {}, []
+    val = make_reader(cfg, dataroot, cfg.data.val_split)
+    scores = {}
 
     def score(model_dir: Path, eval_dir: Path) -> dict:
-        def compute() -> dict:
-            planner = TPSDrive.from_pretrained(model_dir)
-            val[:] = val or [planner.make_reader(dataroot, cfg.data.val_split)]  # built once, by the first row
-            return _score(planner, val[0], eval_dir, cfg.stage3.reward)
-
-        return cached_score(eval_dir, compute)
+        return cached_score(eval_dir, lambda: _score(TPSDrive.from_pretrained(model_dir), val, eval_dir,
+                                                     cfg.stage3.reward))
 
     for name, tok in tokenizers.items():
         levels = tok.default_levels

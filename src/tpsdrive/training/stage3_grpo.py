@@ -53,6 +53,7 @@ from ..rl.objective import clipped_ratio_loss, group_advantages, k3_kl, reward_w
 from ..rl.rewards import reward
 from ..rl.rollouts import generate_rollouts, world_logprobs
 from ..vlm.decoding import DecodingConfig
+from ..vlm.inference import default_detector_dir
 from ..vlm.model import TPSDriveModel
 from ..vlm.prompt import TRAJECTORY, TRAJECTORY_VALID
 from .loop import train
@@ -200,9 +201,9 @@ def train_grpo(cfg: TPSDriveConfig, data, sft_dir: str | Path, out: str | Path, 
     run_config = {"stage": "grpo", "sft_dir": str(sft_dir.resolve()), "samples": len(samples),
                   "stage3": to_dict(s3), "data": rc2.get("data"), "bev": rc2.get("bev")}
     doc = {k: rc2[k] for k in ("tokenizer_dir", "detector_dir", "head_dir") if k in rc2}
-    guess = sft_dir.parent / "stage0"  # where TPSDrive.from_pretrained looks beside the Stage-2 run
-    if "detector_dir" not in doc and (guess / "detector").is_dir():
-        doc["detector_dir"] = str(guess.resolve())  # so the refined model loads wherever `out` lies
+    detector = default_detector_dir(sft_dir, rc2)  # the one the Stage-2 model loads, so the refined model
+    if detector is not None:                        # loads the same wherever `out` lies
+        doc["detector_dir"] = str(Path(detector).resolve())
     out.mkdir(parents=True, exist_ok=True)
     (out / RUN_CONFIG).write_text(json.dumps({**doc, **run_config}, indent=1))
     log = ScalarLog(out)

@@ -106,6 +106,12 @@ def _tokenizer_dir(d: Path) -> Path:
     return d / "tokenizer" if (d / "tokenizer" / "config.json").is_file() else d
 
 
+def default_detector_dir(run_dir: Path, run_config: dict) -> str | Path | None:
+    """The Stage-0 detector a run loads by default: run_config's "detector_dir", else `<run_dir>/../stage0`."""
+    guess = Path(run_dir).parent / "stage0"
+    return run_config.get("detector_dir") or (guess if (guess / "detector").is_dir() else None)
+
+
 def _detector_dir(d: Path) -> Path:
     return d / "detector" if (d / "detector" / "config.json").is_file() else d
 
@@ -164,11 +170,10 @@ class TPSDrive:
                 raise FileNotFoundError(f"{mdir}: no {RUN_CONFIG} naming the tokenizer; pass tokenizer_dir")
             tokenizer_dir = rc["tokenizer_dir"]
         if detector_dir is None:
-            guess = mdir.parent.parent / "stage0"
-            detector_dir = rc.get("detector_dir") or (guess if (guess / "detector").is_dir() else None)
+            detector_dir = default_detector_dir(mdir.parent, rc)
             if detector_dir is None:
-                raise FileNotFoundError(f"{mdir}: the run config names no Stage-0 detector and {guess} holds none; "
-                                        "pass detector_dir")
+                raise FileNotFoundError(f"{mdir}: the run config names no Stage-0 detector and "
+                                        f"{mdir.parent.parent / 'stage0'} holds none; pass detector_dir")
         head_dir = head_dir if head_dir is not None else rc.get("head_dir")
         model = TPSDriveModel.from_pretrained(mdir)
         tokenizer = AgentCentricTokenizer.from_pretrained(str(_tokenizer_dir(Path(tokenizer_dir))))

@@ -322,10 +322,16 @@ class TPSDriveModel(nn.Module):
 
     # -- losses -------------------------------------------------------------------------------
 
-    def _primary_logits(self, h_pred: torch.Tensor, head: torch.Tensor) -> torch.Tensor:
-        """(B, N, D) states one position before the codes -> (B, N, K) or (B, N, V) logits (`primary_logits`)."""
+    @torch.no_grad()
+    def world_argmax(self, batch: dict[str, torch.Tensor], input_ids: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, N) teacher-forced argmax codes (0..K-1) of the future primary codes given the inputs
+        (default batch[INPUT_IDS]); each from the state one position before the code."""
         vocab = self.backbone.vocab
-        return h_pred @ (head[vocab.bev_start:vocab.bev_end] if self.config.primary_logits == "spatial" else head).t()
+        hidden = self.backbone(input_ids=batch[INPUT_IDS] if input_ids is None else input_ids,
+                               attention_mask=batch[ATTENTION_MASK], pixel_values=batch.get(PIXEL_VALUES),
+                               image_grid_thw=batch.get(IMAGE_GRID_THW), compute_logits=False).hidden_states
+        logits = _select(hidden, batch[WORLD_POSITIONS] - 1) @ self.lm_head_weight()[vocab.bev_start:vocab.bev_end].t()
+        return logits.argmax(-1)  # (B, N)
 
     @torch.no_grad()
     def feed_own_predictions(self, batch: dict[str, torch.Tensor], prob: float,
@@ -335,14 +341,8 @@ class TPSDriveModel(nn.Module):
         fed[b, n] is True where the input token at world_positions[b, n] is now the model's
         argmax <bev_k> given the true previous cells (it may equal the true code).
         """
-        vocab = self.backbone.vocab
         world = batch[WORLD_POSITIONS]  # (B, N)
-        hidden = self.backbone(input_ids=batch[INPUT_IDS], attention_mask=batch[ATTENTION_MASK],
-                               pixel_values=batch.get(PIXEL_VALUES), image_grid_thw=batch.get(IMAGE_GRID_THW),
-                               compute_logits=False).hidden_states
-        head = self.lm_head_weight()
-        logits = _select(hidden, world - 1) @ head[vocab.bev_start:vocab.bev_end].t()  # (B, N, K): a <bev_k> always
-        predicted = logits.argmax(-1) + vocab.bev_start  # (B, N) token ids
+        predicted = self.world_argmax(batch) + self.backbone.vocab.bev_start  # (B, N) token ids, always a <bev_k>
         u = torch.rand(world.shape, generator=generator, device=world.device if generator is None else generator.device)
         fed = u.to(world.device) < prob
         input_ids = batch[INPUT_IDS].clone()
@@ -393,8 +393,13 @@ class TPSDriveModel(nn.Module):
         target_ids = labels.gather(1, world)  # (B, N)
         if n and not bool(vocab.is_bev(target_ids).all()):
             raise ValueError("labels at world_positions are not <bev_*> ids: the batch's indices and labels disagree")
-        logits = self._primary_logits(_select(hidden, world - 1), head)  # (B, N, K) or (B, N, V)
-        target = target_ids - vocab.bev_start if cfg.primary_logits == "spatial" else target_ids
+        h_pred = _select(hidden, world - 1)  # (B, N, D)
+        if cfg.primary_logits == "spatial":
+            logits = h_pred @ head[vocab.bev_start:vocab.bev_end].t()  # (B, N, K)
+            target = target_ids - vocab.bev_start
+        else:
+            logits = h_pred @ head.t()  # (B, N, V)
+            target = target_ids
         l_primary = F.cross_entropy(logits.reshape(b * n, -1).float(), target.reshape(-1)) if n else hidden.new_zeros(())
 
         # L_world, parallel residual: g_l read the state AT z(1)_n.
@@ -411,11 +416,9 @@ class TPSDriveModel(nn.Module):
                                  f"[0, {cfg.residual_codebook_size})")
             res_logits = self.residual_logits(hidden, world)  # (B, N, L-1, K_l)
             per_level = F.cross_entropy(res_logits.permute(0, 3, 2, 1).float(), res, reduction="none")  # (B, L-1, N)
-            if fed is None:
-                l_residual = per_level.mean(dim=(0, 2)).sum()
-            else:  # only the cells whose input is the true primary code
-                keep = (~fed).float()[:, None]  # (B, 1, N)
-                l_residual = ((per_level * keep).sum(dim=(0, 2)) / keep.sum().clamp(min=1)).sum()
+            cells = per_level.permute(0, 2, 1)  # (B, N, L-1)
+            kept = cells if fed is None else cells[~fed]  # scheduled sampling: the cells fed their true code
+            l_residual = kept.reshape(-1, levels).mean(0).sum()  # mean over cells, sum over levels
         l_world = l_primary + cfg.lambda_res * l_residual
 
         # L_plan on f_t = [h_world, h_scene, h_action].
