@@ -104,6 +104,28 @@ def test_resume_at_a_round_boundary_reproduces_the_run(world, cfg, sft_dir, tmp_
     assert third["reward_mean"] != first["reward_mean"]  # round 2: new rollouts
 
 
+def test_scene_reward_terms_enter_stage3s_reward(world, cfg, sft_dir, tmp_path):
+    """collision / drivable / pdm on: their terms are logged and the rollouts' reward is the weighted sum."""
+    from tpsdrive.config import ConfigError
+    from tpsdrive.data.datasets import make_reader
+    from tpsdrive.training.stage2_sft import sft_samples
+    from tpsdrive.training.stage3_grpo import train_grpo
+
+    rw = dataclasses.replace(cfg.stage3.reward, collision=0.5, drivable=2.0, pdm=1.0)
+    c = dataclasses.replace(cfg, stage3=dataclasses.replace(cfg.stage3, reward=rw))
+    reader = make_reader(c, world.dataroot, SPLIT)
+    train_grpo(c, reader, sft_dir, tmp_path / "s3", progress=False)
+    first = logs(tmp_path / "s3")[0]
+    weights = {**rw.weights(), "drivable": rw.drivable, "pdm": rw.pdm}
+    assert first["reward_mean"] == pytest.approx(-sum(w * first[f"r_{k}"] for k, w in weights.items()), rel=1e-5)
+    assert 0.0 < first["r_pdm"] <= 1.0  # an untrained planner's plans lose PDMS
+    assert 0.0 <= first["r_drivable"] <= 1.0 and 0.0 <= first["r_collision"] <= 1.0
+    rc2 = json.loads((sft_dir / "run_config.json").read_text())
+    samples, _ = sft_samples(c, reader, rc2["tokenizer_dir"], sft_dir / "sft_cache", False)
+    with pytest.raises(ConfigError, match="training reader"):
+        train_grpo(c, samples, sft_dir, tmp_path / "no_reader", progress=False)
+
+
 def test_stage3_config_errors_name_the_value():
     for override, fragment in (("stage3.group_size=1", "group_size=1"), ("stage3.steps=3", "multiples of inner_epochs"),
                                ("stage3.planner_scheduler=euler", "planner_scheduler='euler'"),

@@ -135,7 +135,8 @@ class Stage3Config(TrainConfig):
     bc_weight: weight of the plain denoising loss on the GT trajectory (behaviour cloning
         toward the Stage-2 data: the guard against reward hacking of the planner).
     world_weight / plan_weight: weights of the two branches in the total loss.
-    reward: the offline reward's terms and weights (rl/rewards.py).
+    reward: the offline reward's terms and weights (rl/rewards.py; the optional collision /
+        drivable / pdm terms read the keyframe's PDM scene, rl/scene_rewards.py).
     """
 
     steps: int = 20

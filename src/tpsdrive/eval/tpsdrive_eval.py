@@ -41,7 +41,7 @@ from .planning import PlanningInputs, build_planning_npz, evaluate_planning
 __all__ = ["evaluate_tpsdrive", "oracle_row", "persistence_row"]
 
 
-def _gt_reader(reader):
+def gt_reader(reader):
     """The same reader without its BEV source (GT-only reads skip the raster)."""
     r = copy.copy(reader)
     r.bev_source = None
@@ -105,7 +105,8 @@ def evaluate_tpsdrive(planner, reader, out_dir: str | Path, max_samples: int | N
     """
     import torch
 
-    from ..rl.rewards import RewardConfig, reward
+    from ..rl.rewards import RewardConfig
+    from ..rl.scene_rewards import SceneRewards, full_reward
 
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
@@ -126,22 +127,25 @@ def evaluate_tpsdrive(planner, reader, out_dir: str | Path, max_samples: int | N
                 poses[t.future_token] = t.future_ego_pose
     row: dict = {"head": planner.head_kind, "n_keyframes": len(indices)}
     # planning: L2 / CR (first 6 poses) exactly as the baselines are scored
-    gt_reader = _gt_reader(reader)
-    gt_inputs = build_planning_npz(gt_reader, None)
+    gt_rd = gt_reader(reader)
+    gt_inputs = build_planning_npz(gt_rd, None)
     tokens = list(reader.sample_tokens)
     pred = np.stack([plans[tokens[i]][:NUSCENES_FUTURE_STEPS, :2] for i in indices])
     inputs = dataclasses.replace(_subset(gt_inputs, indices), pred=np.nan_to_num(pred))
     row["stp3"], row["uniad"] = evaluate_planning(inputs, "stp3"), evaluate_planning(inputs, "uniad")
-    # Stage 3's reward of the plans against the GT trajectory (all 8 poses, valid ones for L2)
+    # PDMS / EPDMS (all 8 poses) on the exported scenes of the planned keyframes
+    scenes = [s for s in export_scenes(reader.dataroot, reader.split, version=reader.version, reader=gt_rd)
+              if s.token in plans]
+    # Stage 3's reward of the plans against the GT trajectory (all 8 poses, valid ones for L2; the
+    # scene terms from the same PDM scenes when their weights are on)
+    rcfg = reward_config or RewardConfig()
     order = [tokens[i] for i in indices]
-    total, terms = reward(torch.from_numpy(np.stack([plans[k] for k in order])).float(),
-                          torch.from_numpy(np.stack([gt_traj[k][0] for k in order])).float(),
-                          torch.from_numpy(np.stack([gt_traj[k][1] for k in order])), reward_config or RewardConfig())
+    plan_t = torch.from_numpy(np.stack([plans[k] for k in order])).float()[:, None]  # (N, 1, 8, 3)
+    total, terms = full_reward(plan_t, torch.from_numpy(np.stack([gt_traj[k][0] for k in order])).float()[:, None],
+                               torch.from_numpy(np.stack([gt_traj[k][1] for k in order]))[:, None], rcfg, order,
+                               SceneRewards(scenes) if rcfg.uses_scene() else None)
     row["reward_mean"] = float(total.mean())
     row["reward_terms"] = {k: float(v.mean()) for k, v in terms.items()}
-    # PDMS / EPDMS (all 8 poses) on the exported scenes of the planned keyframes
-    scenes = [s for s in export_scenes(reader.dataroot, reader.split, version=reader.version, reader=gt_reader)
-              if s.token in plans]
     if scenes:
         refs = references(scenes, pdm_config or PDMEvalConfig(), workers)
         for version, key in (("v1", "pdm_v1"), ("v2", "pdm_v2")):

@@ -21,7 +21,10 @@ prepended wherever a difference needs it):
 - collision (fraction, only when its weight is > 0): the fraction of the T steps at which the ego
   box (EGO_LENGTH_M x EGO_WIDTH_M, centred EGO_ORIGIN_TO_BOX_CENTRE_M ahead of the pose as in the
   collision metric, rotated by its heading) overlaps a valid
-  GT agent box of that step.
+  GT agent box of that step (Stage 3 and the evaluation take the boxes from the keyframe's PDM
+  scene: rl/scene_rewards.py).
+- drivable and pdm (weights only here): the scene terms of rl/scene_rewards.py (drivable-area
+  violation, 1 - PDMS), computed by the PDM scorer and added by `scene_rewards.full_reward`.
 
 The smoothness terms (jerk, curvature, yaw_rate, reverse) read every plan pose, `valid` or not:
 they judge the plan, not its match to the log.
@@ -58,6 +61,8 @@ class RewardConfig:
     yaw_rate: float = 0.5  # mean |wrapped heading change| / dt, heading 0 prepended (rad/s)
     reverse: float = 2.0  # sum over steps of the distance driven backwards along the previous heading (m)
     collision: float = 0.0  # fraction of steps where the ego box overlaps a GT agent box; off by default
+    drivable: float = 0.0  # fraction of simulated states off the drivable area (rl/scene_rewards.py); off by default
+    pdm: float = 0.0  # 1 - PDMS (NAVSIM v1) of the plan (rl/scene_rewards.py); off by default
     dt: float = 0.5  # seconds between poses (nuScenes / NAVSIM keyframes at 2 Hz)
     horizon_l2: int = NAVSIM_FUTURE_STEPS  # poses the l2 term reads (all of them when T is smaller)
 
@@ -73,8 +78,15 @@ class RewardConfig:
         if self.horizon_l2 < 1:
             raise ValueError(f"RewardConfig.horizon_l2={self.horizon_l2!r} must be >= 1")
 
+    def uses_scene(self) -> bool:
+        """Whether a term needs the scene (agents or map): collision, drivable or pdm weighted > 0."""
+        return self.collision > 0 or self.drivable > 0 or self.pdm > 0
+
     def weights(self) -> dict[str, float]:
-        """{term: weight} for the terms the total sums (collision only when its weight is > 0)."""
+        """{term: weight} for the terms `reward` sums (collision only when its weight is > 0).
+
+        The scene terms drivable / pdm are not among them: rl/scene_rewards.py adds them.
+        """
         names = TERMS if self.collision > 0 else TERMS[:-1]
         return {k: float(getattr(self, k)) for k in names}
 

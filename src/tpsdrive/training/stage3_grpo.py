@@ -10,7 +10,9 @@ mu steps of a round, `train(..., repeat=mu)`):
    (temperature / top-p of the config), then a stochastic trajectory from the planner
    (stochastic DDIM or DDPM) conditioned on that rollout's hidden states (rl/rollouts.py);
 2. reward r_i from ground truth (rl/rewards.py: L2 to the GT trajectory, jerk, curvature, yaw
-   rate, reversing; collision optional), group-normalised advantages A_i (no value network);
+   rate, reversing; optional, off by default: collision with the GT agents, drivable-area
+   violation, 1 - PDMS, from the keyframe's PDM scene, rl/scene_rewards.py), group-normalised
+   advantages A_i (no value network);
 3. pi_old and the frozen Stage-2 reference pi_ref score the sampled world codes once
    (teacher-forced, `world_logprobs`); both are cached for the round.
 
@@ -50,7 +52,7 @@ from ..data.datasets import INDEX
 from ..data.sft_dataset import SFTSamples
 from ..planner import OUT_LOSS as PLANNER_LOSS
 from ..rl.objective import clipped_ratio_loss, group_advantages, k3_kl, reward_weights
-from ..rl.rewards import reward
+from ..rl.scene_rewards import SceneRewards, full_reward
 from ..rl.rollouts import generate_rollouts, world_logprobs
 from ..vlm.decoding import DecodingConfig
 from ..vlm.inference import default_detector_dir
@@ -105,8 +107,15 @@ def frozen_in_stage3(model: TPSDriveModel) -> list[str]:
 class GRPOModule(nn.Module):
     """The Stage-3 objective as a module for the shared loop: forward(prompt batch) -> {loss, logs}."""
 
-    def __init__(self, model: TPSDriveModel, reference: TPSDriveModel, cfg: TPSDriveConfig) -> None:
+    def __init__(self, model: TPSDriveModel, reference: TPSDriveModel, cfg: TPSDriveConfig,
+                 tokens: list[str] | None = None, scene: SceneRewards | None = None) -> None:
+        """tokens / scene: the prompts' sample tokens (by dataset index) and their SceneRewards, needed
+        when the reward's collision / drivable / pdm weights are on (rl/scene_rewards.py)."""
         super().__init__()
+        if cfg.stage3.reward.uses_scene() and (tokens is None or scene is None):
+            raise ConfigError("stage3.reward: collision / drivable / pdm weights need the prompts' scenes "
+                              "(train_grpo builds them from the training reader)")
+        self.tokens, self.scene = tokens, scene
         self.model = model
         self._reference = [reference.eval().requires_grad_(False)]  # a list: not a submodule
         self.s3 = cfg.stage3
@@ -132,7 +141,9 @@ class GRPOModule(nn.Module):
                                planner_scheduler=s3.planner_scheduler, generator=gen)
         b = batch[TRAJECTORY].shape[0]
         plans = ro.trajectories.view(b, g, *ro.trajectories.shape[1:])
-        total, terms = reward(plans, batch[TRAJECTORY][:, None], batch[TRAJECTORY_VALID][:, None], s3.reward)
+        tokens = [self.tokens[int(i)] for i in batch[INDEX]] if self.scene is not None else None
+        total, terms = full_reward(plans, batch[TRAJECTORY][:, None], batch[TRAJECTORY_VALID][:, None], s3.reward,
+                                   tokens, self.scene)
         adv = group_advantages(total)  # (B, G)
         args = (ro.sequences, ro.attention_mask, ro.world_positions, ro.world_codes, s3.temperature,
                 ro.pixel_values, ro.image_grid_thw)
@@ -196,7 +207,14 @@ def train_grpo(cfg: TPSDriveConfig, data, sft_dir: str | Path, out: str | Path, 
         raise ConfigError("the Stage-2 model reads cameras: pass the reader (image_reader)")
     freeze_unfed_parts(policy)
     frozen_in_stage3(policy)
-    module = GRPOModule(policy, reference, cfg)
+    tokens = scene = None
+    if s3.reward.uses_scene():  # the GT agents / map of every prompt's keyframe, from the training reader
+        if isinstance(data, SFTSamples):
+            raise ConfigError("stage3.reward: collision / drivable / pdm weights need the training reader "
+                              "(its PDM scenes), not ready SFTSamples")
+        scene = SceneRewards.from_reader(data)
+        tokens = [data.sample_tokens[int(r)] for r in samples.reader_index]
+    module = GRPOModule(policy, reference, cfg, tokens, scene)
     dataset = PromptDataset(samples, policy.builder, image_reader if policy.config.prompt.cameras else None)
     run_config = {"stage": "grpo", "sft_dir": str(sft_dir.resolve()), "samples": len(samples),
                   "stage3": to_dict(s3), "data": rc2.get("data"), "bev": rc2.get("bev")}

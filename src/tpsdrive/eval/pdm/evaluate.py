@@ -153,23 +153,38 @@ def scene_reference(scene: PDMScene, geom: SceneGeometry, previous_human: np.nda
 
 
 # --- one scene --------------------------------------------------------------------------------
-def score_scene(scene: PDMScene, plan: np.ndarray, previous_plan: np.ndarray | None, version: str,
-                reference: dict, cfg: PDMEvalConfig, geom: SceneGeometry | None = None) -> dict:
-    """{'token', sub-scores..., 'pdms' | 'epdms'} of one plan (8, 3) in one scene."""
+def score_plans(scene: PDMScene, plans: np.ndarray, previous_plan: np.ndarray | None, version: str,
+                reference: dict, cfg: PDMEvalConfig, geom: SceneGeometry | None = None,
+                states: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Sub-scores, 'progress_m' and the version's score of (B, 8, 3) plans in one scene, each (B,).
+
+    Every plan is scored as if it were the only one (its EP is normalised by the best of itself
+    and the reference), so row i equals `score_scene` of plans[i]. states: the plans' simulated
+    (B, 41, STATE_DIM) states when the caller has them (`simulate(plans, scene.ego)`).
+    """
     _check_version(version)
     geom = geom or SceneGeometry(scene)
-    states = simulate(plan[None], scene.ego)
+    states = simulate(plans, scene.ego) if states is None else states
     sub = _subscores(geom, states, scene, previous_states(scene, previous_plan), cfg.scorer)
     raw = sub["progress"] * _multiplicative(sub, version)
-    best = max(float(raw[0]), reference["ref_raw_progress"][version])
-    sub["ep"] = normalised_progress(raw, best, version, cfg.scorer.progress_threshold_m)
+    ref = reference["ref_raw_progress"][version]
+    sub["ep"] = np.concatenate([normalised_progress(raw[i:i + 1], max(float(raw[i]), ref), version,
+                                                    cfg.scorer.progress_threshold_m) for i in range(len(raw))])
     if version == "v2":  # human filter
         for k, hv in reference["human"]["v2"].items():
             if hv == 0.0:
                 sub[k] = np.ones_like(sub[k])
-    out = {"token": scene.token, **{k: float(sub[k][0]) for k in SUBSCORES}, "progress_m": float(sub["progress"][0])}
-    out[SCORE_NAME[version]] = float(combine(sub, version)[0])
+    out = {k: np.asarray(sub[k], dtype=float) for k in SUBSCORES}
+    out["progress_m"] = np.asarray(sub["progress"], dtype=float)
+    out[SCORE_NAME[version]] = combine(sub, version)
     return out
+
+
+def score_scene(scene: PDMScene, plan: np.ndarray, previous_plan: np.ndarray | None, version: str,
+                reference: dict, cfg: PDMEvalConfig, geom: SceneGeometry | None = None) -> dict:
+    """{'token', sub-scores..., 'pdms' | 'epdms'} of one plan (8, 3) in one scene."""
+    rows = score_plans(scene, np.asarray(plan)[None], previous_plan, version, reference, cfg, geom)
+    return {"token": scene.token, **{k: float(v[0]) for k, v in rows.items()}}
 
 
 # --- many scenes, many processes --------------------------------------------------------------
