@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from tpsdrive.config import load_config
-from tpsdrive.experiments.method_ablation import METRICS, ROWS, markdown_table, seeded, summarise
+from tpsdrive.experiments.method_ablation import METRICS, ROWS, add_runtime, markdown_table, seeded, summarise
 
 
 def test_seeded_sets_every_training_seed_and_nothing_else():
@@ -32,6 +32,12 @@ def test_summary_is_mean_population_std_and_every_seed():
     rows = [{"name": n, "seeds": [0, 1], **{m: summarise([0.5, 1.5]) for m in METRICS}} for n in ROWS]
     table = markdown_table(rows)
     assert table.count("\n| ") == len(ROWS) and "1.000 ± 0.500" in table and "+ reward-driven refinement" in table
+
+
+def test_a_seeds_runtime_adds_up_over_its_calls(tmp_path):
+    assert add_runtime(tmp_path / "seed0", 100.0) == 100.0
+    assert add_runtime(tmp_path / "seed0", 20.5) == 120.5  # a resumed call adds its own time
+    assert json.loads((tmp_path / "seed0" / "runtime.json").read_text()) == {"calls_s": [100.0, 20.5], "total_s": 120.5}
 
 
 @pytest.mark.slow
@@ -56,6 +62,7 @@ def test_ablation_end_to_end_on_a_tiny_setup(tmp_path):
         for m in METRICS:
             assert len(r[m]["per_seed"]) == 2 and set(r[m]) == {"mean", "std", "per_seed"}
     assert res["cr_step_percent"] == pytest.approx(100.0 / res["n_val_keyframes"])
+    assert set(res["seed_runtime_s"]) == {"0", "1"} and sum(res["seed_runtime_s"].values()) <= res["runtime_s"]
     # rows 3 and 4 share the residual tokenizer and its SFT: row 4 starts from row 3's model
     rc = json.loads((tmp_path / "seed0" / "reward_refined" / "run_config.json").read_text())
     assert rc["sft_dir"] == str((tmp_path / "seed0" / "task_guided_residual" / "stage2").resolve())

@@ -22,7 +22,11 @@ phases, the head fine-tuning, Stage 2's model and loop, Stage 3) is seeded with 
 is shared. `DIR/results.json`:
 
     {"rows": [{"name", "seeds", "nds", "l2", "cr", "epdms", "reward"}, ...],   metric = {"mean", "std", "per_seed"}
-     "n_val_keyframes", "cr_step_percent", "runtime_s", "config"}
+     "n_val_keyframes", "cr_step_percent", "runtime_s", "seed_runtime_s", "config"}
+
+`runtime_s` is this call's wall time; `seed_runtime_s` {seed: seconds} sums, per seed, the wall
+time of every call that worked on it (kept in `DIR/seed<k>/runtime.json`), so a seed that was
+resumed, or trained by its own process beside the others, reports what it cost in total.
 
 `cr_step_percent` = 100 / n_val_keyframes: how far one collision at one horizon moves that
 horizon's CR (the ST-P3 Avg moves by a third of it). `DIR/table.md` is the markdown table.
@@ -87,6 +91,17 @@ def markdown_table(rows: list[dict]) -> str:
 
 
 SCORE = "score.json"
+RUNTIME = "runtime.json"
+
+
+def add_runtime(seed_dir: Path, seconds: float) -> float:
+    """Append one call's `seconds` to `seed_dir/runtime.json`; returns the seed's total over its calls."""
+    path = Path(seed_dir) / RUNTIME
+    calls = json.loads(path.read_text())["calls_s"] if path.is_file() else []
+    calls.append(float(seconds))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"calls_s": calls, "total_s": sum(calls)}, indent=1))
+    return sum(calls)
 
 
 def cached_score(out: Path, compute) -> dict:
@@ -166,16 +181,21 @@ def run_ablation(cfg: TPSDriveConfig, out: str | Path, seeds: tuple[int, ...] = 
     dataroot = Path(cfg.data.dataroot) if cfg.data.dataroot else out / "data"
     if cfg.data.version == "v1.0-synthetic":
         ensure_world(cfg, dataroot)
-    per_seed = {}
+    per_seed, seed_runtime = {}, {}
     for seed in seeds:
         print(f"[ablation] seed {seed}")
+        ts = time.perf_counter()
         per_seed[seed] = _one_seed(seeded(cfg, seed), dataroot, out / f"seed{seed}", progress)
+        seed_runtime[seed] = add_runtime(out / f"seed{seed}", time.perf_counter() - ts)
     rows = [{"name": name, "seeds": list(seeds),
              **{m: summarise([per_seed[s][name][m] for s in seeds]) for m in METRICS}} for name in ROWS]
     n = per_seed[seeds[0]][ROWS[0]]["n_keyframes"]
     result = {"rows": rows, "n_val_keyframes": n, "cr_step_percent": 100.0 / n,
-              "runtime_s": time.perf_counter() - t0, "config": to_dict(cfg)}
+              "runtime_s": time.perf_counter() - t0, "seed_runtime_s": {str(k): v for k, v in seed_runtime.items()},
+              "config": to_dict(cfg)}
     (out / "results.json").write_text(json.dumps(result, indent=1, default=float))
     (out / "table.md").write_text(markdown_table(rows) + f"\nsynthetic val: {n} keyframes (one collision at one "
-                                  f"horizon moves its CR by {100.0 / n:.2f} %); runtime {result['runtime_s']:.0f} s\n")
+                                  f"horizon moves its CR by {100.0 / n:.2f} %); runtime {result['runtime_s']:.0f} s this call; "
+                                  "per seed, over every call: " + ", ".join(f"seed {k} {v:.0f} s" for k, v in
+                                                                            seed_runtime.items()) + "\n")
     return result
