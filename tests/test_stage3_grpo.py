@@ -112,13 +112,14 @@ def test_scene_reward_terms_enter_stage3s_reward(world, cfg, sft_dir, tmp_path):
     from tpsdrive.training.stage3_grpo import train_grpo
 
     rw = dataclasses.replace(cfg.stage3.reward, collision=0.5, drivable=2.0, pdm=1.0)
-    c = dataclasses.replace(cfg, stage3=dataclasses.replace(cfg.stage3, reward=rw))
+    c = dataclasses.replace(cfg, stage3=dataclasses.replace(cfg.stage3, reward=rw, max_prompts=2))
     reader = make_reader(c, world.dataroot, SPLIT)
     train_grpo(c, reader, sft_dir, tmp_path / "s3", progress=False)
+    assert json.loads((tmp_path / "s3" / "run_config.json").read_text())["samples"] == 2  # max_prompts
     first = logs(tmp_path / "s3")[0]
     weights = {**rw.weights(), "drivable": rw.drivable, "pdm": rw.pdm}
     assert first["reward_mean"] == pytest.approx(-sum(w * first[f"r_{k}"] for k, w in weights.items()), rel=1e-5)
-    assert 0.0 < first["r_pdm"] <= 1.0  # an untrained planner's plans lose PDMS
+    assert first["r_pdm"] > 0.0  # an untrained planner's plans lose PDMS (> 1 if they reverse: v1's EP is unclipped)
     assert 0.0 <= first["r_drivable"] <= 1.0 and 0.0 <= first["r_collision"] <= 1.0
     rc2 = json.loads((sft_dir / "run_config.json").read_text())
     samples, _ = sft_samples(c, reader, rc2["tokenizer_dir"], sft_dir / "sft_cache", False)
@@ -129,7 +130,7 @@ def test_scene_reward_terms_enter_stage3s_reward(world, cfg, sft_dir, tmp_path):
 def test_stage3_config_errors_name_the_value():
     for override, fragment in (("stage3.group_size=1", "group_size=1"), ("stage3.steps=3", "multiples of inner_epochs"),
                                ("stage3.planner_scheduler=euler", "planner_scheduler='euler'"),
-                               ("stage3.reward.l2=-1", "l2")):
+                               ("stage3.reward.l2=-1", "l2"), ("stage3.max_prompts=-1", "max_prompts=-1")):
         with pytest.raises(Exception, match=fragment):
             load_config(None, [override])
 

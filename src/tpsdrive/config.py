@@ -135,6 +135,9 @@ class Stage3Config(TrainConfig):
     bc_weight: weight of the plain denoising loss on the GT trajectory (behaviour cloning
         toward the Stage-2 data: the guard against reward hacking of the planner).
     world_weight / plan_weight: weights of the two branches in the total loss.
+    max_prompts: train on a fixed random subset of this many prompts (seeded by `seed`; 0 = all):
+        with max_prompts = batch_size every round sees the same prompts, so the rollouts' reward
+        across rounds shows whether the objective improves the policy where it is trained.
     reward: the offline reward's terms and weights (rl/rewards.py; the optional collision /
         drivable / pdm terms read the keyframe's PDM scene, rl/scene_rewards.py).
     """
@@ -157,6 +160,7 @@ class Stage3Config(TrainConfig):
     bc_weight: float = 0.5
     world_weight: float = 1.0
     plan_weight: float = 1.0
+    max_prompts: int = 0
     reward: RewardConfig = field(default_factory=RewardConfig)
 
     def __post_init__(self) -> None:
@@ -170,6 +174,8 @@ class Stage3Config(TrainConfig):
                              f"inner_epochs={self.inner_epochs}")
         if self.grad_accum_steps != 1:
             raise ValueError(f"stage3.grad_accum_steps={self.grad_accum_steps}: Stage 3 supports 1 only")
+        if self.max_prompts < 0:
+            raise ValueError(f"stage3.max_prompts={self.max_prompts} must be >= 0 (0 = every prompt)")
         for name in ("clip_eps", "planner_beta", "temperature"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"stage3.{name}={getattr(self, name)} must be > 0")

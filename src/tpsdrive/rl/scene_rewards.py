@@ -17,6 +17,8 @@ PDMS / EPDMS is scored in:
   leaves it early and the advantages within a group can tell them apart;
 - pdm: 1 - PDMS (NAVSIM v1: NC · DAC · (5 EP + 5 TTC + 2 C) / 12, EP against the scene's
   PDM-Closed reference). v1 because a training prompt has no plan 0.5 s earlier for v2's EC.
+  In [0, 1] but for a plan that drives backwards: v1 does not clip EP, so a negative progress
+  makes PDMS negative and the term exceeds 1 (it still orders such plans by how far back they go).
 
 A keyframe without an exported PDM scene (the last keyframes of a log lack the 4 s future the
 export needs) has no agents and scores 0 on the map terms for every rollout: within a group the term is constant,

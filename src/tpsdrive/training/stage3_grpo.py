@@ -44,6 +44,7 @@ import copy
 import json
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -201,6 +202,11 @@ def train_grpo(cfg: TPSDriveConfig, data, sft_dir: str | Path, out: str | Path, 
     else:
         samples, _ = sft_samples(cfg, data, rc2["tokenizer_dir"], sft_dir / "sft_cache", progress)
         image_reader = image_reader or data
+    if s3.max_prompts:  # a fixed random subset of the prompts (seeded by stage3.seed)
+        if s3.max_prompts > len(samples):
+            raise ConfigError(f"stage3.max_prompts={s3.max_prompts} exceeds the {len(samples)} training samples")
+        pick = np.random.default_rng(s3.seed).choice(len(samples), s3.max_prompts, replace=False)
+        samples = samples.subset(np.sort(pick))
     policy = TPSDriveModel.from_pretrained(sft_dir / MODEL_DIR, trainable=True)
     reference = copy.deepcopy(policy)
     if policy.config.prompt.cameras and image_reader is None:
@@ -213,7 +219,7 @@ def train_grpo(cfg: TPSDriveConfig, data, sft_dir: str | Path, out: str | Path, 
             raise ConfigError("stage3.reward: collision / drivable / pdm weights need the training reader "
                               "(its PDM scenes), not ready SFTSamples")
         scene = SceneRewards.from_reader(data)
-        tokens = [data.sample_tokens[int(r)] for r in samples.reader_index]
+        tokens = list(samples.tokens)
     module = GRPOModule(policy, reference, cfg, tokens, scene)
     dataset = PromptDataset(samples, policy.builder, image_reader if policy.config.prompt.cameras else None)
     run_config = {"stage": "grpo", "sft_dir": str(sft_dir.resolve()), "samples": len(samples),
