@@ -63,7 +63,7 @@ from .loop import train
 from .scalars import ScalarLog
 from .stage2_sft import MODEL_DIR, RUN_CONFIG, freeze_unfed_parts, sft_samples
 
-__all__ = ["GRPOModule", "PromptDataset", "frozen_in_stage3", "train_grpo"]
+__all__ = ["GRPOModule", "PromptDataset", "frozen_in_stage3", "prompt_subset", "train_grpo"]
 
 
 class PromptDataset(torch.utils.data.Dataset):
@@ -180,6 +180,13 @@ class GRPOModule(nn.Module):
         return out
 
 
+def prompt_subset(n: int, s3) -> np.ndarray:
+    """The sorted indices of the `s3.max_prompts` prompts (of n) a Stage-3 run trains on (seeded by s3.seed)."""
+    if s3.max_prompts > n:
+        raise ConfigError(f"stage3.max_prompts={s3.max_prompts} exceeds the {n} training samples")
+    return np.sort(np.random.default_rng(s3.seed).choice(n, s3.max_prompts, replace=False))
+
+
 def _stage2_run_config(sft_dir: Path) -> dict:
     path = sft_dir / RUN_CONFIG
     if not path.is_file():
@@ -202,11 +209,8 @@ def train_grpo(cfg: TPSDriveConfig, data, sft_dir: str | Path, out: str | Path, 
     else:
         samples, _ = sft_samples(cfg, data, rc2["tokenizer_dir"], sft_dir / "sft_cache", progress)
         image_reader = image_reader or data
-    if s3.max_prompts:  # a fixed random subset of the prompts (seeded by stage3.seed)
-        if s3.max_prompts > len(samples):
-            raise ConfigError(f"stage3.max_prompts={s3.max_prompts} exceeds the {len(samples)} training samples")
-        pick = np.random.default_rng(s3.seed).choice(len(samples), s3.max_prompts, replace=False)
-        samples = samples.subset(np.sort(pick))
+    if s3.max_prompts:
+        samples = samples.subset(prompt_subset(len(samples), s3))
     policy = TPSDriveModel.from_pretrained(sft_dir / MODEL_DIR, trainable=True)
     reference = copy.deepcopy(policy)
     if policy.config.prompt.cameras and image_reader is None:
