@@ -3,7 +3,7 @@
     scene = SceneRewards.from_reader(reader)        # the PDM scenes of the reader's exportable keyframes
     total, terms = full_reward(plans, gt, valid, RewardConfig(...), tokens, scene)
         plans (B, G, 8, 3), gt (B, 1, 8, 3), valid (B, 1, 8): as rl/rewards.py; tokens: the B sample tokens
-    extra = scene(tokens, plans)                    # {"drivable", "pdm"}: (B, G), >= 0, 0 = perfect
+    extra = scene(tokens, plans)                    # {"drivable", "pdm"}: (B, G), >= 0, 0 = perfect (pdm: below)
     boxes, ok = scene.agent_boxes(tokens, 8)        # (B, 1, 8, A, 5), (B, 1, 8, A) for the collision term
 
 The three optional terms of the reward (rl/rewards.py: off by default, weight 0) take their
@@ -21,8 +21,8 @@ PDMS / EPDMS is scored in:
   makes PDMS negative and the term exceeds 1 (it still orders such plans by how far back they go).
 
 A keyframe without an exported PDM scene (the last keyframes of a log lack the 4 s future the
-export needs) has no agents and scores 0 on the map terms for every rollout: within a group the term is constant,
-so it moves no advantage. The scene geometry and the PDM-Closed reference are built the first
+export needs) has no agents and scores 0 on the map terms for every rollout: within a group the
+term is constant, so it moves no advantage. The scene geometry and the PDM-Closed reference are built the first
 time a token is asked for and kept (ground truth only, the same for every rollout and round).
 """
 
