@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from tpsdrive.config import load_config
-from tpsdrive.experiments.method_ablation import METRICS, ROWS, add_runtime, markdown_table, seeded, summarise
+from tpsdrive.experiments.method_ablation import (METRICS, ROWS, add_runtime, collect_ablation, markdown_table, seeded,
+                                                  summarise)
 
 
 def test_seeded_sets_every_training_seed_and_nothing_else():
@@ -38,6 +39,25 @@ def test_a_seeds_runtime_adds_up_over_its_calls(tmp_path):
     assert add_runtime(tmp_path / "seed0", 100.0) == 100.0
     assert add_runtime(tmp_path / "seed0", 20.5) == 120.5  # a resumed call adds its own time
     assert json.loads((tmp_path / "seed0" / "runtime.json").read_text()) == {"calls_s": [100.0, 20.5], "total_s": 120.5}
+
+
+def test_collect_summarises_the_seeds_scored_rows_and_names_a_missing_one(tmp_path):
+    cfg = load_config("configs/demo.yaml")
+    for seed in (0, 1):
+        for i, name in enumerate(ROWS):
+            d = tmp_path / f"seed{seed}" / name / "eval"
+            d.mkdir(parents=True)
+            score = {m: float(10 * seed + i) for m in METRICS}
+            (d / "score.json").write_text(json.dumps({**score, "n_keyframes": 1040}))
+    add_runtime(tmp_path / "seed1", 300.0)
+    res = collect_ablation(cfg, tmp_path, seeds=(0, 1))
+    assert [r["name"] for r in res["rows"]] == list(ROWS)
+    assert res["rows"][2]["l2"] == {"mean": 7.0, "std": 5.0, "per_seed": [2.0, 12.0]}
+    assert res["n_val_keyframes"] == 1040 and res["seed_runtime_s"] == {"1": 300.0}
+    assert json.loads((tmp_path / "results.json").read_text())["rows"] == res["rows"]
+    (tmp_path / "seed1" / "reward_refined" / "eval" / "score.json").unlink()
+    with pytest.raises(FileNotFoundError, match="seed1/reward_refined/eval/score.json"):
+        collect_ablation(cfg, tmp_path, seeds=(0, 1))
 
 
 @pytest.mark.slow

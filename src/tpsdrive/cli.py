@@ -96,10 +96,11 @@ def _cmd_experiment(args) -> int:
 
 
 def _cmd_ablation(args) -> int:
-    from .experiments.method_ablation import run_ablation
+    from .experiments.method_ablation import collect_ablation, run_ablation
 
     cfg = load_config(args.config, args.set)
-    res = run_ablation(cfg, Path(args.out), seeds=tuple(args.seeds))
+    run = collect_ablation if args.collect else run_ablation
+    res = run(cfg, Path(args.out), seeds=tuple(args.seeds))
     print(f"wrote {args.out}/results.json and table.md ({res['runtime_s']:.0f} s)")
     return 0
 
@@ -239,6 +240,8 @@ def build_parser() -> argparse.ArgumentParser:
     ab = esub.add_parser("ablation", help="the paper's Table 4: recon-only / task-guided / + residual / + Stage 3")
     ab.add_argument("--out", required=True)
     ab.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ab.add_argument("--collect", action="store_true",
+                    help="only write results.json / table.md from the seeds' scored rows (seeds run as separate calls)")
     common(ab)
     ab.set_defaults(func=_cmd_ablation)
     s3 = esub.add_parser("stage3", help="Stage 3 vs the Stage-2 checkpoint it starts from, over Stage-3 seeds")

@@ -31,7 +31,8 @@ resumed, or trained by its own process beside the others, reports what it cost i
 `cr_step_percent` = 100 / n_val_keyframes: how far one collision at one horizon moves that
 horizon's CR (the ST-P3 Avg moves by a third of it). `DIR/table.md` is the markdown table.
 Resumable: every stage resumes from its checkpoint under `DIR/seed<k>/`, and a scored row keeps
-its `eval/score.json` (delete it to re-score).
+its `eval/score.json` (delete it to re-score). Seeds may run as separate calls (`--seeds k`, one
+process or machine each); `--collect` then writes results.json / table.md from their scores.
 """
 
 from __future__ import annotations
@@ -51,7 +52,8 @@ LABELS = {"recon_only": "Reconstruction-only tokenizer", "task_guided": "Task-gu
           "task_guided_residual": "+ residual layers", "reward_refined": "+ reward-driven refinement"}
 METRICS = ("nds", "l2", "cr", "epdms", "reward")
 
-__all__ = ["LABELS", "METRICS", "ROWS", "markdown_table", "run_ablation", "seeded", "summarise"]
+__all__ = ["LABELS", "METRICS", "ROWS", "add_runtime", "collect_ablation", "markdown_table", "run_ablation", "seeded",
+           "summarise"]
 
 
 def seeded(cfg: TPSDriveConfig, seed: int) -> TPSDriveConfig:
@@ -187,15 +189,47 @@ def run_ablation(cfg: TPSDriveConfig, out: str | Path, seeds: tuple[int, ...] = 
         ts = time.perf_counter()
         per_seed[seed] = _one_seed(seeded(cfg, seed), dataroot, out / f"seed{seed}", progress)
         seed_runtime[seed] = add_runtime(out / f"seed{seed}", time.perf_counter() - ts)
+    return _write_results(cfg, out, seeds, per_seed, seed_runtime, time.perf_counter() - t0)
+
+
+def collect_ablation(cfg: TPSDriveConfig, out: str | Path, seeds: tuple[int, ...] = (0, 1, 2)) -> dict:
+    """results.json / table.md from the rows' cached scores alone (no training, no scoring).
+
+    For seeds run as separate calls (`--seeds k` per process or machine): each finished seed has
+    `DIR/seed<k>/<row>/eval/score.json` for the four rows; a missing one is an error naming it. `seed_runtime_s` comes from `DIR/seed<k>/runtime.json` where a call
+    recorded it.
+    """
+    t0 = time.perf_counter()
+    out = Path(out)
+    if not seeds:
+        raise ValueError("collect_ablation: no seeds")
+    per_seed, seed_runtime = {}, {}
+    for seed in seeds:
+        sd = out / f"seed{seed}"
+        per_seed[seed] = {}
+        for name in ROWS:
+            path = sd / name / "eval" / SCORE
+            if not path.is_file():
+                raise FileNotFoundError(f"{path}: row {name!r} of seed {seed} is not scored yet (expected its "
+                                        f"{SCORE} from `experiment ablation --seeds {seed}`)")
+            per_seed[seed][name] = json.loads(path.read_text())
+        if (sd / RUNTIME).is_file():
+            seed_runtime[seed] = float(json.loads((sd / RUNTIME).read_text())["total_s"])
+    return _write_results(cfg, out, seeds, per_seed, seed_runtime, time.perf_counter() - t0)
+
+
+def _write_results(cfg: TPSDriveConfig, out: Path, seeds: tuple[int, ...], per_seed: dict, seed_runtime: dict,
+                   runtime_s: float) -> dict:
     rows = [{"name": name, "seeds": list(seeds),
              **{m: summarise([per_seed[s][name][m] for s in seeds]) for m in METRICS}} for name in ROWS]
     n = per_seed[seeds[0]][ROWS[0]]["n_keyframes"]
     result = {"rows": rows, "n_val_keyframes": n, "cr_step_percent": 100.0 / n,
-              "runtime_s": time.perf_counter() - t0, "seed_runtime_s": {str(k): v for k, v in seed_runtime.items()},
+              "runtime_s": runtime_s, "seed_runtime_s": {str(k): v for k, v in seed_runtime.items()},
               "config": to_dict(cfg)}
+    out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(result, indent=1, default=float))
+    per = ", ".join(f"seed {k} {v:.0f} s" for k, v in seed_runtime.items()) or "not recorded"
     (out / "table.md").write_text(markdown_table(rows) + f"\nsynthetic val: {n} keyframes (one collision at one "
-                                  f"horizon moves its CR by {100.0 / n:.2f} %); runtime {result['runtime_s']:.0f} s this call; "
-                                  "per seed, over every call: " + ", ".join(f"seed {k} {v:.0f} s" for k, v in
-                                                                            seed_runtime.items()) + "\n")
+                                  f"horizon moves its CR by {100.0 / n:.2f} %); runtime {runtime_s:.0f} s this call; "
+                                  f"per seed, over every call: {per}\n")
     return result
