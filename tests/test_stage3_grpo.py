@@ -127,6 +127,53 @@ def test_scene_reward_terms_enter_stage3s_reward(world, cfg, sft_dir, tmp_path):
         train_grpo(c, samples, sft_dir, tmp_path / "no_reader", progress=False)
 
 
+def test_snapshot_reference_scores_the_stage2_policy_and_gives_the_policy_back(sft_dir):
+    """pi_ref from the snapshot of the trainable tensors is bit-equal to a full frozen copy of the Stage-2 model."""
+    import copy
+
+    from tpsdrive.rl.reference import SnapshotReference
+    from tpsdrive.rl.rollouts import world_logprobs
+    from tpsdrive.training.stage2_sft import freeze_unfed_parts
+    from tpsdrive.training.stage3_grpo import frozen_in_stage3
+
+    policy = TPSDriveModel.from_pretrained(sft_dir / "model", trainable=True)
+    freeze_unfed_parts(policy)
+    frozen_in_stage3(policy)
+    stage2 = copy.deepcopy(policy)
+    ref = SnapshotReference(policy)
+    # it holds the backbone's trainable tensors (LoRA, token-row deltas), not the planner or a second model
+    assert ref.names and all("lora_" in n or "trainable_tokens_delta" in n for n in ref.names)
+    assert ref.numel() < sum(p.numel() for p in policy.backbone.parameters()) / 10
+    with torch.no_grad():  # "training": every trainable tensor moves
+        for p in policy.parameters():
+            if p.requires_grad:
+                p.add_(0.05 * torch.randn_like(p))
+    params = list(policy.parameters())
+    trained = [p.detach().clone() for p in params]
+    vocab = policy.backbone.vocab
+    gen = torch.Generator().manual_seed(0)
+    seq = torch.randint(0, vocab.bev_start, (2, 24), generator=gen)
+    codes = torch.randint(0, vocab.num_codes, (2, 6), generator=gen)
+    world = torch.arange(10, 16).expand(2, -1)
+    seq[:, 10:16] = codes + vocab.bev_start
+    args = (seq, torch.ones_like(seq), world, codes, 1.0)
+    want, _ = world_logprobs(stage2, *args)
+    with ref.swapped_in():
+        got, _ = world_logprobs(policy, *args)
+    assert torch.equal(got, want)
+    # afterwards: the same parameter objects, holding the trained values, differentiable again
+    assert all(p is q for p, q in zip(policy.parameters(), params))
+    assert all(torch.equal(p, t) for p, t in zip(params, trained))
+    logp, _ = world_logprobs(policy, *args)
+    assert not torch.equal(logp, want)
+    logp.sum().backward()
+    assert all(p.grad is not None for n, p in policy.backbone.named_parameters() if n in ref.names)
+    with pytest.raises(RuntimeError, match="inside"):  # an error inside gives the trained values back too
+        with ref.swapped_in():
+            raise RuntimeError("inside")
+    assert all(torch.equal(p, t) for p, t in zip(params, trained))
+
+
 def test_stage3_config_errors_name_the_value():
     for override, fragment in (("stage3.group_size=1", "group_size=1"), ("stage3.steps=3", "multiples of inner_epochs"),
                                ("stage3.planner_scheduler=euler", "planner_scheduler='euler'"),

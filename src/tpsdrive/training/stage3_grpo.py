@@ -26,8 +26,9 @@ denoising loss on the rollouts' own trajectories) and f_i the rollout's conditio
 current policy's teacher-forced pass (detached unless stage2.model.detach_planner_condition is
 False). The world objective trains what Stage 2 trained in the backbone (LoRA, the new token
 rows); the residual heads take no part in a rollout's likelihood and are frozen here; the
-planner trains through its two terms. The reference is a frozen copy of the Stage-2 model held
-outside the module (not optimised, not checkpointed: it is rebuilt from `--sft`).
+planner trains through its two terms. The reference is the policy's backbone with its trainable
+tensors at the values the module was built with, the Stage-2 ones (rl/reference.py: a snapshot of
+those tensors, not a second model; not optimised, not checkpointed: it is rebuilt from `--sft`).
 
 Rollout randomness: round j samples from a generator seeded by (seed, j), so a run resumed at a
 round boundary (checkpoints fall there: save_every is a multiple of mu) repeats its rollouts.
@@ -40,7 +41,6 @@ run config's tokenizer / detector / head dirs, so `TPSDrive.from_pretrained(<out
 
 from __future__ import annotations
 
-import copy
 import json
 from pathlib import Path
 
@@ -53,6 +53,7 @@ from ..data.datasets import INDEX
 from ..data.sft_dataset import SFTSamples
 from ..planner import OUT_LOSS as PLANNER_LOSS
 from ..rl.objective import clipped_ratio_loss, group_advantages, k3_kl, reward_weights
+from ..rl.reference import SnapshotReference
 from ..rl.scene_rewards import SceneRewards, full_reward
 from ..rl.rollouts import generate_rollouts, world_logprobs
 from ..vlm.decoding import DecodingConfig
@@ -108,9 +109,11 @@ def frozen_in_stage3(model: TPSDriveModel) -> list[str]:
 class GRPOModule(nn.Module):
     """The Stage-3 objective as a module for the shared loop: forward(prompt batch) -> {loss, logs}."""
 
-    def __init__(self, model: TPSDriveModel, reference: TPSDriveModel, cfg: TPSDriveConfig,
+    def __init__(self, model: TPSDriveModel, cfg: TPSDriveConfig,
                  tokens: list[str] | None = None, scene: SceneRewards | None = None) -> None:
-        """tokens / scene: the prompts' sample tokens (by dataset index) and their SceneRewards, needed
+        """model: the Stage-2 policy, frozen where Stage 3 does not train it; pi_ref is its state now.
+
+        tokens / scene: the prompts' sample tokens (by dataset index) and their SceneRewards, needed
         when the reward's collision / drivable / pdm weights are on (rl/scene_rewards.py)."""
         super().__init__()
         if cfg.stage3.reward.uses_scene() and (tokens is None or scene is None):
@@ -118,7 +121,7 @@ class GRPOModule(nn.Module):
                               "(train_grpo builds them from the training reader)")
         self.tokens, self.scene = tokens, scene
         self.model = model
-        self._reference = [reference.eval().requires_grad_(False)]  # a list: not a submodule
+        self.reference = SnapshotReference(model)  # a plain attribute: not a submodule, not checkpointed
         self.s3 = cfg.stage3
         self.seed = cfg.stage3.seed
         self.decoder = model.decoder()
@@ -126,10 +129,6 @@ class GRPOModule(nn.Module):
                                        max_scene_tokens=self.s3.max_scene_tokens)
         self.register_buffer("calls", torch.zeros((), dtype=torch.long))  # forward calls so far (restored on resume)
         self._round: dict | None = None
-
-    @property
-    def reference(self) -> TPSDriveModel:
-        return self._reference[0]
 
     # -- a round's rollouts ----------------------------------------------------------------------
 
@@ -149,7 +148,8 @@ class GRPOModule(nn.Module):
         args = (ro.sequences, ro.attention_mask, ro.world_positions, ro.world_codes, s3.temperature,
                 ro.pixel_values, ro.image_grid_thw)
         logp_old, _ = world_logprobs(self.model, *args)
-        logp_ref, _ = world_logprobs(self.reference, *args)
+        with self.reference.swapped_in():
+            logp_ref, _ = world_logprobs(self.model, *args)
         return {"ro": ro, "reward": total, "terms": terms, "adv": adv,
                 "weights": reward_weights(adv, s3.planner_beta), "logp_old": logp_old, "logp_ref": logp_ref,
                 "gt": batch[TRAJECTORY].repeat_interleave(g, 0), "valid": batch[TRAJECTORY_VALID].repeat_interleave(g, 0)}
@@ -212,7 +212,6 @@ def train_grpo(cfg: TPSDriveConfig, data, sft_dir: str | Path, out: str | Path, 
     if s3.max_prompts:
         samples = samples.subset(prompt_subset(len(samples), s3))
     policy = TPSDriveModel.from_pretrained(sft_dir / MODEL_DIR, trainable=True)
-    reference = copy.deepcopy(policy)
     if policy.config.prompt.cameras and image_reader is None:
         raise ConfigError("the Stage-2 model reads cameras: pass the reader (image_reader)")
     freeze_unfed_parts(policy)
@@ -224,7 +223,7 @@ def train_grpo(cfg: TPSDriveConfig, data, sft_dir: str | Path, out: str | Path, 
                               "(its PDM scenes), not ready SFTSamples")
         scene = SceneRewards.from_reader(data)
         tokens = list(samples.tokens)
-    module = GRPOModule(policy, reference, cfg, tokens, scene)
+    module = GRPOModule(policy, cfg, tokens, scene)
     dataset = PromptDataset(samples, policy.builder, image_reader if policy.config.prompt.cameras else None)
     run_config = {"stage": "grpo", "sft_dir": str(sft_dir.resolve()), "samples": len(samples),
                   "stage3": to_dict(s3), "data": rc2.get("data"), "bev": rc2.get("bev")}
