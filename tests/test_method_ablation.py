@@ -13,8 +13,9 @@ import pytest
 import torch
 
 from tpsdrive.config import load_config
-from tpsdrive.experiments.method_ablation import (METRICS, ROWS, add_runtime, collect_ablation, markdown_table, seeded,
-                                                  summarise)
+from tpsdrive.config import ConfigError
+from tpsdrive.experiments.method_ablation import (METRICS, ROWS, SCENE_ROW, add_runtime, collect_ablation, markdown_table,
+                                                  parse_scene_terms, seeded, summarise)
 
 
 def test_seeded_sets_every_training_seed_and_nothing_else():
@@ -55,9 +56,31 @@ def test_collect_summarises_the_seeds_scored_rows_and_names_a_missing_one(tmp_pa
     assert res["rows"][2]["l2"] == {"mean": 7.0, "std": 5.0, "per_seed": [2.0, 12.0]}
     assert res["n_val_keyframes"] == 1040 and res["seed_runtime_s"] == {"1": 300.0}
     assert json.loads((tmp_path / "results.json").read_text())["rows"] == res["rows"]
+    # the scene-terms row: collected (and required) only when asked for, labelled with its weights
+    with pytest.raises(FileNotFoundError, match=f"seed0/{SCENE_ROW}/eval/score.json"):
+        collect_ablation(cfg, tmp_path, seeds=(0, 1), scene_terms={"collision": 5.0})
+    for seed in (0, 1):
+        d = tmp_path / f"seed{seed}" / SCENE_ROW / "eval"
+        d.mkdir(parents=True)
+        (d / "score.json").write_text(json.dumps({**{m: float(seed) for m in METRICS}, "n_keyframes": 1040}))
+    res = collect_ablation(cfg, tmp_path, seeds=(0, 1), scene_terms={"collision": 5.0, "drivable": 2.5})
+    assert [r["name"] for r in res["rows"]] == [*ROWS, SCENE_ROW]
+    assert res["rows"][-1]["scene_terms"] == {"collision": 5.0, "drivable": 2.5}
+    assert res["rows"][-1]["l2"]["per_seed"] == [0.0, 1.0]
+    assert "scene reward terms on (collision 5, drivable 2.5)" in (tmp_path / "table.md").read_text()
     (tmp_path / "seed1" / "reward_refined" / "eval" / "score.json").unlink()
     with pytest.raises(FileNotFoundError, match="seed1/reward_refined/eval/score.json"):
         collect_ablation(cfg, tmp_path, seeds=(0, 1))
+
+
+def test_scene_terms_parse_and_name_a_bad_item():
+    assert parse_scene_terms(["collision=5", "drivable=0.5"]) == {"collision": 5.0, "drivable": 0.5}
+    for items, fragment in ((["colision=5"], "'colision=5'.*one of collision, drivable, pdm"),
+                            (["collision"], "TERM=WEIGHT"), (["pdm=x"], "weight 'x' is not a number"),
+                            (["drivable=-1"], ">= 0"), (["drivable=nan"], ">= 0"),
+                            (["collision=0", "pdm=0"], "at least one")):
+        with pytest.raises(ConfigError, match=fragment):
+            parse_scene_terms(items)
 
 
 @pytest.mark.slow
@@ -74,9 +97,9 @@ def test_ablation_end_to_end_on_a_tiny_setup(tmp_path):
              "stage3.group_size=2", "stage3.max_scene_tokens=120", "data.n_scenes=5"]
     sets = [a for o in TINY + [m for m in MODEL if "num_residual_levels" not in m] + steps for a in ("--set", o)]
     assert main(["experiment", "ablation", "--config", "configs/demo.yaml", "--out", str(tmp_path),
-                 "--seeds", "0", "1", *sets]) == 0
+                 "--seeds", "0", "1", "--scene-terms", "collision=1", "drivable=1", *sets]) == 0
     res = json.loads((tmp_path / "results.json").read_text())
-    assert [r["name"] for r in res["rows"]] == list(ROWS)
+    assert [r["name"] for r in res["rows"]] == [*ROWS, SCENE_ROW]
     for r in res["rows"]:
         assert r["seeds"] == [0, 1]
         for m in METRICS:
@@ -86,6 +109,12 @@ def test_ablation_end_to_end_on_a_tiny_setup(tmp_path):
     # rows 3 and 4 share the residual tokenizer and its SFT: row 4 starts from row 3's model
     rc = json.loads((tmp_path / "seed0" / "reward_refined" / "run_config.json").read_text())
     assert rc["sft_dir"] == str((tmp_path / "seed0" / "task_guided_residual" / "stage2").resolve())
+    # the scene-terms row: the same SFT model, the same Stage 3 but for the reward's scene weights
+    rs = json.loads((tmp_path / "seed0" / SCENE_ROW / "run_config.json").read_text())
+    assert rs["sft_dir"] == rc["sft_dir"]
+    assert (rs["stage3"]["reward"]["collision"], rs["stage3"]["reward"]["drivable"]) == (1.0, 1.0)
+    assert {k: v for k, v in rs["stage3"].items() if k != "reward"} == {k: v for k, v in rc["stage3"].items()
+                                                                        if k != "reward"}
     # a primary-only tokenizer gives a world model without residual heads
     wm = json.loads((tmp_path / "seed0" / "recon_only" / "stage2" / "model" / "world_model.json").read_text())
     assert wm["config"]["num_residual_levels"] == 0

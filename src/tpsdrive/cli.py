@@ -96,11 +96,12 @@ def _cmd_experiment(args) -> int:
 
 
 def _cmd_ablation(args) -> int:
-    from .experiments.method_ablation import collect_ablation, run_ablation
+    from .experiments.method_ablation import collect_ablation, parse_scene_terms, run_ablation
 
     cfg = load_config(args.config, args.set)
+    scene_terms = parse_scene_terms(args.scene_terms) if args.scene_terms else None
     run = collect_ablation if args.collect else run_ablation
-    res = run(cfg, Path(args.out), seeds=tuple(args.seeds))
+    res = run(cfg, Path(args.out), seeds=tuple(args.seeds), scene_terms=scene_terms)
     print(f"wrote {args.out}/results.json and table.md ({res['runtime_s']:.0f} s)")
     return 0
 
@@ -242,6 +243,9 @@ def build_parser() -> argparse.ArgumentParser:
     ab.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ab.add_argument("--collect", action="store_true",
                     help="only write results.json / table.md from the seeds' scored rows (seeds run as separate calls)")
+    ab.add_argument("--scene-terms", nargs="+", default=None, metavar="TERM=WEIGHT",
+                    help="add the row reward_refined_scene_terms: Stage 3 with these reward weights on "
+                         "(collision, drivable, pdm), e.g. --scene-terms collision=5 drivable=5")
     common(ab)
     ab.set_defaults(func=_cmd_ablation)
     s3 = esub.add_parser("stage3", help="Stage 3 vs the Stage-2 checkpoint it starts from, over Stage-3 seeds")

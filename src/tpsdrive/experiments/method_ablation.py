@@ -9,6 +9,12 @@ Rows (the paper's variant without ego status; same data and budget for every row
     task_guided_residual   + the L - 1 residual codebooks (primary frozen) -> SFT
     reward_refined         task_guided_residual's SFT model + Stage 3 (GRPO)
 
+and, with `--scene-terms collision=W drivable=W [pdm=W]`, an extra row (the issue's optional one):
+
+    reward_refined_scene_terms   the same Stage 3 from the same SFT model, its reward with those
+                                 scene terms on (rl/scene_rewards.py); scored like every row, its
+                                 "reward" column with the default reward of the other rows
+
 Checkpoints are shared where rows share them: per seed one Stage-0 head, one task-guided
 primary (rows 2-4), one residual tokenizer and its SFT (rows 3-4). A primary-phase tokenizer
 has one trained level, so rows 1-2 train the world model without residual heads. Each
@@ -45,15 +51,18 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import Stage1Config, TPSDriveConfig, to_dict
+from ..config import ConfigError, Stage1Config, TPSDriveConfig, to_dict
 
 ROWS = ("recon_only", "task_guided", "task_guided_residual", "reward_refined")
+SCENE_ROW = "reward_refined_scene_terms"
+SCENE_TERMS = ("collision", "drivable", "pdm")
 LABELS = {"recon_only": "Reconstruction-only tokenizer", "task_guided": "Task-guided primary tokenizer",
-          "task_guided_residual": "+ residual layers", "reward_refined": "+ reward-driven refinement"}
+          "task_guided_residual": "+ residual layers", "reward_refined": "+ reward-driven refinement",
+          SCENE_ROW: "+ reward-driven refinement, scene reward terms on"}
 METRICS = ("nds", "l2", "cr", "epdms", "reward")
 
-__all__ = ["LABELS", "METRICS", "ROWS", "add_runtime", "collect_ablation", "markdown_table", "run_ablation", "seeded",
-           "summarise"]
+__all__ = ["LABELS", "METRICS", "ROWS", "SCENE_ROW", "add_runtime", "collect_ablation", "markdown_table",
+           "parse_scene_terms", "run_ablation", "seeded", "summarise"]
 
 
 def seeded(cfg: TPSDriveConfig, seed: int) -> TPSDriveConfig:
@@ -73,6 +82,29 @@ def _no_ego(cfg: TPSDriveConfig, residual_levels: int) -> TPSDriveConfig:
     return r(cfg, stage2=r(cfg.stage2, model=model))
 
 
+def parse_scene_terms(items: list[str]) -> dict[str, float]:
+    """`["collision=5", "drivable=5"]` -> {"collision": 5.0, "drivable": 5.0}: the extra row's scene weights."""
+    weights = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in SCENE_TERMS:
+            raise ConfigError(f"--scene-terms {item!r}: expected TERM=WEIGHT with TERM one of {', '.join(SCENE_TERMS)}")
+        try:
+            w = float(value)
+        except ValueError:
+            raise ConfigError(f"--scene-terms {item!r}: the weight {value!r} is not a number") from None
+        if not (np.isfinite(w) and w >= 0):
+            raise ConfigError(f"--scene-terms {item!r}: the weight must be a finite number >= 0")
+        weights[key] = w
+    if not any(weights.values()):
+        raise ConfigError(f"--scene-terms {' '.join(items)!r}: at least one of {', '.join(SCENE_TERMS)} must be > 0")
+    return weights
+
+
+def _rows(scene_terms: dict | None) -> tuple[str, ...]:
+    return ROWS + (SCENE_ROW,) if scene_terms else ROWS
+
+
 def summarise(per_seed: list[float]) -> dict:
     """{"mean", "std" (population), "per_seed"} of one metric over the seeds."""
     a = np.asarray(per_seed, dtype=float)
@@ -85,7 +117,10 @@ def markdown_table(rows: list[dict]) -> str:
     for row in rows:
         cells = [f"{row[m]['mean']:.3f} ± {row[m]['std']:.3f}" if m != "cr" else
                  f"{row[m]['mean']:.2f} ± {row[m]['std']:.2f}" for m in METRICS]
-        lines.append(f"| {LABELS[row['name']]} | {len(row['seeds'])} | " + " | ".join(cells) + " |")
+        label = LABELS[row["name"]]
+        if row.get("scene_terms"):
+            label += " (" + ", ".join(f"{k} {w:g}" for k, w in row["scene_terms"].items()) + ")"
+        lines.append(f"| {label} | {len(row['seeds'])} | " + " | ".join(cells) + " |")
     lines.append("")
     lines.append("Per seed: " + "; ".join(
         f"{row['name']}: " + ", ".join(f"{m} {row[m]['per_seed']}" for m in METRICS) for row in rows))
@@ -125,8 +160,9 @@ def _score(planner, val, out: Path, reward_config) -> dict:
             "reward": r["reward_mean"], "n_keyframes": r["n_keyframes"]}
 
 
-def _one_seed(cfg: TPSDriveConfig, dataroot: Path, out: Path, progress: bool) -> dict[str, dict]:
-    """The four rows of one seed (module docstring); returns {row: metrics}."""
+def _one_seed(cfg: TPSDriveConfig, dataroot: Path, out: Path, progress: bool,
+              scene_terms: dict[str, float] | None = None) -> dict[str, dict]:
+    """The four rows of one seed, five with `scene_terms` (module docstring); returns {row: metrics}."""
     from ..data.datasets import BEVFrames, make_reader
     from ..training.stage0_detector import train_detector
     from ..training.stage1_tokenizer import train_tokenizer
@@ -167,12 +203,18 @@ def _one_seed(cfg: TPSDriveConfig, dataroot: Path, out: Path, progress: bool) ->
         if name == "task_guided_residual":
             train_grpo(rcfg, train_reader, out / name / "stage2", out / "reward_refined", progress=progress)
             scores["reward_refined"] = score(out / "reward_refined", out / "reward_refined" / "eval")
+            if scene_terms:
+                s3 = rcfg.stage3
+                scfg = dataclasses.replace(rcfg, stage3=dataclasses.replace(
+                    s3, reward=dataclasses.replace(s3.reward, **scene_terms)))
+                train_grpo(scfg, train_reader, out / name / "stage2", out / SCENE_ROW, progress=progress)
+                scores[SCENE_ROW] = score(out / SCENE_ROW, out / SCENE_ROW / "eval")
     return scores
 
 
 def run_ablation(cfg: TPSDriveConfig, out: str | Path, seeds: tuple[int, ...] = (0, 1, 2),
-                 progress: bool = True) -> dict:
-    """Train and score the four rows for every seed; writes results.json and table.md (module docstring)."""
+                 progress: bool = True, scene_terms: dict[str, float] | None = None) -> dict:
+    """Train and score the four rows (+ the scene-terms row) for every seed; writes results.json and table.md."""
     from ..data.world.ensure import ensure_world
 
     t0 = time.perf_counter()
@@ -187,16 +229,18 @@ def run_ablation(cfg: TPSDriveConfig, out: str | Path, seeds: tuple[int, ...] = 
     for seed in seeds:
         print(f"[ablation] seed {seed}")
         ts = time.perf_counter()
-        per_seed[seed] = _one_seed(seeded(cfg, seed), dataroot, out / f"seed{seed}", progress)
+        per_seed[seed] = _one_seed(seeded(cfg, seed), dataroot, out / f"seed{seed}", progress, scene_terms)
         seed_runtime[seed] = add_runtime(out / f"seed{seed}", time.perf_counter() - ts)
-    return _write_results(cfg, out, seeds, per_seed, seed_runtime, time.perf_counter() - t0)
+    return _write_results(cfg, out, seeds, per_seed, seed_runtime, time.perf_counter() - t0, scene_terms)
 
 
-def collect_ablation(cfg: TPSDriveConfig, out: str | Path, seeds: tuple[int, ...] = (0, 1, 2)) -> dict:
+def collect_ablation(cfg: TPSDriveConfig, out: str | Path, seeds: tuple[int, ...] = (0, 1, 2),
+                     scene_terms: dict[str, float] | None = None) -> dict:
     """results.json / table.md from the rows' cached scores alone (no training, no scoring).
 
     For seeds run as separate calls (`--seeds k` per process or machine): each finished seed has
-    `DIR/seed<k>/<row>/eval/score.json` for the four rows; a missing one is an error naming it. `seed_runtime_s` comes from `DIR/seed<k>/runtime.json` where a call
+    `DIR/seed<k>/<row>/eval/score.json` for the four rows (five with `scene_terms`); a missing one
+    is an error naming it. `seed_runtime_s` comes from `DIR/seed<k>/runtime.json` where a call
     recorded it.
     """
     t0 = time.perf_counter()
@@ -207,7 +251,7 @@ def collect_ablation(cfg: TPSDriveConfig, out: str | Path, seeds: tuple[int, ...
     for seed in seeds:
         sd = out / f"seed{seed}"
         per_seed[seed] = {}
-        for name in ROWS:
+        for name in _rows(scene_terms):
             path = sd / name / "eval" / SCORE
             if not path.is_file():
                 raise FileNotFoundError(f"{path}: row {name!r} of seed {seed} is not scored yet (expected its "
@@ -215,13 +259,15 @@ def collect_ablation(cfg: TPSDriveConfig, out: str | Path, seeds: tuple[int, ...
             per_seed[seed][name] = json.loads(path.read_text())
         if (sd / RUNTIME).is_file():
             seed_runtime[seed] = float(json.loads((sd / RUNTIME).read_text())["total_s"])
-    return _write_results(cfg, out, seeds, per_seed, seed_runtime, time.perf_counter() - t0)
+    return _write_results(cfg, out, seeds, per_seed, seed_runtime, time.perf_counter() - t0, scene_terms)
 
 
 def _write_results(cfg: TPSDriveConfig, out: Path, seeds: tuple[int, ...], per_seed: dict, seed_runtime: dict,
-                   runtime_s: float) -> dict:
+                   runtime_s: float, scene_terms: dict[str, float] | None = None) -> dict:
     rows = [{"name": name, "seeds": list(seeds),
-             **{m: summarise([per_seed[s][name][m] for s in seeds]) for m in METRICS}} for name in ROWS]
+             **{m: summarise([per_seed[s][name][m] for s in seeds]) for m in METRICS}} for name in _rows(scene_terms)]
+    if scene_terms:
+        rows[-1]["scene_terms"] = dict(scene_terms)
     n = per_seed[seeds[0]][ROWS[0]]["n_keyframes"]
     result = {"rows": rows, "n_val_keyframes": n, "cr_step_percent": 100.0 / n,
               "runtime_s": runtime_s, "seed_runtime_s": {str(k): v for k, v in seed_runtime.items()},
