@@ -85,8 +85,9 @@ def test_two_step_grpo_run_trains_the_policy_and_freezes_the_rest(world, sft_dir
     assert first["kl"] == pytest.approx(0.0, abs=1e-6)  # the policy starts at the reference
     assert second["reward_mean"] == first["reward_mean"]  # mu = 2: the same rollouts in both steps
     assert second["ratio_mean"] != first["ratio_mean"]  # after one update the ratio moved
-    rc = json.loads((out / "run_config.json").read_text())
-    assert rc["tokenizer_dir"] == json.loads((sft_dir / "run_config.json").read_text())["tokenizer_dir"]
+    rc, rc2 = (json.loads((d / "run_config.json").read_text()) for d in (out, sft_dir))
+    assert rc["tokenizer_dir"] == rc2["tokenizer_dir"]
+    assert rc2["dataroot_read"] == str(Path(world.dataroot).resolve())  # what `experiment stage3` falls back on
 
 
 def test_resume_at_a_round_boundary_reproduces_the_run(world, cfg, sft_dir, tmp_path):
@@ -196,7 +197,7 @@ def test_stage3_seeds_experiment_scores_stage2_once_and_every_seed(world, sft_di
         head = CenterPointHead(cfg.detector)
         save_pretrained(head, head.config, stage0)
     out = tmp_path / "s3seeds"
-    args = ["experiment", "stage3", "--sft", str(sft_dir), "--out", str(out), "--dataroot", world.dataroot,
+    args = ["experiment", "stage3", "--sft", str(sft_dir), "--out", str(out),  # no --dataroot: the SFT run's
             "--seeds", "0", "1", *sets(TINY + MODEL + STEPS + GRPO)]
     assert main(args) == 0
     res = json.loads((out / "results.json").read_text())

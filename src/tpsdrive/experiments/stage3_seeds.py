@@ -62,7 +62,7 @@ def run_stage3_seeds(cfg: TPSDriveConfig, sft_dir: str | Path, out: str | Path, 
                      dataroot: str | Path | None = None, progress: bool = True) -> dict:
     """Score the Stage-2 checkpoint, train + score Stage 3 per seed; writes results.json and table.md."""
     from ..data.datasets import make_reader
-    from ..training.stage2_sft import RUN_CONFIG
+    from ..training.stage2_sft import DATAROOT_READ, RUN_CONFIG
     from ..training.stage3_grpo import train_grpo
     from ..vlm.inference import TPSDrive
 
@@ -72,7 +72,8 @@ def run_stage3_seeds(cfg: TPSDriveConfig, sft_dir: str | Path, out: str | Path, 
         raise ValueError("run_stage3_seeds: no seeds")
     if not (sft_dir / RUN_CONFIG).is_file():
         raise FileNotFoundError(f"{sft_dir}: no Stage-2 run ({sft_dir / RUN_CONFIG} is missing)")
-    root = dataroot or cfg.data.dataroot or json.loads((sft_dir / RUN_CONFIG).read_text())["data"]["dataroot"]
+    rc2 = json.loads((sft_dir / RUN_CONFIG).read_text())
+    root = dataroot or cfg.data.dataroot or rc2.get(DATAROOT_READ) or rc2["data"]["dataroot"]
     if not root:
         raise ConfigError(f"{sft_dir}: its run names no dataroot; pass --dataroot (or set data.dataroot)")
     train_reader = make_reader(cfg, root, cfg.data.train_split)

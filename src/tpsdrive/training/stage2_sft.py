@@ -44,6 +44,7 @@ from .stage1_tokenizer import TOKENIZER_DIR, _state_hash
 MODEL_DIR = "model"
 CACHE_DIR = "sft_cache"
 RUN_CONFIG = "run_config.json"
+DATAROOT_READ = "dataroot_read"  # run_config.json: the resolved dataroot of the training reader
 
 
 def resolve_tokenizer_dir(directory: str | Path) -> Path:
@@ -147,7 +148,8 @@ def train_sft(cfg: TPSDriveConfig, data, tokenizer_dir: str | Path, out: str | P
             if not Path(d).is_dir():
                 raise FileNotFoundError(f"{key}={d}: no such directory (a saved detection head was expected)")
             run_config[key] = str(Path(d).resolve())
-    _write_run_config(out, run_config, tokenizer_dir)
+    read = None if isinstance(data, SFTSamples) else str(Path(data.dataroot).resolve())
+    _write_run_config(out, run_config, tokenizer_dir, read)
     # -- train ---------------------------------------------------------------------------------
     log = ScalarLog(out)
     try:
@@ -159,10 +161,14 @@ def train_sft(cfg: TPSDriveConfig, data, tokenizer_dir: str | Path, out: str | P
     return model.eval()
 
 
-def _write_run_config(out: Path, run_config: dict, tokenizer_dir: Path) -> None:
+def _write_run_config(out: Path, run_config: dict, tokenizer_dir: Path, dataroot_read: str | None) -> None:
+    """run_config.json: the run config plus where it came from (the tokenizer; the dataroot the reader read,
+    which data.dataroot leaves empty when a caller such as the demo passes it; not part of the resume check)."""
     from accelerate import PartialState
 
     if PartialState().is_main_process:
         out.mkdir(parents=True, exist_ok=True)
         doc = {"tokenizer_dir": str(tokenizer_dir.resolve()), **run_config}
+        if dataroot_read is not None:
+            doc[DATAROOT_READ] = dataroot_read
         (out / RUN_CONFIG).write_text(json.dumps(doc, indent=1))
