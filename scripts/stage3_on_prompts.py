@@ -20,6 +20,7 @@ import torch
 from tpsdrive.config import Stage3Config, build
 from tpsdrive.data.sft_dataset import SFTSamples
 from tpsdrive.rl.rewards import reward
+from tpsdrive.training.stage2_sft import DATAROOT_READ
 from tpsdrive.training.stage3_grpo import prompt_subset
 from tpsdrive.vlm.inference import TPSDrive
 
@@ -40,9 +41,10 @@ for line in (stage3 / "scalars.jsonl").read_text().splitlines():
         print(f"{(d['step'] - 1) // s3.inner_epochs:5d}  {d['reward_mean']:21.3f}  {d['r_l2']:5.3f}  "
               f"{d['kl']:.4f} {d['clip_fraction']:.3f}")
 
-dataroot = sys.argv[3] if len(sys.argv) > 3 else rc3["data"]["dataroot"]
+rc2 = json.loads((stage2 / "run_config.json").read_text())
+dataroot = sys.argv[3] if len(sys.argv) > 3 else rc2.get(DATAROOT_READ) or rc3["data"]["dataroot"]
 if not dataroot:
-    sys.exit(f"{stage3}: its run names no dataroot (the demo's default <out>/data); pass it as the third argument")
+    sys.exit(f"{stage2}: its run names no dataroot; pass it as the third argument")
 gt = torch.from_numpy(samples.trajectory[idx]).float()
 valid = torch.from_numpy(samples.trajectory_valid[idx])
 for name, run in (("Stage 2", stage2), ("Stage 3", stage3)):

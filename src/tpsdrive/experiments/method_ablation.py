@@ -52,6 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import ConfigError, Stage1Config, TPSDriveConfig, to_dict
+from ..rl.rewards import RewardConfig
 
 ROWS = ("recon_only", "task_guided", "task_guided_residual", "reward_refined")
 SCENE_ROW = "reward_refined_scene_terms"
@@ -90,12 +91,13 @@ def parse_scene_terms(items: list[str]) -> dict[str, float]:
         if not sep or key not in SCENE_TERMS:
             raise ConfigError(f"--scene-terms {item!r}: expected TERM=WEIGHT with TERM one of {', '.join(SCENE_TERMS)}")
         try:
-            w = float(value)
+            weights[key] = float(value)
         except ValueError:
             raise ConfigError(f"--scene-terms {item!r}: the weight {value!r} is not a number") from None
-        if not (np.isfinite(w) and w >= 0):
-            raise ConfigError(f"--scene-terms {item!r}: the weight must be a finite number >= 0")
-        weights[key] = w
+    try:  # RewardConfig checks each weight (finite, >= 0)
+        RewardConfig(**weights)
+    except ValueError as e:
+        raise ConfigError(f"--scene-terms {' '.join(items)!r}: {e}") from None
     if not any(weights.values()):
         raise ConfigError(f"--scene-terms {' '.join(items)!r}: at least one of {', '.join(SCENE_TERMS)} must be > 0")
     return weights
