@@ -459,3 +459,85 @@ def test_ego_token_lets_one_condition_plan_many_speeds():
     err = mean_l2(out, traj)
     spread_of_targets = mean_l2(traj, traj.mean(0, keepdim=True).expand_as(traj))  # the best plan blind to speed
     assert float(err.mean()) < 0.25 * float(spread_of_targets.mean()), (err, spread_of_targets)
+
+
+# --- the memory layout (cells and segments), world pooling, the ego-status prior ---------------------
+GRID = (4, 4)  # 16 world cells at the head of f_t
+
+
+def layout_inputs(b: int = 2, scene: int = 3, action: int = 2, seed: int = 0):
+    """f_t = [16 world cells, `scene` scene states, `action` action states] (b, S, COND_DIM), mask, segments."""
+    from tpsdrive.planner import SEGMENT_ACTION, SEGMENT_SCENE, SEGMENT_WORLD
+
+    n = GRID[0] * GRID[1]
+    cond = torch.randn(b, n + scene + action, COND_DIM, generator=torch.Generator().manual_seed(seed))
+    mask = torch.ones(b, n + scene + action, dtype=torch.bool)
+    segments = torch.tensor([SEGMENT_WORLD] * n + [SEGMENT_SCENE] * scene + [SEGMENT_ACTION] * action).expand(b, -1)
+    return cond, mask, segments
+
+
+@pytest.mark.parametrize("pool", [1, 2])
+def test_permuting_world_states_changes_the_plan(pool):
+    """With the layout, the planner knows which cell a state is from: the same states in another order
+    plan differently; without it (the paper's unordered set) the order cannot matter."""
+    cond, mask, seg = layout_inputs()
+    noise = torch.randn(2, T, 4, generator=torch.Generator().manual_seed(1))
+    perm = torch.cat([torch.randperm(16, generator=torch.Generator().manual_seed(2)), torch.arange(16, 21)])
+    aware = fitted_planner(grid=GRID, world_pool=pool)
+    a, b = (aware.sample(c, mask, noise=noise, segments=seg) for c in (cond, cond[:, perm]))
+    assert (a - b).abs().max() > 1e-4
+    blind = fitted_planner()
+    a, b = (blind.sample(c, mask, noise=noise) for c in (cond, cond[:, perm]))
+    torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+    memory, m = aware.denoiser.encode_condition(cond, mask, seg)
+    assert memory.shape[1] == 16 // pool ** 2 + 5 and m.shape == memory.shape[:2]
+
+
+def test_segments_tell_scene_from_action_and_are_required():
+    cond, mask, seg = layout_inputs()
+    planner = fitted_planner(grid=GRID)
+    noise = torch.randn(2, T, 4, generator=torch.Generator().manual_seed(1))
+    swapped = seg.clone()
+    swapped[:, 16:] = seg[:, 16:].flip(1)  # the same states, scene and action labels exchanged
+    assert (planner.sample(cond, mask, noise=noise, segments=seg)
+            - planner.sample(cond, mask, noise=noise, segments=swapped)).abs().max() > 1e-5
+    with pytest.raises(ValueError, match="pass segments"):
+        planner.sample(cond, mask, noise=noise)
+    bad = seg.clone()
+    bad[:, 3] = 1  # a scene label among the world cells
+    with pytest.raises(ValueError, match="first 16 rows of f_t must be the world cells"):
+        planner.sample(cond, mask, noise=noise, segments=bad)
+    with pytest.raises(ValueError, match="must divide both sides"):
+        tiny_config(grid=(5, 5), world_pool=2)
+
+
+def test_cv_yaw_rate_prior_is_the_baseline_and_the_planner_denoises_the_residual_to_it():
+    import numpy as np
+
+    from tpsdrive.eval.baselines import constant_velocity_yaw_rate_batch
+    from tpsdrive.planner.prior import cv_yaw_rate_prior, from_residual, to_residual
+
+    ego = torch.tensor([[8.0, 0.2, 0.5, 0.0, 0.15], [3.0, 0.0, -1.0, 0.0, -0.4], [0.0, 0.0, 0.0, 0.0, 0.0]])
+    prior = cv_yaw_rate_prior(ego, T)  # (3, 8, 3)
+    want = constant_velocity_yaw_rate_batch(ego[:, :2].double().numpy(), ego[:, 4].double().numpy(), steps=T)
+    np.testing.assert_allclose(prior[..., :2].numpy(), want, atol=1e-5)
+    torch.testing.assert_close(prior[:, :, 2], ego[:, 4:5] * 0.5 * torch.arange(1, T + 1))
+    poses = arcs(torch.tensor([5.0, 6.0, 1.0]), torch.tensor([3.0, -3.0, 0.1]))  # headings past +-pi
+    torch.testing.assert_close(from_residual(to_residual(poses, prior), prior)[..., :2], poses[..., :2])
+    torch.testing.assert_close(torch.cos(from_residual(to_residual(poses, prior), prior)[..., 2]), torch.cos(poses[..., 2]))
+    # the prior planner = the same network denoising residuals (normaliser fitted on them), plus the prior
+    torch.manual_seed(0)
+    with_prior = DiffusionPlanner(tiny_config(ego_dim=5, prior="cv_yaw_rate")).fit_normalizer(poses, ego=ego)
+    plain = DiffusionPlanner(tiny_config(ego_dim=5)).fit_normalizer(to_residual(poses, prior), ego=ego)
+    plain.load_state_dict(with_prior.state_dict())
+    torch.testing.assert_close(plain.normalizer.data_max, with_prior.normalizer.data_max)
+    cond, mask = condition(3, seed=0)
+    noise = torch.randn(3, T, 4, generator=torch.Generator().manual_seed(0))
+    residual = plain.sample(cond, mask, noise=noise, ego=ego)
+    out = with_prior.sample(cond, mask, noise=noise, ego=ego)
+    torch.testing.assert_close(out, from_residual(residual, prior))
+    x = {"cond": cond, "cond_mask": mask, "noise": noise, "timesteps": torch.tensor([3, 50, 90]), "ego": ego}
+    torch.testing.assert_close(with_prior(trajectory=poses, **x)[OUT_LOSS],
+                               plain(trajectory=to_residual(poses, prior), **x)[OUT_LOSS])
+    with pytest.raises(ValueError, match="needs ego_dim > 0"):
+        tiny_config(prior="cv_yaw_rate")

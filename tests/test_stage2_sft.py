@@ -239,3 +239,49 @@ def test_two_processes_equal_one_with_two_micro_batches(world, samples, cfg, tok
         assert a.keys() == b.keys()
         for k in a:
             assert a[k] == pytest.approx(b[k], rel=1e-5), k
+
+
+def test_condition_segments_read_packed_and_decoded_layouts(cfg):
+    """f_t rows: SFT batches pack [world, scene, action] and pad at the end; a decode pads inside the scene span."""
+    from tpsdrive.planner import SEGMENT_ACTION as A, SEGMENT_SCENE as S, SEGMENT_WORLD as W
+
+    model = TPSDriveModel(cfg.stage2.model)
+    n, a = cfg.stage2.model.num_cells, len(model.action_ids)
+    packed = torch.zeros(2, n + 4 + a, dtype=torch.bool)
+    packed[0], packed[1, :n + 2 + a] = True, True  # scene spans of 4 and 2 states
+    decoded = packed.clone()
+    decoded[1] = torch.cat([torch.ones(n + 2), torch.zeros(2), torch.ones(a)]).bool()
+    want0 = [W] * n + [S] * 4 + [A] * a
+    assert model.condition_segments(packed).tolist() == [want0, [W] * n + [S] * 2 + [A] * a + [S] * 2]
+    assert model.condition_segments(decoded).tolist() == [want0, [W] * n + [S] * 4 + [A] * a]
+
+
+def test_planner_fit_on_decoded_conditions(samples, cfg, tok_dir, tmp_path, monkeypatch):
+    """After the SFT steps the planner trains on cached decoded f_t: its loss falls, model/ holds the fitted
+    planner, and a second call reads the cache and the finished fit instead of recomputing them."""
+    import tpsdrive.training.planner_fit as pf
+    from tpsdrive.training.stage2_sft import MODEL_DIR, PLANNER_FIT_DIR, train_sft
+
+    data = samples.subset(range(0, len(samples), 10))  # 16 samples
+    fit = pf.PlannerFitConfig(steps=40, batch_size=8, lr=3e-3, warmup_steps=0, log_every=40, decode_batch_size=8)
+    c = dataclasses.replace(cfg, stage2=dataclasses.replace(cfg.stage2, steps=2, planner_fit=fit))
+    sft_only = train_sft(dataclasses.replace(c, stage2=dataclasses.replace(c.stage2, planner_fit=None)), data,
+                         tok_dir, tmp_path / "sft_only", progress=False)
+    model = train_sft(c, data, tok_dir, tmp_path / "s2", progress=False)
+    logs = losses(tmp_path / "s2" / PLANNER_FIT_DIR)
+    assert len(logs) == 40
+    first, last = (sum(r["loss"] for r in part) / 8 for part in (logs[:8], logs[-8:]))
+    assert last < 0.7 * first, (first, last)
+    saved = TPSDriveModel.from_pretrained(tmp_path / "s2" / MODEL_DIR)
+    for (name, p), q, r in zip(saved.planner.named_parameters(), model.planner.parameters(),
+                               sft_only.planner.parameters()):
+        assert torch.equal(p, q), name
+    assert any(not torch.equal(q, r) for q, r in zip(model.planner.parameters(), sft_only.planner.parameters()))
+    # the backbone is untouched by the fit: equal to the SFT-only run's
+    for (name, p), q in zip(model.backbone.named_parameters(), sft_only.backbone.parameters()):
+        assert torch.equal(p, q), name
+    cache = pf.load_file(str(tmp_path / "s2" / PLANNER_FIT_DIR / pf.CACHE_NAME))
+    assert cache[pf.COND].shape[0] == 16 and cache[pf.COND].shape[1] >= cfg.stage2.model.num_cells
+    monkeypatch.setattr(pf, "condition_cache", lambda *a, **k: pytest.fail("the cached conditions were recomputed"))
+    again = train_sft(c, data, tok_dir, tmp_path / "s2", progress=False)
+    assert all(torch.equal(p, q) for p, q in zip(again.planner.parameters(), model.planner.parameters()))

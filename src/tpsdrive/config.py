@@ -24,6 +24,7 @@ from .perception.centerpoint import CenterPointConfig
 from .rl.rewards import RewardConfig
 from .tokenizer.configuration import TokenizerConfig
 from .training.loop import TrainConfig
+from .training.planner_fit import PlannerFitConfig
 from .vlm.model import WorldModelConfig
 
 
@@ -93,6 +94,8 @@ class Stage2Config(TrainConfig):
     encode_batch_size: BEV maps per tokenizer forward while the codes are precomputed.
     variants: which models `tpsdrive demo` trains from this section: "tps_drive" (no ego
         status) and / or "tps_drive_ego" (TPS-Drive*: `model.prompt.ego_status` switched on).
+    planner_fit: None (the planner trains only beside the SFT steps), or the detached planner's
+        own schedule after them, on cached conditions (training/planner_fit.py).
     """
 
     steps: int = 300
@@ -102,6 +105,7 @@ class Stage2Config(TrainConfig):
     model: WorldModelConfig = field(default_factory=WorldModelConfig)
     encode_batch_size: int = 16
     variants: tuple[str, ...] = STAGE2_VARIANTS
+    planner_fit: PlannerFitConfig | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -245,6 +245,14 @@ class SFTDataset(torch.utils.data.Dataset):
         return {SEQUENCE: seq, RESIDUAL: torch.from_numpy(future[1:].reshape(future.shape[0] - 1, future[0].size)),
                 TRAJ: torch.from_numpy(s.trajectory[i]), TRAJ_VALID: torch.from_numpy(s.trajectory_valid[i]), INDEX: i}
 
+    def prefix(self, i: int):
+        """The inference prompt of sample i (everything up to `<scene>`): what `TPSDrive.plan` decodes from."""
+        s = self.samples
+        if self.builder.config.cameras:
+            sample, _ = self.image_reader[int(s.reader_index[i])]
+            return self.builder.prefix_from_sample(sample, s.current_codes[i])
+        return self.builder.build_prefix(None, s.current_codes[i], int(s.command[i]), s.kinematics_of(i))
+
     def collate(self, items: list[dict]) -> dict:
         """prompt.py's batch (RESIDUAL_CODES, TRAJECTORY, TRAJECTORY_VALID, EGO_STATUS included) + INDEX (B,) long."""
         batch = self.builder.collate([it[SEQUENCE] for it in items],

@@ -3,6 +3,7 @@
 from .configuration import (
     BETA_SCHEDULES,
     PREDICTION_TYPES,
+    PRIORS,
     TIMESTEP_SPACINGS,
     PlannerConfig,
 )
@@ -10,8 +11,13 @@ from .diffusion import (
     FEATURE_DIM,
     OUT_LOSS,
     OUT_PER_SAMPLE_LOSS,
+    NUM_SEGMENTS,
     POSE_DIM,
     SCHEDULERS,
+    SEGMENT_ACTION,
+    SEGMENT_EGO,
+    SEGMENT_SCENE,
+    SEGMENT_WORLD,
     DenoisingTransformer,
     DiffusionPlanner,
     features_to_poses,
@@ -20,7 +26,7 @@ from .diffusion import (
 from .normalizer import TrajectoryNormalizer
 
 __all__ = [
-    "BETA_SCHEDULES", "FEATURE_DIM", "OUT_LOSS", "OUT_PER_SAMPLE_LOSS", "POSE_DIM", "PREDICTION_TYPES",
-    "SCHEDULERS", "TIMESTEP_SPACINGS", "DenoisingTransformer", "DiffusionPlanner", "PlannerConfig",
+    "BETA_SCHEDULES", "FEATURE_DIM", "OUT_LOSS", "OUT_PER_SAMPLE_LOSS", "POSE_DIM", "PREDICTION_TYPES", "PRIORS",
+    "NUM_SEGMENTS", "SCHEDULERS", "SEGMENT_ACTION", "SEGMENT_EGO", "SEGMENT_SCENE", "SEGMENT_WORLD", "TIMESTEP_SPACINGS", "DenoisingTransformer", "DiffusionPlanner", "PlannerConfig",
     "TrajectoryNormalizer", "features_to_poses", "poses_to_features",
 ]

@@ -15,6 +15,7 @@ from ..constants import NAVSIM_FUTURE_STEPS
 
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
 PREDICTION_TYPES = ("epsilon", "sample")
+PRIORS = ("none", "cv_yaw_rate")
 TIMESTEP_SPACINGS = ("leading", "trailing", "linspace")
 
 
@@ -65,6 +66,25 @@ class PlannerConfig:
         noise and k; the per-sample loss is their mean). The planner is detached from the
         VLM, so m > 1 multiplies its training signal for the cost of m small forward passes
         of the denoiser, not of the backbone.
+    grid: (H', W') of the world-state cells at the head of f_t, or (0, 0). (0, 0) (the paper's
+        form): f_t is an unordered set of hidden states, all projected alike. (H', W'): the
+        first H' W' rows of f_t are the world states in raster order and every memory token
+        carries where it comes from -- a learned segment embedding (world / scene / action /
+        ego) and, for world tokens, learned row and column embeddings -- so the planner can
+        tell the state of the cell ahead of the ego from one behind it. The caller then passes
+        `segments` (B, S) (SEGMENT_WORLD / SEGMENT_SCENE / SEGMENT_ACTION per row of f_t).
+    world_pool: k, with `grid` set: the world states are patchified k x k (a learned strided
+        convolution, as ViT patchifies pixels) into (H'/k) (W'/k) memory tokens with the
+        patches' row / column embeddings; 1 = one memory token per cell. k must divide H' and
+        W'. The cross-attention's key / value projections over 625 cells dominate a planner
+        step (measured: 3.6 s for a batch of 64 with 730 memory tokens, 0.6 s with 130, one
+        CPU thread), and a planner fitted to convergence needs thousands of steps.
+    prior: "none" (the network denoises the trajectory itself), or "cv_yaw_rate" (needs
+        ego_dim > 0): it denoises the RESIDUAL tau - tau_prior to the constant-velocity +
+        yaw-rate rollout of the current kinematics (the baseline of eval/baselines.py:
+        positions on the arc, heading = yaw rate x t), so an untrained planner already plans
+        the ego-status prior and training learns the corrections (issue 13's "a residual to
+        the ego-status prior"). The normaliser is fitted on the residuals.
     detach_condition: when True (the paper: the planner is trained "independently of the
         backbone"), `forward` detaches f_t so L_plan trains the planner only; False lets
         L_plan back-propagate into the VLM (end to end).
@@ -89,6 +109,9 @@ class PlannerConfig:
     eta: float = 0.0
     ego_dim: int = 0
     train_noise_samples: int = 1
+    grid: tuple[int, int] = (0, 0)
+    world_pool: int = 1
+    prior: str = "none"
     detach_condition: bool = True
 
     def __post_init__(self) -> None:
@@ -117,6 +140,19 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig: {self.timestep_spacing=} must be one of {TIMESTEP_SPACINGS}")
         if not 0.0 <= self.eta <= 1.0:
             raise ValueError(f"PlannerConfig: {self.eta=} must be in [0, 1]")
+        object.__setattr__(self, "grid", tuple(int(g) for g in self.grid))
+        if len(self.grid) != 2 or min(self.grid) < 0 or (0 in self.grid and self.grid != (0, 0)):
+            raise ValueError(f"PlannerConfig: grid={self.grid} must be (H', W') >= 1, or (0, 0) for no cell layout")
+        if isinstance(self.world_pool, bool) or not isinstance(self.world_pool, int) or self.world_pool < 1:
+            raise ValueError(f"PlannerConfig: world_pool={self.world_pool!r} must be an integer >= 1")
+        if self.world_pool > 1 and (self.grid == (0, 0) or self.grid[0] % self.world_pool
+                                    or self.grid[1] % self.world_pool):
+            raise ValueError(f"PlannerConfig: world_pool={self.world_pool} must divide both sides of grid={self.grid}")
+        if self.prior not in PRIORS:
+            raise ValueError(f"PlannerConfig: prior={self.prior!r} must be one of {PRIORS}")
+        if self.prior != "none" and not self.ego_dim:
+            raise ValueError(f"PlannerConfig: prior={self.prior!r} reads the ego kinematics; it needs ego_dim > 0 "
+                             "(the ego-status variant TPS-Drive*)")
 
     def scheduler_kwargs(self) -> dict:
         """Settings shared by the DDPM (training, stochastic sampling) and DDIM schedulers."""

@@ -48,8 +48,12 @@ from torch import nn
 from ..pretrained import load_pretrained, save_pretrained
 from .configuration import PlannerConfig
 from .normalizer import TrajectoryNormalizer
+from .prior import cv_yaw_rate_prior, from_residual, to_residual
 
 POSE_DIM = 3  # (x, y, heading) of the output poses
+# Segments of the memory layout (`PlannerConfig.grid`): which part of f_t a row comes from.
+SEGMENT_WORLD, SEGMENT_SCENE, SEGMENT_ACTION, SEGMENT_EGO = 0, 1, 2, 3
+NUM_SEGMENTS = 4
 FEATURE_DIM = 4  # (x, y, cos heading, sin heading) inside the model
 SCHEDULERS = ("ddim", "ddpm")
 
@@ -90,14 +94,56 @@ class DenoisingTransformer(nn.Module):
         self.out_proj = nn.Linear(d, FEATURE_DIM)
         if config.ego_dim:
             self.ego_mlp = nn.Sequential(nn.Linear(config.ego_dim, d), nn.GELU(), nn.Linear(d, d))
+        self.grid, self.pool = config.grid, config.world_pool
+        if config.grid != (0, 0):  # memory layout: where each memory token comes from
+            k = config.world_pool
+            self.segment_emb = nn.Embedding(NUM_SEGMENTS, d)
+            self.row_emb = nn.Parameter(torch.randn(config.grid[0] // k, d) * 0.02)  # (H'/k, d)
+            self.col_emb = nn.Parameter(torch.randn(config.grid[1] // k, d) * 0.02)  # (W'/k, d)
+            if k > 1:  # k x k patches of cells -> one token (a linear map of the patch, as ViT's patchify)
+                self.world_proj = nn.Conv2d(config.cond_dim, d, kernel_size=k, stride=k)
 
-    def encode_condition(self, cond: torch.Tensor, cond_mask: torch.Tensor) -> torch.Tensor:
-        """(B, S, cond_dim) hidden states, (B, S) bool mask (True = real) -> (B, S, d) memory.
+    @property
+    def num_world_cells(self) -> int:
+        return self.grid[0] * self.grid[1]
 
-        Padded rows are zeroed BEFORE anything reads them, so even NaN padding cannot leak.
+    def encode_condition(self, cond: torch.Tensor, cond_mask: torch.Tensor,
+                         segments: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, S, cond_dim) hidden states, (B, S) bool mask (True = real) -> ((B, M, d) memory, (B, M) mask).
+
+        Without a grid M = S: every row is projected alike. With grid (H', W') the first
+        N = H' W' rows are the world cells (raster order), patchified k x k into (H'/k)(W'/k)
+        tokens with row / column embeddings, and every token gets the segment embedding of
+        `segments` (B, S); M = N / k^2 + S - N. Padded rows are zeroed BEFORE anything reads
+        them, so even NaN padding cannot leak.
         """
         cond = cond.to(self.cond_proj.weight.dtype).masked_fill(~cond_mask[..., None], 0.0)
-        return self.cond_proj(self.cond_norm(cond))
+        if self.grid == (0, 0):
+            return self.cond_proj(self.cond_norm(cond)), cond_mask
+        n, (h, w), k = self.num_world_cells, self.grid, self.pool
+        b = cond.shape[0]
+        if segments is None or tuple(segments.shape) != tuple(cond_mask.shape):
+            raise ValueError(f"this planner reads the memory layout (grid={self.grid}): pass segments (B, S) = "
+                             f"{tuple(cond_mask.shape)}, got {None if segments is None else tuple(segments.shape)}")
+        segments = segments.to(cond.device)
+        if cond.shape[1] < n or not bool((segments[:, :n] == SEGMENT_WORLD).all() and cond_mask[:, :n].all()):
+            raise ValueError(f"segments: the first {n} rows of f_t must be the world cells of grid {self.grid}")
+        normed = self.cond_norm(cond)  # (B, S, cond_dim)
+        if k > 1:
+            cells = normed[:, :n].reshape(b, h, w, -1).permute(0, 3, 1, 2)  # (B, cond_dim, H', W')
+            world = self.world_proj(cells).flatten(2).transpose(1, 2)  # (B, H'W'/k^2, d), raster order of patches
+        else:
+            world = self.cond_proj(normed[:, :n])  # (B, N, d)
+        cell = (self.row_emb[:, None, :] + self.col_emb[None, :, :]).reshape(-1, world.shape[-1])  # (N / k^2, d)
+        world = world + cell + self.segment_emb.weight[SEGMENT_WORLD]
+        rest = self.cond_proj(normed[:, n:]) + self.segment_emb(segments[:, n:].clamp(0, NUM_SEGMENTS - 1))
+        mask = torch.cat([cond_mask.new_ones(b, world.shape[1]), cond_mask[:, n:]], 1)
+        return torch.cat([world, rest], 1), mask
+
+    def ego_token(self, ego_normalised: torch.Tensor) -> torch.Tensor:
+        """(B, ego_dim) standardised kinematics -> (B, d) memory token (with the ego segment embedding)."""
+        token = self.ego_mlp(ego_normalised)
+        return token + self.segment_emb.weight[SEGMENT_EGO] if self.grid != (0, 0) else token
 
     def forward(self, x: torch.Tensor, timesteps: torch.Tensor, memory: torch.Tensor,
                 memory_padding: torch.Tensor) -> torch.Tensor:
@@ -135,7 +181,6 @@ class DiffusionPlanner(nn.Module):
         """Fit the normaliser on training trajectories (N, T, 3) ego-frame poses (and, with ego_dim,
         the ego standardisation on their kinematics (N, ego_dim)); returns self."""
         self._check_trajectory(trajectories, "trajectories", batch=None)
-        self.normalizer.fit(poses_to_features(trajectories.float()))
         if self.config.ego_dim:
             if ego is None:
                 raise ValueError(f"fit_normalizer: ego_dim={self.config.ego_dim} needs the training kinematics (N, "
@@ -143,7 +188,20 @@ class DiffusionPlanner(nn.Module):
             ego = self._check_ego(ego, trajectories.shape[0])
             self.ego_mean.copy_(ego.mean(0))
             self.ego_std.copy_(ego.std(0, unbiased=False).clamp_min(1e-3))
+        self.normalizer.fit(poses_to_features(self._target_poses(trajectories.float(), ego)))
         return self
+
+    # --- the prior ---------------------------------------------------------------------------------
+    def prior(self, ego: torch.Tensor | None, batch: int, device: torch.device) -> torch.Tensor | None:
+        """(B, T, 3) prior poses of `config.prior` (None for "none")."""
+        if self.config.prior == "none":
+            return None
+        return cv_yaw_rate_prior(ego, self.config.horizon).to(device)
+
+    def _target_poses(self, poses: torch.Tensor, ego: torch.Tensor | None) -> torch.Tensor:
+        """What the network denoises: the poses themselves, or their residual to the prior (B, T, 3)."""
+        prior = self.prior(ego, poses.shape[0], poses.device)
+        return poses if prior is None else to_residual(poses, prior)
 
     # --- input checks ----------------------------------------------------------------------------
     def _check_trajectory(self, trajectory: torch.Tensor, name: str, batch: int | None) -> None:
@@ -164,9 +222,10 @@ class DiffusionPlanner(nn.Module):
                              f"m/s^2, rad/s")
         return ego
 
-    def _encode(self, cond: torch.Tensor, cond_mask: torch.Tensor,
-                ego: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Checked condition -> (memory (B, S[+1], d), padding (B, S[+1]) True = pad); the ego token last."""
+    def _encode(self, cond: torch.Tensor, cond_mask: torch.Tensor, ego: torch.Tensor | None = None,
+                segments: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Checked condition -> (memory (B, M[+1], d), padding (B, M[+1]) True = pad); the ego token last
+        (M = S, or fewer with a pooled world grid: `DenoisingTransformer.encode_condition`)."""
         if cond.dim() != 3 or cond.shape[-1] != self.config.cond_dim:
             raise ValueError(f"cond must be (B, S, {self.config.cond_dim}), got {tuple(cond.shape)}")
         if tuple(cond_mask.shape) != tuple(cond.shape[:2]):
@@ -174,7 +233,7 @@ class DiffusionPlanner(nn.Module):
         mask = cond_mask.to(device=cond.device, dtype=torch.bool)
         if not mask.any(dim=1).all():
             raise ValueError(f"cond_mask: rows {mask.any(dim=1).logical_not().nonzero().flatten().tolist()} hold no real position")
-        memory = self.denoiser.encode_condition(cond, mask)
+        memory, mask = self.denoiser.encode_condition(cond, mask, segments)
         if not self.config.ego_dim:
             if ego is not None:
                 raise ValueError("ego kinematics were given to a planner built with ego_dim=0")
@@ -183,7 +242,7 @@ class DiffusionPlanner(nn.Module):
             raise ValueError(f"this planner reads the ego status (ego_dim={self.config.ego_dim}): pass ego (B, "
                              f"{self.config.ego_dim})")
         ego = self._check_ego(ego, cond.shape[0]).to(memory.device)
-        token = self.denoiser.ego_mlp(((ego - self.ego_mean) / self.ego_std).to(memory.dtype))  # (B, d)
+        token = self.denoiser.ego_token(((ego - self.ego_mean) / self.ego_std).to(memory.dtype))  # (B, d)
         memory = torch.cat([memory, token[:, None]], 1)
         return memory, torch.cat([~mask, mask.new_zeros(mask.shape[0], 1)], 1)
 
@@ -199,7 +258,8 @@ class DiffusionPlanner(nn.Module):
     def forward(self, cond: torch.Tensor, cond_mask: torch.Tensor, trajectory: torch.Tensor,
                 noise: torch.Tensor | None = None, timesteps: torch.Tensor | None = None,
                 generator: torch.Generator | None = None, weights: torch.Tensor | None = None,
-                valid: torch.Tensor | None = None, ego: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                valid: torch.Tensor | None = None, ego: torch.Tensor | None = None,
+                segments: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Denoising loss L_plan (Eq. 5) on a batch.
 
         cond: (B, S, cond_dim) f_t; cond_mask: (B, S) True = real position.
@@ -208,6 +268,7 @@ class DiffusionPlanner(nn.Module):
             sample i at row j B + i); drawn from `generator` if None.
         timesteps: (m B,) int k in [0, K); drawn uniformly from `generator` if None (after noise).
         ego: (B, ego_dim) kinematics, required iff the config has ego_dim > 0.
+        segments: (B, S) SEGMENT_* of each row of cond, required iff the config has a grid.
         weights: (B,) per-sample weights w_i (Stage 3's reward weights); None = all 1.
         valid: (B, T) bool, False where the target pose is padding (scene ended); those poses
             are left out of the loss. None = all valid.
@@ -218,11 +279,12 @@ class DiffusionPlanner(nn.Module):
         cfg = self.config
         if cfg.detach_condition:
             cond = cond.detach()
-        memory, padding = self._encode(cond, cond_mask, ego)
+        memory, padding = self._encode(cond, cond_mask, ego, segments)
         b, device = memory.shape[0], memory.device
         self._check_trajectory(trajectory, "trajectory", batch=b)
         m = cfg.train_noise_samples
-        x0 = self.normalizer.normalize(poses_to_features(trajectory.to(device=device, dtype=torch.float32)))  # (B, T, F)
+        denoised = self._target_poses(trajectory.to(device=device, dtype=torch.float32), ego)  # (B, T, 3)
+        x0 = self.normalizer.normalize(poses_to_features(denoised))  # (B, T, F)
         if m > 1:  # row j B + i = noising j of sample i
             memory, padding, x0 = memory.repeat(m, 1, 1), padding.repeat(m, 1), x0.repeat(m, 1, 1)
             valid = None if valid is None else valid.repeat(m, 1)
@@ -260,10 +322,12 @@ class DiffusionPlanner(nn.Module):
     @torch.no_grad()
     def sample(self, cond: torch.Tensor, cond_mask: torch.Tensor, num_inference_steps: int | None = None,
                generator: torch.Generator | None = None, noise: torch.Tensor | None = None,
-               eta: float | None = None, scheduler: str = "ddim", ego: torch.Tensor | None = None) -> torch.Tensor:
+               eta: float | None = None, scheduler: str = "ddim", ego: torch.Tensor | None = None,
+               segments: torch.Tensor | None = None) -> torch.Tensor:
         """Trajectories (B, T, 3) (x, y, heading), ego frame, denoised from tau^K = noise.
 
-        cond: (B, S, cond_dim); cond_mask: (B, S) True = real position; ego: (B, ego_dim) with ego_dim.
+        cond: (B, S, cond_dim); cond_mask: (B, S) True = real position; ego: (B, ego_dim) with ego_dim;
+        segments: (B, S) with a grid (see `forward`).
         scheduler: "ddim" (default; `num_inference_steps` defaults to the config's, `eta` to
             `config.eta`) or "ddpm" (ancestral sampling, stochastic; steps default to K;
             `eta` does not apply).
@@ -287,7 +351,7 @@ class DiffusionPlanner(nn.Module):
         steps = default_steps if num_inference_steps is None else int(num_inference_steps)
         if not 1 <= steps <= cfg.num_train_timesteps:
             raise ValueError(f"num_inference_steps={steps} must be in [1, {cfg.num_train_timesteps}]")
-        memory, padding = self._encode(cond, cond_mask, ego)
+        memory, padding = self._encode(cond, cond_mask, ego, segments)
         b, device = memory.shape[0], memory.device
         x = self._noise_like((b, cfg.horizon, FEATURE_DIM), noise, generator, device)  # (B, T, F)
         was_training = self.denoiser.training
@@ -299,7 +363,9 @@ class DiffusionPlanner(nn.Module):
                 x = sched.step(out, t, x, generator=generator, **step_kwargs).prev_sample
         finally:
             self.denoiser.train(was_training)
-        return features_to_poses(self.normalizer.unnormalize(x))
+        poses = features_to_poses(self.normalizer.unnormalize(x))  # (B, T, 3): the trajectory, or its residual
+        prior = self.prior(ego, b, device)
+        return poses if prior is None else from_residual(poses, prior)
 
     # --- checkpoints -----------------------------------------------------------------------------
     def save_pretrained(self, directory: str | Path) -> Path:

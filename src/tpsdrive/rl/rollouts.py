@@ -131,7 +131,8 @@ def generate_rollouts(model, decoder: ConstrainedDecoder, batch: dict, group_siz
     world, cond_pos, cond_mask = _positions(out.prompt_length, out.scene_lengths, n, a)
     cond, mask = out.condition()
     ego = rep.get(EGO_STATUS) if model.config.planner.ego_dim else None
-    kwargs = {"generator": generator, "scheduler": planner_scheduler, "ego": ego}
+    kwargs = {"generator": generator, "scheduler": planner_scheduler, "ego": ego,
+              "segments": model.condition_segments(mask)}
     if planner_scheduler == "ddim":
         kwargs["eta"] = planner_eta
     traj = model.planner.sample(cond, mask, **kwargs)  # (R, 8, 3)

@@ -38,10 +38,12 @@ from ..tokenizer.model import AgentCentricTokenizer
 from ..vlm.backbone import VISUAL
 from ..vlm.model import TPSDriveModel, WorldModelConfig
 from .loop import train
+from .planner_fit import fit_planner
 from .scalars import ScalarLog
 from .stage1_tokenizer import TOKENIZER_DIR, _state_hash
 
 MODEL_DIR = "model"
+PLANNER_FIT_DIR = "planner_fit"
 CACHE_DIR = "sft_cache"
 RUN_CONFIG = "run_config.json"
 DATAROOT_READ = "dataroot_read"  # run_config.json: the resolved dataroot of the training reader
@@ -141,29 +143,38 @@ def train_sft(cfg: TPSDriveConfig, data, tokenizer_dir: str | Path, out: str | P
                           f"num_residual_levels={s2.model.num_residual_levels}")
     model = build_model(cfg, samples)
     dataset = SFTDataset(samples, model.builder, image_reader if s2.model.prompt.cameras else None)
+    # the planner's own schedule is not part of the SFT resume check (it runs after the SFT steps)
+    stage2 = {k: v for k, v in to_dict(s2).items() if k != "planner_fit"}
     run_config = {"stage": "sft", "upstream_sha256": tok_hash, "samples": len(samples), "data": to_dict(cfg.data),
-                  "bev": to_dict(cfg.bev), "stage2": to_dict(s2)}
+                  "bev": to_dict(cfg.bev), "stage2": stage2}
     for key, d in (("detector_dir", detector_dir), ("head_dir", head_dir)):
         if d is not None:
             if not Path(d).is_dir():
                 raise FileNotFoundError(f"{key}={d}: no such directory (a saved detection head was expected)")
             run_config[key] = str(Path(d).resolve())
     read = None if isinstance(data, SFTSamples) else str(Path(data.dataroot).resolve())
-    _write_run_config(out, run_config, tokenizer_dir, read)
+    _write_run_config(out, run_config, tokenizer_dir, read, s2.planner_fit)
     # -- train ---------------------------------------------------------------------------------
     log = ScalarLog(out)
+    save = lambda ckpt: model.save_pretrained(out / MODEL_DIR)  # noqa: E731
     try:
-        train(model, dataset, s2, out, run_config, collate=dataset.collate, resume=resume, progress=progress,
-              stop_at=stop_at, on_log=log, on_save=lambda ckpt: model.save_pretrained(out / MODEL_DIR))
+        logs = train(model, dataset, s2, out, run_config, collate=dataset.collate, resume=resume, progress=progress,
+                     stop_at=stop_at, on_log=log, on_save=save)
     finally:
         log.close()
+    if s2.planner_fit is not None and logs and logs[-1]["step"] + 1 >= s2.steps:
+        # the detached planner to convergence on cached conditions of the trained VLM (planner_fit.py)
+        fit_planner(model, dataset, s2.planner_fit, out / PLANNER_FIT_DIR, progress=progress, on_save=save,
+                    resume=resume)
     # -- save: done at every checkpoint (on_save) ----------------------------------------------
     return model.eval()
 
 
-def _write_run_config(out: Path, run_config: dict, tokenizer_dir: Path, dataroot_read: str | None) -> None:
+def _write_run_config(out: Path, run_config: dict, tokenizer_dir: Path, dataroot_read: str | None,
+                      planner_fit=None) -> None:
     """run_config.json: the run config plus where it came from (the tokenizer; the dataroot the reader read,
-    which data.dataroot leaves empty when a caller such as the demo passes it; not part of the resume check)."""
+    which data.dataroot leaves empty when a caller such as the demo passes it) and the planner's own
+    schedule (stage2.planner_fit); these are not part of the SFT resume check."""
     from accelerate import PartialState
 
     if PartialState().is_main_process:
@@ -171,4 +182,6 @@ def _write_run_config(out: Path, run_config: dict, tokenizer_dir: Path, dataroot
         doc = {"tokenizer_dir": str(tokenizer_dir.resolve()), **run_config}
         if dataroot_read is not None:
             doc[DATAROOT_READ] = dataroot_read
+        if planner_fit is not None:
+            doc["planner_fit"] = to_dict(planner_fit)
         (out / RUN_CONFIG).write_text(json.dumps(doc, indent=1))

@@ -265,7 +265,8 @@ class TPSDrive:
             if any(s.kinematics is None for s in samples):
                 raise ValueError("TPSDrive.plan: this planner reads the ego status; a sample has no kinematics")
             ego = torch.from_numpy(np.stack([s.kinematics.vector() for s in samples])).to(cond.device)
-        traj = self.model.planner.sample(cond, mask, generator=generator, noise=noise.to(cond.device), ego=ego).cpu()
+        traj = self.model.planner.sample(cond, mask, generator=generator, noise=noise.to(cond.device), ego=ego,
+                                         segments=self.model.condition_segments(mask)).cpu()
         t_plan = clock()
         timings = {**{f"decode_{k}": v for k, v in out.timings.items()}, "encode": t_enc - t0,
                    "decode": t_dec - t_enc, "residual_heads": t_res - t_dec, "detect": t_det - t_res,

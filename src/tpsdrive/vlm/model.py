@@ -77,7 +77,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from ..planner import OUT_LOSS as PLANNER_LOSS
-from ..planner import DiffusionPlanner, PlannerConfig
+from ..planner import SEGMENT_ACTION, SEGMENT_SCENE, SEGMENT_WORLD, DiffusionPlanner, PlannerConfig
 from .backbone import Backbone, _effective_weight, build_backbone
 from .configuration import VLMConfig
 from .prompt import (
@@ -144,6 +144,10 @@ class WorldModelConfig:
     planner_ego_status: in the ego-status variant (prompt.ego_status, TPS-Drive*) the planner
         also reads the kinematics as a number (planner.ego_dim is set to 5 from these two;
         0 otherwise). False = they enter through the prompt text only.
+    planner_memory_layout: the planner's memory knows where each state comes from (sets
+        planner.grid to the square cell grid of num_cells: world cells carry row / column
+        embeddings, every token a world / scene / action / ego segment embedding; see
+        PlannerConfig.grid). False = the paper's unordered set (planner.grid = (0, 0)).
     scheduled_sampling: p in [0, 1), the probability that a world input token is the model's
         own teacher-forced argmax instead of the true code during training (module docstring);
         0 = plain teacher forcing.
@@ -167,6 +171,7 @@ class WorldModelConfig:
     primary_logits: str = "spatial"
     detach_planner_condition: bool = True
     planner_ego_status: bool = True
+    planner_memory_layout: bool = True
     scheduled_sampling: float = 0.0
     seed: int = 0
 
@@ -192,8 +197,19 @@ class WorldModelConfig:
             object.__setattr__(self, "planner", dataclasses.replace(
                 self.planner, detach_condition=self.detach_planner_condition))
         ego_dim = EGO_DIM if (self.prompt.ego_status and self.planner_ego_status) else 0
-        if self.planner.ego_dim != ego_dim:
-            object.__setattr__(self, "planner", dataclasses.replace(self.planner, ego_dim=ego_dim))
+        grid = (0, 0)
+        if self.planner_memory_layout:
+            side = math.isqrt(self.num_cells)
+            if side * side != self.num_cells:
+                raise ValueError(f"WorldModelConfig: planner_memory_layout needs a square cell grid, num_cells="
+                                 f"{self.num_cells} is not a square (set planner_memory_layout: false)")
+            grid = (side, side)
+        derived = {"ego_dim": ego_dim, "grid": grid}
+        if any(getattr(self.planner, k) != v for k, v in derived.items()):
+            try:
+                object.__setattr__(self, "planner", dataclasses.replace(self.planner, **derived))
+            except ValueError as e:  # e.g. a prior that needs the ego status in the variant without it
+                raise ValueError(f"WorldModelConfig: planner ({derived}): {e}") from None
 
 
 class ResidualHeads(nn.Module):
@@ -286,15 +302,35 @@ class TPSDriveModel(nn.Module):
         """
         return world_positions
 
+    @property
+    def action_ids(self) -> list[int]:
+        """The action span's token ids: `<action>` and the action prompt (teacher-forced, A of them)."""
+        action = [self.builder.action]
+        if self.config.prompt.action_prompt:
+            action += list(self.builder.tokenizer(self.config.prompt.action_prompt, add_special_tokens=False)["input_ids"])
+        return action
+
     def decoder(self):
         """The constrained decoder of this model's sequence (N world codes, the action prompt teacher-forced)."""
         from .decoding import ConstrainedDecoder
 
-        action = [self.builder.action]
-        if self.config.prompt.action_prompt:
-            action += list(self.builder.tokenizer(self.config.prompt.action_prompt, add_special_tokens=False)["input_ids"])
-        return ConstrainedDecoder(self.backbone, num_world_tokens=self.config.num_cells, action_ids=action,
+        return ConstrainedDecoder(self.backbone, num_world_tokens=self.config.num_cells, action_ids=self.action_ids,
                                   template=self.builder.template)
+
+    def condition_segments(self, cond_mask: torch.Tensor) -> torch.Tensor:
+        """(B, S) mask of f_t = [world (N), scene (S_b), action (A)] -> (B, S) SEGMENT_* ids.
+
+        The first N rows are the world cells, the last A real rows of each row the action span,
+        the real rows in between the scene span; padding (anywhere: at the end of packed SFT
+        rows, inside the scene span of decoded ones) reads SEGMENT_SCENE and is masked anyway.
+        """
+        n, a = self.config.num_cells, len(self.action_ids)
+        real = cond_mask.bool()
+        after = real.long().flip(1).cumsum(1).flip(1)  # (B, S) real rows at or after each position
+        seg = torch.full(cond_mask.shape, SEGMENT_SCENE, dtype=torch.long, device=cond_mask.device)
+        seg[real & (after <= a)] = SEGMENT_ACTION
+        seg[:, :n] = SEGMENT_WORLD
+        return seg
 
     def lm_head_weight(self) -> torch.Tensor:
         """(V, D) effective LM head matrix (trained new-token rows swapped in; differentiable in them)."""
@@ -434,7 +470,8 @@ class TPSDriveModel(nn.Module):
                                    "the ego status (planner.ego_dim > 0)")
                 ego = batch[EGO_STATUS]
             l_plan = self.planner(cond, cond_mask, batch[TRAJECTORY], noise=noise, timesteps=timesteps,
-                                  generator=generator, valid=batch.get(TRAJECTORY_VALID), ego=ego)[PLANNER_LOSS]
+                                  generator=generator, valid=batch.get(TRAJECTORY_VALID), ego=ego,
+                                  segments=self.condition_segments(cond_mask))[PLANNER_LOSS]
 
         loss = (cfg.lambda_scene * l_scene + cfg.lambda_world * l_world + cfg.lambda_plan * l_plan
                 + cfg.lambda_markers * l_markers)

@@ -1,0 +1,172 @@
+"""Stage 2, second phase: the detached diffusion planner fitted to convergence on cached conditions.
+
+The planner is trained "independently of the backbone" (paper Sec. 3.3): L_plan never reaches
+the VLM. Trained only beside the VLM's SFT steps it sees each trajectory a few times (600
+steps x batch 4 on the CPU presets), far from convergence, while the ego-status MLP baseline
+it is compared with is fitted to convergence on the same inputs. So after the SFT steps:
+
+1. every training sample's condition f_t (B, S, D) is computed ONCE with the trained,
+   frozen VLM and cached (`<out>/planner_fit/conditions.safetensors`):
+   - "decoded" (default): what inference feeds the planner -- the constrained greedy decode of
+     s_t and the N world tokens from the sample's prompt (`ConstrainedDecoder.generate`), so
+     the planner is fitted on the states it will read at test time (forecast errors included);
+   - "teacher_forced": the hidden states of the SFT sequence (true s_t and TRUE future codes:
+     one forward pass per sample, cheap, but the world states then encode the true future map,
+     which the planner does not get at test time);
+2. the planner (warm-started from its SFT weights) is trained on the cache with the shared
+   loop (training/loop.py: deterministic batches, checkpoints, exact resume) for
+   `stage2.planner_fit.steps` steps of `batch_size` samples -- many epochs for the cost of
+   the small denoiser alone;
+3. the fitted planner replaces the SFT one in `<out>/model`.
+
+    fit = fit_planner(model, samples, cfg.stage2.planner_fit, out / "planner_fit")
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from ..planner import OUT_LOSS
+from ..vlm.decoding import DecodingConfig
+from ..vlm.prompt import ATTENTION_MASK, COND_MASK, COND_POSITIONS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
+from .loop import TrainConfig, train
+
+CONDITIONS = ("decoded", "teacher_forced")
+CACHE_NAME = "conditions.safetensors"
+# Keys of a cached batch
+COND, MASK, SEGMENTS, TRAJ, VALID, EGO = "cond", "mask", "segments", "trajectory", "valid", "ego"
+
+
+@dataclass(frozen=True)
+class PlannerFitConfig(TrainConfig):
+    """The planner's own schedule after the SFT steps (module docstring); TrainConfig's fields.
+
+    condition: "decoded" (the states inference gives the planner) | "teacher_forced".
+    decode_batch_size: prompts per constrained decode while the cache is built.
+    """
+
+    steps: int = 2000
+    batch_size: int = 64
+    lr: float = 1e-3
+    warmup_steps: int = 50
+    log_every: int = 100
+    condition: str = "decoded"
+    decode_batch_size: int = 16
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.condition not in CONDITIONS:
+            raise ValueError(f"planner_fit.condition={self.condition!r} must be one of {CONDITIONS}")
+        if self.decode_batch_size < 1:
+            raise ValueError(f"planner_fit.decode_batch_size={self.decode_batch_size} must be >= 1")
+
+
+@torch.no_grad()
+def condition_cache(model, dataset, cfg: PlannerFitConfig, progress: bool = True) -> dict[str, torch.Tensor]:
+    """f_t of every sample of an SFTDataset under `cfg.condition` -> {COND (M, S, D) float32, MASK (M, S) bool}.
+
+    Each row is packed (its real states first: world, scene, action) and padded at the end to the
+    longest condition of the split (S = N + max S_b + A), the layout of the SFT batches.
+    """
+    model.eval()
+    n = len(dataset)
+    rows: list[tuple[torch.Tensor, torch.Tensor]] = []
+    chunks = range(0, n, cfg.decode_batch_size)
+    if progress:
+        from tqdm import tqdm
+
+        chunks = tqdm(chunks, desc=f"planner conditions ({cfg.condition})", leave=False)
+    decoder = model.decoder() if cfg.condition == "decoded" else None
+    for start in chunks:
+        items = [dataset[i] for i in range(start, min(n, start + cfg.decode_batch_size))]
+        if decoder is not None:
+            seqs = [dataset.prefix(i) for i in range(start, start + len(items))]
+            batch = model.builder.collate(seqs, padding_side="left")
+            out = decoder.generate(batch[INPUT_IDS], batch[ATTENTION_MASK], pixel_values=batch.get(PIXEL_VALUES),
+                                   image_grid_thw=batch.get(IMAGE_GRID_THW), config=DecodingConfig(greedy=True))
+            cond, mask = out.condition()  # (b, S, D), (b, S)
+        else:
+            batch = dataset.collate(items)
+            hidden = model.backbone(input_ids=batch[INPUT_IDS], attention_mask=batch[ATTENTION_MASK],
+                                    pixel_values=batch.get(PIXEL_VALUES), image_grid_thw=batch.get(IMAGE_GRID_THW),
+                                    compute_logits=False).hidden_states
+            cond, mask = model.planner_condition(hidden, batch[COND_POSITIONS], batch[COND_MASK])
+        rows += [(c[m.bool()].float().cpu(), m) for c, m in zip(cond, mask)]  # packed: [world, scene, action]
+    width = max(len(c) for c, _ in rows)
+    cond = torch.zeros(n, width, rows[0][0].shape[-1])
+    mask = torch.zeros(n, width, dtype=torch.bool)
+    for i, (c, _) in enumerate(rows):
+        cond[i, :len(c)], mask[i, :len(c)] = c, True
+    return {COND: cond, MASK: mask}
+
+
+class ConditionDataset(torch.utils.data.Dataset):
+    """Cached conditions + the samples' trajectories and kinematics; item i -> dict of (…) tensors."""
+
+    def __init__(self, cache: dict[str, torch.Tensor], samples, segments: torch.Tensor) -> None:
+        self.cache, self.segments = cache, segments
+        self.traj = torch.from_numpy(samples.trajectory).float()  # (M, 8, 3)
+        self.valid = torch.from_numpy(samples.trajectory_valid)  # (M, 8)
+        self.ego = torch.from_numpy(samples.kinematics).float()  # (M, 5)
+        if len(self.traj) != len(cache[COND]):
+            raise ValueError(f"{len(cache[COND])} cached conditions for {len(self.traj)} samples")
+
+    def __len__(self) -> int:
+        return len(self.traj)
+
+    def __getitem__(self, i: int) -> dict:
+        return {COND: self.cache[COND][i], MASK: self.cache[MASK][i], SEGMENTS: self.segments[i], TRAJ: self.traj[i],
+                VALID: self.valid[i], EGO: self.ego[i]}
+
+
+class PlannerOnConditions(nn.Module):
+    """The loop's module: forward(batch of ConditionDataset) -> {"loss"} of the planner alone."""
+
+    def __init__(self, planner) -> None:
+        super().__init__()
+        self.planner = planner
+
+    def forward(self, batch: dict) -> dict:
+        ego = batch[EGO] if self.planner.config.ego_dim else None
+        out = self.planner(batch[COND], batch[MASK], batch[TRAJ], valid=batch[VALID], ego=ego, segments=batch[SEGMENTS])
+        return {"loss": out[OUT_LOSS]}
+
+
+def fit_planner(model, dataset, cfg: PlannerFitConfig, out: str | Path, progress: bool = True,
+                on_save=None, resume: bool = True) -> list[dict]:
+    """Cache f_t of `dataset` (an SFTDataset; reused from `<out>/conditions.safetensors`), then train
+    model.planner on it (module docstring). Returns the loop's per-step logs."""
+    from accelerate import PartialState
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / CACHE_NAME
+    key = json.dumps({"condition": cfg.condition, "samples": len(dataset)})
+    state = PartialState(cpu=not torch.cuda.is_available())
+    with state.main_process_first():
+        cache = None
+        if path.is_file():
+            loaded = load_file(str(path))
+            meta = json.loads((out / "conditions.json").read_text()) if (out / "conditions.json").is_file() else {}
+            if meta.get("key") == key:
+                cache = {COND: loaded[COND], MASK: loaded[MASK].bool()}
+        if cache is None:
+            cache = condition_cache(model, dataset, cfg, progress=progress and state.is_main_process)
+            if state.is_main_process:
+                tmp = path.with_suffix(".tmp")
+                save_file({COND: cache[COND].contiguous(), MASK: cache[MASK].to(torch.uint8)}, str(tmp))
+                tmp.replace(path)
+                (out / "conditions.json").write_text(json.dumps({"key": key}))
+    planner = model.planner
+    planner.requires_grad_(True)
+    segments = model.condition_segments(cache[MASK])  # (M, S)
+    run_config = {"stage": "planner_fit", "fit": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
+                  "planner": planner.config.to_dict(), "samples": len(dataset)}
+    return train(PlannerOnConditions(planner), ConditionDataset(cache, dataset.samples, segments), cfg, out,
+                 json.loads(json.dumps(run_config)), resume=resume, progress=progress, on_save=on_save)
