@@ -64,7 +64,8 @@ head_finetune:
 # cameras (configs/paper.yaml), here `--set stage2.model.prompt.cameras=[CAM_FRONT]` etc. (and set
 # vision_encoder: lora, projector: full).
 stage2:
-  steps: 60               # per variant (TPS-Drive and TPS-Drive*): the 20-minute budget; configs/learn.yaml trains 800
+  steps: 60               # the 20-minute budget; configs/learn.yaml trains 600
+  variants: [tps_drive_ego]   # TPS-Drive* only, to fit the budget: the variant without ego status is in learn.yaml
   batch_size: 4           # global batch (processes x micro-batches x per-micro batch)
   grad_accum_steps: 1
   lr: 0.001
@@ -90,7 +91,20 @@ stage2:
       projector: frozen
     planner:
       cond_dim: 256             # = the backbone's hidden size
+      d_model: 128              # a small denoiser: it is fitted for many steps on cached conditions (planner_fit)
+      n_layers: 3
       train_noise_samples: 8    # noisings per trajectory per step: the detached planner's signal for little cost
+      prediction_type: sample   # the clean trajectory (epsilon needs far more steps; PlannerConfig docstring)
+      world_pool: 5             # 5 x 5 cells -> one memory token with its cell embedding: 25 world tokens, not 625
+      prior: cv_yaw_rate        # TPS-Drive*: denoise the residual to the kinematics' CV + yaw-rate rollout
+  # after the SFT steps: the detached planner fitted on the trained VLM's own decoded f_t of every training
+  # sample, cached once (training/planner_fit.py)
+  planner_fit:
+    steps: 800
+    batch_size: 32
+    lr: 0.001
+    warmup_steps: 50
+    log_every: 100
 # Stage 3: tpsdrive train grpo --sft runs/demo/stage2 --config configs/demo.yaml --out runs/demo/stage3
 # 3 rounds of 2 prompts x 4 rollouts, 2 inner epochs each (about 25 s a round on 2 cores).
 stage3:

@@ -539,5 +539,5 @@ def test_cv_yaw_rate_prior_is_the_baseline_and_the_planner_denoises_the_residual
     x = {"cond": cond, "cond_mask": mask, "noise": noise, "timesteps": torch.tensor([3, 50, 90]), "ego": ego}
     torch.testing.assert_close(with_prior(trajectory=poses, **x)[OUT_LOSS],
                                plain(trajectory=to_residual(poses, prior), **x)[OUT_LOSS])
-    with pytest.raises(ValueError, match="needs ego_dim > 0"):
-        tiny_config(prior="cv_yaw_rate")
+    blind = DiffusionPlanner(tiny_config(prior="cv_yaw_rate"))  # no ego status: nothing to roll out, no prior
+    assert blind.prior(None, 3, torch.device("cpu")) is None

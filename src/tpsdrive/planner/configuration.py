@@ -76,11 +76,12 @@ class PlannerConfig:
     world_pool: k, with `grid` set: the world states are patchified k x k (a learned strided
         convolution, as ViT patchifies pixels) into (H'/k) (W'/k) memory tokens with the
         patches' row / column embeddings; 1 = one memory token per cell. k must divide H' and
-        W'. The cross-attention's key / value projections over 625 cells dominate a planner
+        W' (it is ignored without a grid). The cross-attention's key / value projections over 625 cells dominate a planner
         step (measured: 3.6 s for a batch of 64 with 730 memory tokens, 0.6 s with 130, one
         CPU thread), and a planner fitted to convergence needs thousands of steps.
-    prior: "none" (the network denoises the trajectory itself), or "cv_yaw_rate" (needs
-        ego_dim > 0): it denoises the RESIDUAL tau - tau_prior to the constant-velocity +
+    prior: "none" (the network denoises the trajectory itself), or "cv_yaw_rate" (used only
+        with ego_dim > 0, i.e. by the ego-status variant; without kinematics there is nothing to
+        roll out and the planner denoises the trajectory itself): it denoises the RESIDUAL tau - tau_prior to the constant-velocity +
         yaw-rate rollout of the current kinematics (the baseline of eval/baselines.py:
         positions on the arc, heading = yaw rate x t), so an untrained planner already plans
         the ego-status prior and training learns the corrections (issue 13's "a residual to
@@ -145,14 +146,10 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig: grid={self.grid} must be (H', W') >= 1, or (0, 0) for no cell layout")
         if isinstance(self.world_pool, bool) or not isinstance(self.world_pool, int) or self.world_pool < 1:
             raise ValueError(f"PlannerConfig: world_pool={self.world_pool!r} must be an integer >= 1")
-        if self.world_pool > 1 and (self.grid == (0, 0) or self.grid[0] % self.world_pool
-                                    or self.grid[1] % self.world_pool):
+        if self.grid != (0, 0) and (self.grid[0] % self.world_pool or self.grid[1] % self.world_pool):
             raise ValueError(f"PlannerConfig: world_pool={self.world_pool} must divide both sides of grid={self.grid}")
         if self.prior not in PRIORS:
             raise ValueError(f"PlannerConfig: prior={self.prior!r} must be one of {PRIORS}")
-        if self.prior != "none" and not self.ego_dim:
-            raise ValueError(f"PlannerConfig: prior={self.prior!r} reads the ego kinematics; it needs ego_dim > 0 "
-                             "(the ego-status variant TPS-Drive*)")
 
     def scheduler_kwargs(self) -> dict:
         """Settings shared by the DDPM (training, stochastic sampling) and DDIM schedulers."""

@@ -193,8 +193,8 @@ class DiffusionPlanner(nn.Module):
 
     # --- the prior ---------------------------------------------------------------------------------
     def prior(self, ego: torch.Tensor | None, batch: int, device: torch.device) -> torch.Tensor | None:
-        """(B, T, 3) prior poses of `config.prior` (None for "none")."""
-        if self.config.prior == "none":
+        """(B, T, 3) prior poses of `config.prior` (None for "none", and without the ego status: ego_dim = 0)."""
+        if self.config.prior == "none" or not self.config.ego_dim:
             return None
         return cv_yaw_rate_prior(ego, self.config.horizon).to(device)
 
@@ -259,7 +259,7 @@ class DiffusionPlanner(nn.Module):
                 noise: torch.Tensor | None = None, timesteps: torch.Tensor | None = None,
                 generator: torch.Generator | None = None, weights: torch.Tensor | None = None,
                 valid: torch.Tensor | None = None, ego: torch.Tensor | None = None,
-                segments: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                segments: torch.Tensor | None = None, noise_samples: int | None = None) -> dict[str, torch.Tensor]:
         """Denoising loss L_plan (Eq. 5) on a batch.
 
         cond: (B, S, cond_dim) f_t; cond_mask: (B, S) True = real position.
@@ -269,6 +269,7 @@ class DiffusionPlanner(nn.Module):
         timesteps: (m B,) int k in [0, K); drawn uniformly from `generator` if None (after noise).
         ego: (B, ego_dim) kinematics, required iff the config has ego_dim > 0.
         segments: (B, S) SEGMENT_* of each row of cond, required iff the config has a grid.
+        noise_samples: m for this call (default: config.train_noise_samples).
         weights: (B,) per-sample weights w_i (Stage 3's reward weights); None = all 1.
         valid: (B, T) bool, False where the target pose is padding (scene ended); those poses
             are left out of the loss. None = all valid.
@@ -282,7 +283,9 @@ class DiffusionPlanner(nn.Module):
         memory, padding = self._encode(cond, cond_mask, ego, segments)
         b, device = memory.shape[0], memory.device
         self._check_trajectory(trajectory, "trajectory", batch=b)
-        m = cfg.train_noise_samples
+        m = cfg.train_noise_samples if noise_samples is None else int(noise_samples)
+        if m < 1:
+            raise ValueError(f"noise_samples={noise_samples} must be >= 1")
         denoised = self._target_poses(trajectory.to(device=device, dtype=torch.float32), ego)  # (B, T, 3)
         x0 = self.normalizer.normalize(poses_to_features(denoised))  # (B, T, F)
         if m > 1:  # row j B + i = noising j of sample i

@@ -49,6 +49,8 @@ class PlannerFitConfig(TrainConfig):
 
     condition: "decoded" (the states inference gives the planner) | "teacher_forced".
     decode_batch_size: prompts per constrained decode while the cache is built.
+    noise_samples: noisings per trajectory per step here (the planner's train_noise_samples is
+        for the SFT steps, where the batch is small; here a larger batch does the same job).
     """
 
     steps: int = 2000
@@ -58,13 +60,15 @@ class PlannerFitConfig(TrainConfig):
     log_every: int = 100
     condition: str = "decoded"
     decode_batch_size: int = 16
+    noise_samples: int = 1
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.condition not in CONDITIONS:
             raise ValueError(f"planner_fit.condition={self.condition!r} must be one of {CONDITIONS}")
-        if self.decode_batch_size < 1:
-            raise ValueError(f"planner_fit.decode_batch_size={self.decode_batch_size} must be >= 1")
+        for name in ("decode_batch_size", "noise_samples"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"planner_fit.{name}={getattr(self, name)} must be >= 1")
 
 
 @torch.no_grad()
@@ -128,13 +132,14 @@ class ConditionDataset(torch.utils.data.Dataset):
 class PlannerOnConditions(nn.Module):
     """The loop's module: forward(batch of ConditionDataset) -> {"loss"} of the planner alone."""
 
-    def __init__(self, planner) -> None:
+    def __init__(self, planner, noise_samples: int = 1) -> None:
         super().__init__()
-        self.planner = planner
+        self.planner, self.noise_samples = planner, noise_samples
 
     def forward(self, batch: dict) -> dict:
         ego = batch[EGO] if self.planner.config.ego_dim else None
-        out = self.planner(batch[COND], batch[MASK], batch[TRAJ], valid=batch[VALID], ego=ego, segments=batch[SEGMENTS])
+        out = self.planner(batch[COND], batch[MASK], batch[TRAJ], valid=batch[VALID], ego=ego, segments=batch[SEGMENTS],
+                           noise_samples=self.noise_samples)
         return {"loss": out[OUT_LOSS]}
 
 
@@ -168,5 +173,5 @@ def fit_planner(model, dataset, cfg: PlannerFitConfig, out: str | Path, progress
     segments = model.condition_segments(cache[MASK])  # (M, S)
     run_config = {"stage": "planner_fit", "fit": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
                   "planner": planner.config.to_dict(), "samples": len(dataset)}
-    return train(PlannerOnConditions(planner), ConditionDataset(cache, dataset.samples, segments), cfg, out,
+    return train(PlannerOnConditions(planner, cfg.noise_samples), ConditionDataset(cache, dataset.samples, segments), cfg, out,
                  json.loads(json.dumps(run_config)), resume=resume, progress=progress, on_save=on_save)

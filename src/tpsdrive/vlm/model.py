@@ -143,7 +143,9 @@ class WorldModelConfig:
     detach_planner_condition: stop L_plan's gradient at f_t (the paper); False = end to end.
     planner_ego_status: in the ego-status variant (prompt.ego_status, TPS-Drive*) the planner
         also reads the kinematics as a number (planner.ego_dim is set to 5 from these two;
-        0 otherwise). False = they enter through the prompt text only.
+        0 otherwise). False = they enter through the prompt text only. planner.prior (a residual
+        to the kinematics' constant-velocity + yaw-rate rollout) is used by the ego-status
+        variant only (PlannerConfig.prior).
     planner_memory_layout: the planner's memory knows where each state comes from (sets
         planner.grid to the square cell grid of num_cells: world cells carry row / column
         embeddings, every token a world / scene / action / ego segment embedding; see
