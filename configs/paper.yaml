@@ -13,6 +13,12 @@ bev:
     x_extent_m: 51.2
     y_extent_m: 51.2
     resolution_m: 0.512
+  history:                  # temporal BEV (BEVFormer-style): past keyframes aligned into the current ego frame
+    enabled: true           # false = the present frame alone (22 channels)
+    offsets_keyframes: [1, 2]   # t - 0.5 s and t - 1 s
+    channels: [occupancy]   # per offset: the 10 occupancy channels (names or groups map / occupancy)
+    ego_footprint: true     # + the ego box at t - h: the ego's own motion, for a model without ego status
+    missing: zeros          # scene start (no keyframe t - h): zeros, or current (BEVFormer's stand-in)
 detector:
   hidden_channels: 64
   score_threshold: 0.01

@@ -27,7 +27,6 @@ def _cmd_generate(args) -> int:
 
 
 def _cmd_viz_sample(args) -> int:
-    from .data.bev import CHANNELS
     from .data.datasets import make_reader
     from .viz.sample import draw_sample
 
@@ -36,7 +35,8 @@ def _cmd_viz_sample(args) -> int:
     if not -len(reader) <= args.index < len(reader):
         raise ConfigError(f"--index {args.index} out of range: the split has {len(reader)} keyframes")
     sample, targets = reader[args.index]
-    out = draw_sample(sample, targets, args.out, bev_channel_names=CHANNELS, grid=cfg.bev.grid)
+    out = draw_sample(sample, targets, args.out, bev_channel_names=reader.bev_source.channel_names,
+                      grid=cfg.bev.grid)
     print(f"wrote {out}")
     return 0
 
@@ -168,7 +168,8 @@ def _cmd_plan(args) -> int:
     sample, targets = reader[args.index]
     plan = planner.plan([sample], future_poses=[targets.future_ego_pose])[0]
     decoded = planner.decode(torch.from_numpy(plan.world_codes)[None])[0].numpy()
-    out = draw_plan(sample, targets, plan, args.out, decoded_future=decoded, grid=reader.bev_source.grid)
+    out = draw_plan(sample, targets, plan, args.out, decoded_future=decoded, grid=reader.bev_source.grid,
+                    bev_channel_names=reader.bev_source.channel_names)
     print(f"scene: {plan.scene_text}")
     print(f"wrote {out} ({plan.timings['total']:.2f} s plan, detection head: {plan.head})")
     return 0

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import yaml
 
-from .data.bev import BEVGridConfig, PerceptionNoiseConfig
+from .data.bev import CHANNELS, BEVGridConfig, BEVHistoryConfig, PerceptionNoiseConfig, history_channel_names
 from .data.world.generate import WorldConfig
 from .perception.centerpoint import CenterPointConfig
 from .rl.rewards import RewardConfig
@@ -58,10 +58,22 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class BEVConfig:
-    """The raster BEV source (privileged, simulated perception)."""
+    """The raster BEV source (privileged, simulated perception).
+
+    grid: the BEV grid (ego frame). noise: the perception-noise model.
+    history: past keyframes' BEVs aligned into the current frame (`BEVHistoryConfig`). Off by default so
+        that a run config saved before it existed (no ``bev.history`` key) reads the channels it was
+        trained on; every preset switches it on.
+    """
 
     grid: BEVGridConfig = field(default_factory=BEVGridConfig)
     noise: PerceptionNoiseConfig = field(default_factory=PerceptionNoiseConfig)
+    history: BEVHistoryConfig = field(default_factory=BEVHistoryConfig)
+
+    @property
+    def channel_names(self) -> tuple[str, ...]:
+        """The C channel names of B_t: the raster's `CHANNELS`, then the history channels (if enabled)."""
+        return history_channel_names(CHANNELS, self.history)
 
 
 @dataclass(frozen=True)
@@ -195,9 +207,9 @@ class TPSDriveConfig:
     data: DataConfig = field(default_factory=DataConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
     bev: BEVConfig = field(default_factory=BEVConfig)
-    detector: CenterPointConfig = field(default_factory=CenterPointConfig)  # its grid follows bev.grid
+    detector: CenterPointConfig = field(default_factory=CenterPointConfig)  # grid, in_channels follow bev
     stage0: TrainConfig = field(default_factory=lambda: TrainConfig(steps=300, batch_size=8, lr=2e-3))
-    tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)  # input_size follows bev.grid
+    tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)  # input_size, in_channels follow bev
     stage1: Stage1Config = field(default_factory=Stage1Config)
     stage1_primary: TrainConfig = field(default_factory=lambda: TrainConfig(steps=400, batch_size=8, lr=2e-3))
     stage1_residual: TrainConfig = field(default_factory=lambda: TrainConfig(steps=200, batch_size=8, lr=2e-3))
@@ -217,6 +229,15 @@ class TPSDriveConfig:
             if tuple(self.tokenizer.input_size) != TokenizerConfig().input_size:
                 raise ValueError(f"tokenizer.input_size={self.tokenizer.input_size} differs from the BEV grid {shape}")
             object.__setattr__(self, "tokenizer", dataclasses.replace(self.tokenizer, input_size=shape))
+        # One channel count: detector and tokenizer read C of the BEV (history channels included).
+        c = len(self.bev.channel_names)
+        for name, sub, default in (("detector", self.detector, CenterPointConfig().in_channels),
+                                   ("tokenizer", self.tokenizer, TokenizerConfig().in_channels)):
+            if sub.in_channels != c:
+                if sub.in_channels != default:
+                    raise ValueError(f"{name}.in_channels={sub.in_channels} differs from the BEV's {c} channels "
+                                     f"(bev.history.enabled={self.bev.history.enabled}); leave it unset")
+                object.__setattr__(self, name, dataclasses.replace(sub, in_channels=c))
 
 
 def _convert(tp, value, key: str):

@@ -39,7 +39,7 @@ PRIVILEGED_BEV_NOTE = ("The BEV is a privileged, simulated perception output (gr
 
 
 def run_demo(cfg: TPSDriveConfig, out: Path) -> Path:
-    from .data.bev import CHANNELS, occupancy_fraction
+    from .data.bev import occupancy_fraction
     from .data.datasets import make_reader
     from .viz.sample import draw_sample
 
@@ -70,7 +70,7 @@ def run_demo(cfg: TPSDriveConfig, out: Path) -> Path:
     pictures = []
     for cmd, i in sorted(first_of_command.items()):
         sample, targets = reader[i]
-        pictures.append(draw_sample(sample, targets, out / f"sample_{COMMANDS[cmd]}.png", bev_channel_names=CHANNELS,
+        pictures.append(draw_sample(sample, targets, out / f"sample_{COMMANDS[cmd]}.png", bev_channel_names=reader.bev_source.channel_names,
                                     grid=cfg.bev.grid))
     report = out / "report.md"
     lines = [

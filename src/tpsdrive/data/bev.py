@@ -1,10 +1,18 @@
-"""BEV sources: the raster (privileged, simulated perception) source and the common interface.
+"""BEV sources: the raster (privileged, simulated perception) source, its temporal wrapper, the interface.
 
 The raster BEV is a PRIVILEGED, SIMULATED perception output: it is drawn from the ground-truth
-vector map and GT boxes of the PRESENT frame, passed through a perception-noise model
+vector map and GT boxes of ONE frame, passed through a perception-noise model
 (`PerceptionNoiseConfig`). It stands in for BEVFormer features, which cannot be had here;
 every report that uses it must say so. Camera-based (LSS-style) and precomputed (e.g. a
 BEVFormer export) sources implement the same `BEVSource` interface.
+
+Temporal BEV (`BEVHistoryConfig`, `TemporalBEVSource`): BEVFormer's features carry the previous
+BEV aligned by the ego motion, so a planner without ego status still sees its own motion. The
+temporal source appends, for each past offset h (keyframes), the chosen channels of the SAME
+source's BEV at t - h (rendered from that keyframe's own map, perception boxes and rng, in ITS ego
+frame) warped into the current ego frame (`warp_to_current`), and optionally the ego footprint at
+t - h drawn in the current frame from the ego poses alone. Layout: the base channels first (so
+`CHANNEL_INDEX` still names the current frame), then one block per offset (`history_channel_names`).
 
 Grid convention (the ONLY place it is defined; `xy_to_cell` / `cell_to_xy` implement it)
 -----------------------------------------------------------------------------------------
@@ -37,7 +45,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from ..constants import DETECTION_CLASSES, VISIBILITY_LEVELS
-from ..frames import box_corners_2d, wrap_angle
+from ..frames import Pose, box_corners_2d, ego_footprint, wrap_angle
 from ..types import Boxes, MapElement, VectorMap
 
 # --- Channel layout of `RasterBEVSource` (index = channel) -------------------------------------
@@ -61,7 +69,21 @@ ATTRIBUTE_CHANNELS = (
     "height",  # (centre z + height / 2) / HEIGHT_SCALE_M in the box's cells
 )
 CHANNELS = MAP_CHANNELS + OCCUPANCY_CHANNELS + ATTRIBUTE_CHANNELS  # 7 + 10 + 5 = 22 channels
-CHANNEL_INDEX = {name: i for i, name in enumerate(CHANNELS)}
+CHANNEL_INDEX = {name: i for i, name in enumerate(CHANNELS)}  # the current frame's channels (also with history)
+
+# --- History channels (`BEVHistoryConfig`) --------------------------------------------------------
+# Channel groups a history config may name instead of single channels.
+HISTORY_GROUPS = {"map": MAP_CHANNELS, "occupancy": OCCUPANCY_CHANNELS}
+# Values that are vectors / angles in the rendering frame: a warp moves cells, not values, so a warped past
+# vx / vy / heading would still be in the PAST ego frame. Not allowed in history (height is a scalar: allowed).
+FRAME_DEPENDENT_CHANNELS = ("vx", "vy", "heading_sin", "heading_cos")
+HISTORY_EGO_CHANNEL = "ego"  # name suffix of the ego-footprint channel of an offset: hist{h}_ego
+# Where the keyframe t - h does not exist (the first h keyframes of a scene):
+#   "zeros":   every history channel of that offset is 0 (ego footprint included, so "no past" is unambiguous:
+#              a present footprint always covers cells);
+#   "current": BEVFormer's choice (its temporal self-attention attends to the current BEV queries when there is
+#              no prev_bev): the current frame's channels stand in and the ego footprint is drawn at t (no motion).
+HISTORY_MISSING = ("zeros", "current")
 
 # Classes a false positive may take, with a typical (length, width, height) in metres.
 FALSE_POSITIVE_SIZES = {
@@ -131,6 +153,68 @@ def cell_to_xy(row: np.ndarray | float, col: np.ndarray | float, grid: BEVGridCo
     x = grid.x_extent_m - (row + 0.5) * grid.resolution_m
     y = grid.y_extent_m - (col + 0.5) * grid.resolution_m
     return np.stack([x, y], axis=-1)
+
+
+@dataclass(frozen=True)
+class BEVHistoryConfig:
+    """Temporal BEV: past keyframes' BEVs, aligned by the ego motion, stacked after the current frame.
+
+    enabled: False -> the BEV is the present frame alone (bit-identical to a source without history).
+    offsets_keyframes: past offsets h >= 1, in keyframes (0.5 s each): (1, 2) = t - 0.5 s and t - 1 s.
+    channels: channels of the base source to keep per offset, in this order: channel names (`CHANNELS`)
+        and / or group names (`HISTORY_GROUPS`: "map", "occupancy"). Frame-dependent vector
+        channels (`FRAME_DEPENDENT_CHANNELS`) are refused. Default "occupancy": the map is static in the
+        global frame, so its aligned past copy repeats the current map (up to noise and the grid edges);
+        the agents' past footprints are what carries motion.
+    ego_footprint: add one channel per offset, the ego box at t - h in the current ego frame (from the ego
+        poses only): it tells a model without ego status its own motion, as BEVFormer's CAN-bus aligned
+        history does (ego speed ~ the footprint's displacement / (h * 0.5 s)).
+    missing: what an offset reads where keyframe t - h does not exist (scene start): "zeros" or "current"
+        (`HISTORY_MISSING`).
+    """
+
+    enabled: bool = False
+    offsets_keyframes: tuple[int, ...] = (1, 2)
+    channels: tuple[str, ...] = ("occupancy",)
+    ego_footprint: bool = True
+    missing: str = "zeros"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "offsets_keyframes", tuple(int(h) for h in self.offsets_keyframes))
+        object.__setattr__(self, "channels", tuple(self.channels))
+        offsets = self.offsets_keyframes
+        if not offsets or min(offsets) < 1 or len(set(offsets)) != len(offsets):
+            raise ValueError(f"BEVHistoryConfig: {offsets=} must be distinct past offsets >= 1 (keyframes)")
+        if self.missing not in HISTORY_MISSING:
+            raise ValueError(f"BEVHistoryConfig: {self.missing=} must be one of {HISTORY_MISSING}")
+        unknown = [c for c in self.channels if c not in HISTORY_GROUPS and c not in CHANNELS]
+        if unknown:
+            raise ValueError(f"BEVHistoryConfig: channels {unknown} are neither channel names nor groups "
+                             f"{tuple(HISTORY_GROUPS)}")
+        names = self.base_channels
+        vectors = [c for c in names if c in FRAME_DEPENDENT_CHANNELS]
+        if vectors:
+            raise ValueError(f"BEVHistoryConfig: channels {vectors} are vectors in the past ego frame; a warp "
+                             "cannot align them (choose map / occupancy / height channels)")
+        if not names or len(set(names)) != len(names):
+            raise ValueError(f"BEVHistoryConfig: {self.channels=} must name each channel once (after groups)")
+
+    @property
+    def base_channels(self) -> tuple[str, ...]:
+        """The base-source channel names kept per offset (groups expanded), in order."""
+        return tuple(n for c in self.channels for n in HISTORY_GROUPS.get(c, (c,)))
+
+
+def history_channel_names(base_names: tuple[str, ...], history: BEVHistoryConfig) -> tuple[str, ...]:
+    """All channel names of a BEV with ``history``: ``base_names``, then per offset h ``hist{h}_<name>`` for
+    `history.base_channels` (+ ``hist{h}_ego``). Without history (``enabled`` False): ``base_names``."""
+    if not history.enabled:
+        return tuple(base_names)
+    missing = [c for c in history.base_channels if c not in base_names]
+    if missing:
+        raise ValueError(f"BEVHistoryConfig: channels {missing} are not channels of the BEV source")
+    per_offset = history.base_channels + ((HISTORY_EGO_CHANNEL,) if history.ego_footprint else ())
+    return tuple(base_names) + tuple(f"hist{h}_{n}" for h in history.offsets_keyframes for n in per_offset)
 
 
 def _pil_points(xy: np.ndarray, grid: BEVGridConfig) -> np.ndarray:
@@ -386,6 +470,114 @@ class RasterBEVSource(BEVSource):
         out[len(MAP_CHANNELS) + len(OCCUPANCY_CHANNELS) :] = table[:, id_map]
 
 
+def warp_to_current(past: np.ndarray, past_to_current: Pose, grid: BEVGridConfig) -> np.ndarray:
+    """A raster of a past ego frame, resampled (nearest cell) onto the current ego frame's grid.
+
+    past: (C, H, W) in the ego frame at t - h. past_to_current: pose ego(t - h) -> ego(t)
+    (``ego_t.inverse().compose(ego_past)``). Each current cell centre (`cell_to_xy`, on the ground plane
+    z = 0) is mapped into the past frame and reads the past cell holding it (`xy_to_cell`'s integer cell);
+    current cells outside the past grid read 0. Returns (C, H, W), dtype of ``past``. Exact (cell to cell)
+    for translations by whole cells and rotations by multiples of 90 degrees; otherwise a cell's content
+    moves by at most half a cell diagonal.
+    """
+    h, w = grid.shape
+    if past.ndim != 3 or tuple(past.shape[1:]) != (h, w):
+        raise ValueError(f"warp_to_current: past has shape {past.shape}, expected (C, {h}, {w})")
+    rows, cols = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    xy_past = past_to_current.inverse().apply(cell_to_xy(rows, cols, grid))  # (H, W, 2) past ego frame
+    r, c = xy_to_cell(xy_past, grid)
+    ri, ci = np.floor(r + 0.5).astype(np.int64), np.floor(c + 0.5).astype(np.int64)  # (H, W) past cells
+    inside = (ri >= 0) & (ri < h) & (ci >= 0) & (ci < w)
+    out = np.zeros_like(past)
+    out[:, inside] = past[:, ri[inside], ci[inside]]
+    return out
+
+
+def ego_footprint_raster(past_to_current: Pose, grid: BEVGridConfig) -> np.ndarray:
+    """(H, W) float32 in {0, 1}: the ego box (`frames.ego_footprint`) at a past pose, drawn in the current ego frame.
+
+    past_to_current: pose ego(t - h) -> ego(t). Same rasterisation rule as the boxes (module docstring).
+    """
+    h, w = grid.shape
+    corners = ego_footprint(past_to_current.translation[0], past_to_current.translation[1], past_to_current.yaw)
+    img = Image.new("L", (w, h), 0)
+    ImageDraw.Draw(img).polygon(_pil_points(corners, grid).ravel().tolist(), fill=1)
+    return np.asarray(img, dtype=np.float32)
+
+
+@dataclass
+class TemporalBEVSource(BEVSource):
+    """A BEV source with history (`BEVHistoryConfig`): base channels at t, then aligned past channels.
+
+    base: the per-frame source (any `BEVSource` rendering on ``grid``). Its BEV at t - h is rendered in
+    the ego frame at t - h from that keyframe's own inputs and rng and then warped (`warp_to_current`)
+    rather than re-rendered from the past map / boxes moved into the current frame: a camera-based or
+    precomputed source only has its output in the frame it was computed in, and the raster's own
+    perception noise (range-dependent misses, false positives on the crop's drivable cells, dropout) is
+    defined in that frame; so the history is exactly what the source saw at t - h, moved by the ego motion
+    as BEVFormer moves prev_bev. The ego footprint is drawn from the poses (exact).
+    history: which offsets / channels (must be enabled). grid: the BEV grid (default: ``base.grid``).
+
+    The reader calls `stack`; `render` (one frame, no past) is the scene-start case of every offset.
+    """
+
+    base: BEVSource
+    history: BEVHistoryConfig
+    grid: BEVGridConfig | None = None
+
+    def __post_init__(self) -> None:
+        if not self.history.enabled:
+            raise ValueError("TemporalBEVSource: history.enabled is False; use the base source itself")
+        if self.grid is None:
+            self.grid = getattr(self.base, "grid", None)
+            if self.grid is None:
+                raise ValueError(f"TemporalBEVSource: {type(self.base).__name__} has no .grid; pass grid=")
+        self._names = history_channel_names(tuple(self.base.channel_names), self.history)  # checks the subset
+        self._subset = [list(self.base.channel_names).index(n) for n in self.history.base_channels]
+
+    @property
+    def channel_names(self) -> tuple[str, ...]:
+        return self._names
+
+    @property
+    def offsets_keyframes(self) -> tuple[int, ...]:
+        return self.history.offsets_keyframes
+
+    def render(self, vector_map: VectorMap, boxes: Boxes, rng: np.random.Generator) -> np.ndarray:
+        """(C, H, W) of a frame with no past keyframe: the base render, history as `history.missing` says."""
+        current = np.asarray(self.base.render(vector_map, boxes, rng), dtype=np.float32)
+        return self.stack(current, [None] * len(self.offsets_keyframes))
+
+    def stack(self, current: np.ndarray, past: list[tuple[np.ndarray, Pose] | None]) -> np.ndarray:
+        """The temporal BEV at t from base renders.
+
+        current: (C_base, H, W) base render at t (current ego frame).
+        past: one entry per `offsets_keyframes` (same order): (base render at t - h, (C_base, H, W) in the
+            ego frame at t - h; pose ego(t - h) -> ego(t)), or None where keyframe t - h does not exist.
+        Returns (C, H, W) float32, C = len(channel_names): ``current``, then per offset the warped
+        `history.base_channels` (+ the ego footprint).
+        """
+        if len(past) != len(self.offsets_keyframes):
+            raise ValueError(f"TemporalBEVSource.stack: {len(past)} past frames for offsets {self.offsets_keyframes}")
+        blocks = [np.asarray(current, dtype=np.float32)]  # (C_base, H, W)
+        for entry in past:
+            if entry is None and self.history.missing == "zeros":
+                blocks.append(np.zeros((self._per_offset(), *self.grid.shape), dtype=np.float32))
+                continue
+            if entry is None:  # "current": the current frame stands in, the ego has not moved
+                chans, to_current = blocks[0][self._subset], Pose(np.eye(3), np.zeros(3))
+            else:
+                bev_past, to_current = entry
+                chans = warp_to_current(np.asarray(bev_past, dtype=np.float32)[self._subset], to_current, self.grid)
+            blocks.append(chans)
+            if self.history.ego_footprint:
+                blocks.append(ego_footprint_raster(to_current, self.grid)[None])
+        return np.concatenate(blocks, axis=0)
+
+    def _per_offset(self) -> int:
+        return len(self._subset) + int(self.history.ego_footprint)
+
+
 def _runs(keep: np.ndarray) -> list[tuple[int, int]]:
     """Maximal runs of True in a 1D bool array as (first, last + 1) index pairs (segment -> point indices)."""
     if not keep.any():
@@ -404,7 +596,9 @@ def occupancy_fraction(bev: np.ndarray, threshold: float = 0.5) -> tuple[float, 
 
 
 __all__ = [
-    "ATTRIBUTE_CHANNELS", "BEVGridConfig", "BEVSource", "CHANNELS", "CHANNEL_INDEX", "FALSE_POSITIVE_SIZES",
-    "HEIGHT_SCALE_M", "MAP_CHANNELS", "OCCUPANCY_CHANNELS", "PerceptionNoiseConfig", "RasterBEVSource",
-    "VELOCITY_SCALE_MPS", "cell_to_xy", "occupancy_fraction", "simulate_detections", "xy_to_cell",
+    "ATTRIBUTE_CHANNELS", "BEVGridConfig", "BEVHistoryConfig", "BEVSource", "CHANNELS", "CHANNEL_INDEX",
+    "FALSE_POSITIVE_SIZES", "FRAME_DEPENDENT_CHANNELS", "HEIGHT_SCALE_M", "HISTORY_EGO_CHANNEL", "HISTORY_GROUPS",
+    "HISTORY_MISSING", "MAP_CHANNELS", "OCCUPANCY_CHANNELS", "PerceptionNoiseConfig", "RasterBEVSource",
+    "TemporalBEVSource", "VELOCITY_SCALE_MPS", "cell_to_xy", "ego_footprint_raster", "history_channel_names",
+    "occupancy_fraction", "simulate_detections", "warp_to_current", "xy_to_cell",
 ]

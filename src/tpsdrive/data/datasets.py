@@ -3,7 +3,7 @@
 `BEVFrames` holds, for every keyframe of a split, the BEV B_t (from the reader's BEV source),
 the GT boxes at t in the ego frame, the sample token and the ego pose — what Stage 0 (the
 detector) and Stage 1 (the tokenizer) train and evaluate on. It is built once in memory
-(a 10-scene demo world at 22 x 100 x 100: ~90 MB float32).
+(a 10-scene demo world at 22 x 100 x 100: ~90 MB float32; C grows with the BEV history).
 """
 
 from __future__ import annotations
@@ -61,13 +61,20 @@ class BEVFrames(torch.utils.data.Dataset):
         return tuple(self.frames[0].bev.shape)
 
 
+def make_bev_source(bev_cfg):
+    """The BEV source of a `BEVConfig`: the raster source, wrapped in a `TemporalBEVSource` when
+    ``bev_cfg.history.enabled``. Its channel_names equal ``bev_cfg.channel_names``."""
+    from .bev import RasterBEVSource, TemporalBEVSource
+
+    source = RasterBEVSource(grid=bev_cfg.grid, noise=bev_cfg.noise)
+    return TemporalBEVSource(source, bev_cfg.history) if bev_cfg.history.enabled else source
+
+
 def make_reader(cfg, dataroot: str, split: str | None):
-    """The nuScenes reader of a config: its version, Δt, map crop and the raster BEV source."""
-    from .bev import RasterBEVSource
+    """The nuScenes reader of a config: its version, Δt, map crop and BEV source (`make_bev_source`)."""
     from .nuscenes import NuScenesReader
 
-    return NuScenesReader(str(dataroot), cfg.data.version, split=split,
-                          bev_source=RasterBEVSource(grid=cfg.bev.grid, noise=cfg.bev.noise),
+    return NuScenesReader(str(dataroot), cfg.data.version, split=split, bev_source=make_bev_source(cfg.bev),
                           delta_keyframes=cfg.data.delta_keyframes, map_radius_m=cfg.data.map_radius_m,
                           seed=cfg.data.seed)
 

@@ -66,6 +66,12 @@ Rules (each stated once, here):
 - BEV: ``bev_source.render(vector_map_ego, perception_boxes_t, rng)`` with
   ``rng = np.random.default_rng([seed, zlib.crc32(sample_token)])``; None without a source. It is
   privileged (rendered from GT map and boxes at t), but sees nothing after t.
+  A ``TemporalBEVSource`` (BEV history, ``bev.history``): its base source renders keyframe t as above
+  and each past keyframe t - h (h in ``offsets_keyframes``) the same way from ITS vector map, ITS
+  perception boxes (backward differences) and ITS rng, in ITS ego frame; ``stack`` warps those into
+  the ego frame at t with ``inv(ego_t) ∘ ego_{t-h}`` (LIDAR_TOP ego poses). So the history of
+  keyframe t is exactly the base BEV the reader returns for keyframe t - h, moved; no data after t.
+  Past keyframes are of the same scene only: for k < h the offset is missing (``history.missing``).
 
 Bad input raises ``DatasetError`` (a ValueError) with a one-line message naming the file (or
 token) and what was expected. At construction every calibrated_sensor (translation, rotation;
@@ -105,6 +111,7 @@ from ..constants import (
 )
 from ..frames import Pose, global_to_ego, quaternion_yaw, wrap_angle
 from ..types import Boxes, CameraImage, EgoKinematics, Sample, Targets, Trajectory, VectorMap
+from .bev import TemporalBEVSource
 from .map_expansion import ExpansionMap, MapFormatError, load_expansion_map
 
 TABLE_NAMES = NUSCENES_TABLES
@@ -267,7 +274,8 @@ class NuScenesReader:
     split: None (all scenes), a key of ``<dataroot>/<version>/splits.json``, or else a devkit
         split name (``create_splits_scenes``); splits.json wins when both have the name.
     bev_source: object with ``render(vector_map_ego, boxes_t, rng) -> (C, H, W)``, or None. It
-        receives the perception copy of the boxes (backward-difference velocities).
+        receives the perception copy of the boxes (backward-difference velocities). A
+        `TemporalBEVSource` adds the aligned past keyframes' channels (module docstring, "BEV").
     delta_keyframes: Δt of the world model, in keyframes.
     map_radius_m: half-side of the map crop square (m).
     seed: base seed of the per-sample BEV rng.
@@ -459,10 +467,14 @@ class NuScenesReader:
 
         vmap = self._vector_map(scene, int(sample["timestamp"]), ego)
         bev = None
-        if self.bev_source is not None:
-            rng = np.random.default_rng([self.seed, zlib.crc32(token.encode("utf-8"))])
-            perceived = self._boxes(sample, ego, backward_velocity=True)
-            bev = np.asarray(self.bev_source.render(vmap, perceived, rng), dtype=np.float32)
+        source = self.bev_source
+        if isinstance(source, TemporalBEVSource):
+            current = self._render_keyframe(source.base, scene, k, vmap)
+            past = [(self._render_keyframe(source.base, scene, k - h), ego.inverse().compose(scene.ego_poses[k - h]))
+                    if k - h >= 0 else None for h in source.offsets_keyframes]  # keyframes before t only
+            bev = source.stack(current, past)
+        elif source is not None:
+            bev = self._render_keyframe(source, scene, k, vmap)
 
         return (
             Sample(
@@ -476,6 +488,19 @@ class NuScenesReader:
         )
 
     # --- per-keyframe pieces ---
+    def _render_keyframe(self, source, scene: _Scene, k: int, vmap: VectorMap | None = None) -> np.ndarray:
+        """(C, H, W) float32 ``source.render`` of keyframe k in ITS ego frame (module docstring, "BEV").
+
+        vmap: keyframe k's ego-frame vector map when already cropped (else cropped here).
+        """
+        token, ego = scene.sample_tokens[k], scene.ego_poses[k]
+        sample = self.nusc.get("sample", token)
+        if vmap is None:
+            vmap = self._vector_map(scene, int(sample["timestamp"]), ego)
+        rng = np.random.default_rng([self.seed, zlib.crc32(token.encode("utf-8"))])
+        perceived = self._boxes(sample, ego, backward_velocity=True)
+        return np.asarray(source.render(vmap, perceived, rng), dtype=np.float32)
+
     def _camera(self, sample: dict, channel: str, ego: Pose) -> CameraImage:
         sd_token = sample["data"].get(channel)
         if sd_token is None:

@@ -15,7 +15,6 @@ def plot_ablation(out: Path, val_frames, val_bev: torch.Tensor, tokenizers: dict
     import matplotlib.pyplot as plt
 
     from ..viz.sample import bev_composite
-    from ..data.bev import CHANNELS
 
     paths = []
     fig, axes = plt.subplots(1, len(tokenizers), figsize=(5 * len(tokenizers), 3.2))
@@ -36,14 +35,14 @@ def plot_ablation(out: Path, val_frames, val_bev: torch.Tensor, tokenizers: dict
     i = int(np.argmax([len(f.boxes) for f in val_frames.frames]))  # the busiest val frame
     bev = val_bev[i:i + 1]
     fig, axes = plt.subplots(2, len(tokenizers) + 1, figsize=(4 * (len(tokenizers) + 1), 8))
-    axes[0, 0].imshow(bev_composite(bev[0].numpy(), CHANNELS))
+    axes[0, 0].imshow(bev_composite(bev[0].numpy(), cfg.bev.channel_names))
     axes[0, 0].set_title("BEV (input)")
     axes[1, 0].axis("off")
     for j, (name, (tok, levels)) in enumerate(tokenizers.items(), start=1):
         with torch.no_grad():
             codes = tok.encode(bev, levels=levels)
             dec = tok.decode(codes, levels=levels)
-        axes[0, j].imshow(bev_composite(dec[0].numpy(), CHANNELS))
+        axes[0, j].imshow(bev_composite(dec[0].numpy(), cfg.bev.channel_names))
         axes[0, j].set_title(f"decoded: {name}")
         axes[1, j].imshow(codes[0, 0].numpy(), cmap="tab20", interpolation="nearest")
         axes[1, j].set_title("primary token map")

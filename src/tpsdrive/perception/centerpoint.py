@@ -66,7 +66,8 @@ _HEATMAP_BIAS_INIT = -2.19  # = -log((1 - 0.1) / 0.1): initial sigmoid ~0.1 (Cen
 class CenterPointConfig:
     """Configuration of `CenterPointHead`.
 
-    in_channels: C of the BEV input (22 = len(tpsdrive.data.bev.CHANNELS) for the raster BEV).
+    in_channels: C of the BEV input (22 = len(tpsdrive.data.bev.CHANNELS) for the raster BEV; `TPSDriveConfig`
+        sets it from bev.channel_names, history channels included).
     hidden_channels: width of the conv trunk and of both branches.
     num_blocks: depth of the shared trunk, in (3x3 conv + norm + ReLU) blocks; the first one has stride
         ``out_stride``.

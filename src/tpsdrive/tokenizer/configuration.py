@@ -16,7 +16,8 @@ CODEBOOK_INITS = ("kmeans", "random")
 class TokenizerConfig:
     """Encoder E, residual quantizer V_1..V_L and decoder D of the tokenizer.
 
-    in_channels: C, channels of the BEV map B (22 for `RasterBEVSource`).
+    in_channels: C, channels of the BEV map B (22 for `RasterBEVSource`; `TPSDriveConfig` sets it from
+        bev.channel_names, history channels included).
     input_size: (H, W) of the BEV map, cells. Both must be divisible by `downsample`.
     downsample: spatial reduction of the encoder, a power of 2 (one stride-2 block per factor
         of 2). The paper: 200 x 200 -> 25 x 25, i.e. 8, so N = H' * W' = 625 tokens per level.

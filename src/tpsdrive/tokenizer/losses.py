@@ -38,7 +38,8 @@ def reconstruction_loss(reconstruction: torch.Tensor, target: torch.Tensor,
 def agent_cell_mask(bev: torch.Tensor, threshold: float = 0.5) -> torch.Tensor:
     """(B, H, W) bool: cells where any occupancy channel of a `RasterBEVSource` map is > threshold.
 
-    Only for the raster channel layout (`tpsdrive.data.bev.CHANNELS`, C = 22).
+    Only for the raster channel layout (`tpsdrive.data.bev.CHANNELS`, C = 22, optionally followed by history
+    channels): it reads the current frame's occupancy only.
     """
     idx = [CHANNEL_INDEX[name] for name in OCCUPANCY_CHANNELS]
     return (bev[:, idx] > threshold).any(1)

@@ -66,11 +66,13 @@ def _path(ax, xy: np.ndarray, colour: str, label: str) -> None:
 
 
 def draw_plan(sample: Sample, targets: Targets, plan, out_png: str | Path, decoded_future: np.ndarray | None = None,
-              grid: BEVGridConfig | None = None, figsize: tuple[float, float] = (18.0, 6.5), dpi: int = 100) -> Path:
+              grid: BEVGridConfig | None = None, figsize: tuple[float, float] = (18.0, 6.5), dpi: int = 100,
+              bev_channel_names: tuple[str, ...] = CHANNELS) -> Path:
     """Draw `plan` (a vlm.inference.PlanOutput of `sample`) beside the ground truth; returns the PNG path.
 
     decoded_future: (C, H, W) decoded forecast B~_{t+dt} (TPSDrive.decode of plan.world_codes), or None.
-    grid: the BEV grid (default BEVGridConfig()).
+    grid: the BEV grid (default BEVGridConfig()). bev_channel_names: the C names of sample.bev and of
+    decoded_future (the reader's ``bev_source.channel_names``; history channels are not drawn).
     """
     out_png = Path(out_png)
     grid = grid or BEVGridConfig()
@@ -90,7 +92,7 @@ def draw_plan(sample: Sample, targets: Targets, plan, out_png: str | Path, decod
             ax.set_xticks([])
             ax.set_yticks([])
     ax = fig.add_subplot(obs[2, :])
-    _bev_panel(ax, sample.bev, grid, "current BEV B_t")
+    _bev_panel(ax, sample.bev, grid, "current BEV B_t", bev_channel_names)
     fig.text(0.01 + 0.25, 0.93, "Observation", ha="center", fontsize=13, weight="bold")
     # -- Thinking --
     think = outer[1].subgridspec(2, 1, height_ratios=(1.0, 2.2), hspace=0.08)
@@ -100,14 +102,15 @@ def draw_plan(sample: Sample, targets: Targets, plan, out_png: str | Path, decod
     ax.text(0.0, 1.0, "<scene>\n" + "\n".join(lines) + "\n</scene>", va="top", ha="left", fontsize=7.5,
             family="monospace", transform=ax.transAxes)
     ax = fig.add_subplot(think[1])
-    _bev_panel(ax, decoded_future, grid, "forecast at t+\u0394t (decoded): predicted (solid) vs GT (dashed) boxes")
+    _bev_panel(ax, decoded_future, grid, "forecast at t+\u0394t (decoded): predicted (solid) vs GT (dashed) boxes",
+               bev_channel_names)
     n_pred = _boxes(ax, plan.future_boxes, dashed=False, scores=plan.future_scores)
     n_gt = _boxes(ax, targets.future_boxes, dashed=True)
     ax.set_xlabel(f"{n_pred} predicted (score >= {SCORE_MIN}), {n_gt} GT; head: {plan.head}", fontsize=7)
     fig.text(0.5, 0.93, "Thinking", ha="center", fontsize=13, weight="bold")
     # -- Planning --
     ax = fig.add_subplot(outer[2])
-    _bev_panel(ax, sample.bev, grid, "trajectory, ego frame at t")
+    _bev_panel(ax, sample.bev, grid, "trajectory, ego frame at t", bev_channel_names)
     _boxes(ax, targets.boxes, dashed=True)
     gt = targets.trajectory.xy[targets.trajectory.valid]
     if len(gt):

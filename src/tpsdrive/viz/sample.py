@@ -187,7 +187,7 @@ def draw_sample(
             raise ValueError(f"sample.bev has shape {sample.bev.shape}, grid expects (C, {grid.height}, {grid.width})")
         ax.imshow(bev_composite(sample.bev, names), extent=extent, origin="upper", interpolation="nearest", zorder=0)
         bev_kind = (
-            "privileged raster BEV (simulated perception)" if names == CHANNELS
+            "privileged raster BEV (simulated perception)" if names[: len(CHANNELS)] == CHANNELS
             else f"BEV features ({sample.bev.shape[0]} channels)"
         )
     else:

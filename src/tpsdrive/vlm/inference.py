@@ -182,12 +182,20 @@ class TPSDrive:
         return cls(model, tokenizer, frozen, head, rc, decoding)
 
     def make_reader(self, dataroot: str | Path, split: str | None):
-        """The reader (with the raster BEV source) of the checkpoint's data / BEV settings."""
+        """The reader (with the raster BEV source) of the checkpoint's data / BEV settings.
+
+        The run config's ``bev`` decides the channels (grid, noise, history; a run saved before
+        ``bev.history`` existed reads without history); they must match the tokenizer's in_channels.
+        """
         from ..config import BEVConfig, DataConfig, build
         from ..data.datasets import make_reader
 
         data = build(DataConfig, self.run_config.get("data", {}))
         bev = build(BEVConfig, self.run_config.get("bev", {}))
+        c, tc = len(bev.channel_names), self.tokenizer.config.in_channels
+        if c != tc:
+            raise ValueError(f"TPSDrive.make_reader: the run config's BEV has {c} channels "
+                             f"(history enabled={bev.history.enabled}), the tokenizer reads {tc}")
         return make_reader(SimpleNamespace(data=data, bev=bev), str(dataroot), split)
 
     @property
