@@ -202,6 +202,11 @@ def test_history_is_the_past_keyframes_own_bev_warped(root):
         assert expected.any()  # agents in view at t - h
         np.testing.assert_array_equal(bev[block], expected)
         np.testing.assert_array_equal(bev[names.index(f"hist{h}_ego")], ego_footprint_raster(rel, READER_GRID))
+    # the reader's render cache does not change what it returns: a fresh reader read in order agrees
+    fresh = NuScenesReader(root, W.VERSION, bev_source=src, seed=3)
+    in_order = [fresh[i][0].bev for i in range(k + 1)]
+    np.testing.assert_array_equal(in_order[k], bev)
+    np.testing.assert_array_equal(in_order[k - 1], r[k - 1][0].bev)
     # the ego drives ~2.5 m per keyframe on the straight: the footprints sit behind the present one
     rows = [np.nonzero(bev[names.index(f"hist{h}_ego")].any(axis=1))[0].mean() for h in (1, 2)]
     now = np.nonzero(ego_footprint_raster(Pose.from_xy_yaw(0, 0, 0), READER_GRID).any(axis=1))[0].mean()

@@ -84,6 +84,7 @@ file, the record token, the field and the bad value.
 from __future__ import annotations
 
 import bisect
+import collections
 import json
 import os
 import re
@@ -330,6 +331,7 @@ class NuScenesReader:
             self._can_blacklist = frozenset(NuScenesCanBus(dataroot=self.dataroot).can_blacklist)
         self._can_cache: dict[str, dict | None] = {}
         self._maps: dict[str, ExpansionMap | None] = {}
+        self._bev_cache: collections.OrderedDict = collections.OrderedDict()  # (source id, token) -> base render
 
     def _table_path(self, name: str) -> str:
         return os.path.join(self.dataroot, self.version, f"{name}.json")
@@ -469,8 +471,8 @@ class NuScenesReader:
         bev = None
         source = self.bev_source
         if isinstance(source, TemporalBEVSource):
-            current = self._render_keyframe(source.base, scene, k, vmap)
-            past = [(self._render_keyframe(source.base, scene, k - h), ego.inverse().compose(scene.ego_poses[k - h]))
+            current = self._cached_base_render(source, scene, k, vmap)
+            past = [(self._cached_base_render(source, scene, k - h), ego.inverse().compose(scene.ego_poses[k - h]))
                     if k - h >= 0 else None for h in source.offsets_keyframes]  # keyframes before t only
             bev = source.stack(current, past)
         elif source is not None:
@@ -488,6 +490,25 @@ class NuScenesReader:
         )
 
     # --- per-keyframe pieces ---
+    def _cached_base_render(self, source: TemporalBEVSource, scene: _Scene, k: int,
+                            vmap: VectorMap | None = None) -> np.ndarray:
+        """``_render_keyframe(source.base, ...)``, remembered for the last max(offsets) + 1 keyframes rendered.
+
+        A keyframe's base render depends on its own token, inputs and seed only, so reading keyframes in
+        order renders each once (not 1 + len(offsets) times). First in, first out (an LRU would evict the
+        current keyframe, looked up before its past ones). Returned arrays are read-only; `stack` copies.
+        """
+        key = (id(source.base), scene.sample_tokens[k])
+        cache = self._bev_cache
+        if key in cache:
+            return cache[key]
+        bev = self._render_keyframe(source.base, scene, k, vmap)
+        bev.setflags(write=False)
+        cache[key] = bev
+        while len(cache) > max(source.offsets_keyframes) + 1:
+            cache.popitem(last=False)
+        return bev
+
     def _render_keyframe(self, source, scene: _Scene, k: int, vmap: VectorMap | None = None) -> np.ndarray:
         """(C, H, W) float32 ``source.render`` of keyframe k in ITS ego frame (module docstring, "BEV").
 
