@@ -26,3 +26,21 @@ def test_baselines_command_writes_every_metric_and_table(world, tmp_path, capsys
     assert text.count("| Method |") == 3 and "EPDMS" in text and "ST-P3 L2 Avg" in text
     assert r"\begin{tabular}" in (out / "tables.tex").read_text()
     assert "Human (expert)" in capsys.readouterr().out
+
+
+def test_baselines_split_options_default_to_the_config_splits(monkeypatch, tmp_path, capsys):
+    """--split is the scored split, --train-split the MLP's; both default to the config's val / train splits."""
+    import tpsdrive.eval.baseline_tables as bt
+
+    calls = []
+
+    def fake_run(make_reader, dataroot, out_dir, train_split, val_split, workers=1):
+        calls.append((train_split, val_split))
+        return {"runtime_s": {"total": 0.0}}
+
+    monkeypatch.setattr(bt, "run_baselines", fake_run)
+    monkeypatch.setattr(bt, "tables", lambda res: "")
+    base = ["eval", "baselines", "--dataroot", str(tmp_path), "--out", str(tmp_path / "out")]
+    assert main(base) == 0
+    assert main([*base, "--split", "synthetic_train", "--train-split", "synthetic_val"]) == 0
+    assert calls == [("synthetic_train", "synthetic_val"), ("synthetic_val", "synthetic_train")]

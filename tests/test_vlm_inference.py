@@ -1,9 +1,8 @@
 """TPSDrive inference end to end on the session world with tiny random parts: plan, determinism, batching,
 the `tpsdrive plan` picture and the one-row evaluation.
 
-Tiny parts (no training): a 32 x 32 BEV (3.2 m cells) -> 4 x 4 tokens, 3 levels of 16 codes; a tiny
-CenterPoint head; the smallest tiny Qwen3.5-VL without cameras; a 1-layer planner. Saved in the
-layout `tpsdrive train sft` writes (`<out>/model` + `<out>/run_config.json`), the detector beside it.
+Tiny random parts (no training, tests/tiny_tpsdrive.py), saved in the layout `tpsdrive train sft`
+writes (`<out>/model` + `<out>/run_config.json`), the detector beside it.
 """
 
 from __future__ import annotations
@@ -13,7 +12,6 @@ import os
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
-import json
 import math
 from pathlib import Path
 
@@ -21,21 +19,10 @@ import numpy as np
 import pytest
 import torch
 
-from tpsdrive.config import load_config, to_dict
+from tiny_tpsdrive import MODEL, TINY, build_tiny_run
+from tpsdrive.config import load_config
 
 SPLIT = "synthetic_val"
-TINY = ["bev.grid.resolution_m=3.2", "detector.hidden_channels=8", "detector.num_blocks=2",
-        "tokenizer.downsample=8", "tokenizer.hidden_channels=8", "tokenizer.latent_dim=8",
-        "tokenizer.codebook_size=16", "tokenizer.residual_codebook_size=16", "tokenizer.num_levels=3"]
-MODEL = ["stage2.model.num_codes=16", "stage2.model.num_cells=16", "stage2.model.num_residual_levels=2",
-         "stage2.model.residual_codebook_size=16", "stage2.model.prompt.cameras=[]",
-         "stage2.model.vlm.tiny={hidden_size: 64, num_layers: 2, intermediate_size: 128, num_heads: 2, num_kv_heads: 1, "
-         "head_dim: 32, full_attention_interval: 2, linear_num_key_heads: 2, linear_num_value_heads: 2, "
-         "linear_head_dim: 16, vision_depth: 2, vision_hidden_size: 32, vision_num_heads: 2, "
-         "vision_intermediate_size: 64}",
-         "stage2.model.vlm.lora={r: 4, alpha: 8.0, dropout: 0.0}",
-         "stage2.model.planner={cond_dim: 64, d_model: 32, n_layers: 1, n_heads: 2, ffn_mult: 2, dropout: 0.0, "
-         "num_train_timesteps: 20, num_inference_steps: 4}"]
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: tiny models, one intra-op thread
@@ -49,26 +36,7 @@ def cfg():
 @pytest.fixture(scope="module")
 def run_dir(cfg, tmp_path_factory) -> Path:
     """<root>/stage0/detector, <root>/stage1/tokenizer, <root>/stage2/{model, run_config.json}: random init."""
-    from tpsdrive.perception.centerpoint import CenterPointHead
-    from tpsdrive.pretrained import save_pretrained
-    from tpsdrive.tokenizer.model import AgentCentricTokenizer
-    from tpsdrive.vlm.model import TPSDriveModel
-
-    root = tmp_path_factory.mktemp("tpsdrive_run")
-    torch.manual_seed(0)
-    AgentCentricTokenizer(cfg.tokenizer).set_phase("residual").save_pretrained(  # a finished Stage 1: all L levels
-        str(root / "stage1" / "tokenizer"))
-    head = CenterPointHead(cfg.detector)
-    save_pretrained(head, head.config, root / "stage0" / "detector")
-    model = TPSDriveModel(cfg.stage2.model)
-    g = torch.Generator().manual_seed(1)
-    traj = torch.cumsum(torch.rand(32, 8, 3, generator=g) * torch.tensor([2.0, 0.2, 0.05]), 1)
-    model.fit_planner_normalizer(traj)
-    model.save_pretrained(root / "stage2" / "model")
-    rc = {"tokenizer_dir": str((root / "stage1" / "tokenizer").resolve()), "data": to_dict(cfg.data),
-          "bev": to_dict(cfg.bev), "stage2": to_dict(cfg.stage2)}
-    (root / "stage2" / "run_config.json").write_text(json.dumps(rc))
-    return root
+    return build_tiny_run(cfg, tmp_path_factory.mktemp("tpsdrive_run"))
 
 
 @pytest.fixture(scope="module")

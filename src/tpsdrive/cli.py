@@ -1,4 +1,4 @@
-"""`tpsdrive` command line: generate | viz sample | train | experiment | eval planning|pdm|pdm-export|baselines | plan | demo.
+"""`tpsdrive` command line: generate | viz sample | train | experiment | eval planning|pdm|pdm-export|baselines|model | plan | demo.
 
 Every command fails on bad input with one line naming the bad value (exit code 2).
 """
@@ -154,6 +154,60 @@ def _cmd_eval_baselines(args) -> int:
     return 0
 
 
+def _write_json_atomic(path: Path, doc: dict) -> None:
+    """Write `doc` as JSON to `path` through a temporary file and a rename (no partial file on failure);
+    non-finite floats become null (strict JSON)."""
+    import json
+    import math
+    import os
+
+    def strict(v):
+        if isinstance(v, dict):
+            return {k: strict(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [strict(x) for x in v]
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        return v
+
+    text = json.dumps(strict(doc), indent=1, default=float, allow_nan=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text + "\n")
+    os.replace(tmp, path)
+
+
+def _cmd_eval_model(args) -> int:
+    import tempfile
+
+    from .eval.tpsdrive_eval import evaluate_tpsdrive
+    from .vlm.inference import TPSDrive, reader_of_run, run_config_of
+
+    if args.max_samples is not None and args.max_samples < 1:
+        raise ConfigError(f"--max-samples {args.max_samples}: expected a keyframe count >= 1")
+    # the dataroot / split are checked before the weights load
+    reader = reader_of_run(run_config_of(args.checkpoint), args.dataroot, args.split, version=args.version)
+    planner = TPSDrive.from_pretrained(args.checkpoint, tokenizer_dir=args.tokenizer, detector_dir=args.detector,
+                                       head_dir=args.head)
+    with tempfile.TemporaryDirectory(prefix="tpsdrive_eval_") as work:  # the devkit's files; OUT.json is the result
+        row = evaluate_tpsdrive(planner, reader, work, max_samples=args.max_samples, workers=args.workers)
+    doc = {"checkpoint": str(Path(args.checkpoint).resolve()), "dataroot": str(Path(args.dataroot).resolve()),
+           "version": reader.version, "split": args.split, **row}
+    _write_json_atomic(Path(args.out), doc)
+
+    def fmt(v, spec=".4f"):
+        return "skipped" if v is None else format(v, spec)
+
+    l2 = row["stp3"]["L2"]["avg"] if row["stp3"] is not None else None
+    cr = row["stp3"]["CR"]["avg"] if row["stp3"] is not None else None
+    print(f"{args.split}: {row['n_keyframes']} keyframes; ST-P3 L2 Avg {fmt(l2, '.3f')} m, CR Avg {fmt(cr, '.3f')} %, "
+          f"NDS {fmt(row['nds'])}, mAP {fmt(row['map'])}, PDMS {fmt(row['pdms'])}, EPDMS {fmt(row['epdms'])}")
+    for metric, reason in row["skipped"].items():
+        print(f"  skipped {metric}: {reason}")
+    print(f"wrote {args.out}")
+    return 0
+
+
 def _cmd_plan(args) -> int:
     import torch
 
@@ -282,7 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
     common(px)
     px.set_defaults(func=_cmd_eval_pdm_export)
 
-    bl = evsub.add_parser("baselines", help="baselines' L2 / CR / PDMS / EPDMS tables on the val split")
+    bl = evsub.add_parser("baselines", help="baselines' L2 / CR / PDMS / EPDMS tables on a split (default: val)")
     bl.add_argument("--dataroot", default=None, help="default: data.dataroot of the config")
     bl.add_argument("--split", default=None, help="scored split (default: data.val_split)")
     bl.add_argument("--train-split", default=None, help="the MLP's training split (default: data.train_split)")
@@ -290,6 +344,21 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--workers", type=int, default=1)
     common(bl)
     bl.set_defaults(func=_cmd_eval_baselines)
+
+    mo = evsub.add_parser("model", help="a trained TPS-Drive model's metrics row on any dataroot and split "
+                                        "(L2 / CR, future NDS / mAP, PDMS / EPDMS; what the data lacks is skipped)")
+    mo.add_argument("--checkpoint", required=True, help="a Stage-2/3 run dir (model/ + run_config.json) or its model/ dir")
+    mo.add_argument("--dataroot", required=True)
+    mo.add_argument("--version", default=None,
+                    help="dataset version folder (default: the checkpoint's run_config data.version, else v1.0-synthetic)")
+    mo.add_argument("--split", required=True, help="split name (devkit split, or one of the dataroot's splits.json)")
+    mo.add_argument("--out", required=True, help="result JSON path (written atomically)")
+    mo.add_argument("--max-samples", type=int, default=None, help="score only the first N keyframes (quick runs)")
+    mo.add_argument("--workers", type=int, default=1, help="processes scoring PDM scenes in parallel")
+    mo.add_argument("--tokenizer", default=None, help="default: the tokenizer the checkpoint's run_config names")
+    mo.add_argument("--detector", default=None, help="Stage-0 detector dir (default: run_config, else ../stage0)")
+    mo.add_argument("--head", default=None, help="head fine-tuned on decoded features (default: run_config's head_dir)")
+    mo.set_defaults(func=_cmd_eval_model)
 
     pl = sub.add_parser("plan", help="plan one keyframe with a Stage-2 checkpoint; draw Observation / Thinking / Planning")
     pl.add_argument("--checkpoint", required=True, help="Stage-2 output dir (or its model/ dir)")

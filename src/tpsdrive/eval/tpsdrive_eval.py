@@ -6,7 +6,8 @@
          "nds", "map",                                future-frame (t+dt) detection, devkit, forecast head
          "nds_frozen_head", "map_frozen_head",        the same with the frozen Stage-0 head (when another is used)
          "pdms", "epdms", "pdm_v1", "pdm_v2",    NAVSIM v1 / v2 on the exported PDM scenes (all 8 poses)
-         "head", "n_keyframes", "n_forecast", "runtime_s", "latency_s_per_sample"}
+         "head", "n_keyframes", "n_forecast", "runtime_s", "latency_s_per_sample",
+         "skipped": {metric: reason}}                 the metrics the data cannot give; their values are None
     persistence_row(planner, reader, out_dir)  -> {"nds", "map", ...}: future codes = current codes
     oracle_row(planner, reader, out_dir)       -> {"nds", "map", ...}: future codes = the tokenizer's codes
                                                   of the TRUE B_{t+dt} (the ceiling of any forecast)
@@ -18,6 +19,14 @@ reader (GT boxes of t+1..t+6 in the ego frame at t) with the plans' first 6 (x, 
 forecasts for t+dt (ego frame at t+dt) are written as the predictions of the keyframe t+dt
 with that keyframe's ego pose, and scored with `evaluate_tokens` (devkit, token subset) over
 the keyframes that have a forecast.
+
+Skipped, never a crash (the metric's value None, its reason in "skipped"): "stp3" / "uniad" when
+no planned keyframe has a full 3 s future; "pdms" / "epdms" (and "pdm_v1" / "pdm_v2") without the
+world-state sidecar (``<dataroot>/<version>/world_states/<scene>.npz``: real nuScenes has none) or
+without a keyframe with a full 4 s future; "nds" / "map" (and the frozen-head pair) when no planned
+keyframe has a keyframe dt later in its scene or those keyframes carry no annotations (a test
+split); "reward_mean" when its scene terms are on and the PDM scenes are missing; any other
+metric that comes out non-finite. `tpsdrive eval model` writes this row to a JSON file.
 
 `max_samples` scores only the first keyframes of the reader (tests, quick runs); the GT
 arrays are built without rendering BEV maps (a shallow copy of the reader without its BEV source).
@@ -35,10 +44,15 @@ import numpy as np
 from ..constants import NUSCENES_FUTURE_STEPS
 from .detection import evaluate_tokens
 from .pdm.evaluate import SCORE_NAME, PDMEvalConfig, references, score_scenes
-from .pdm.export import export_scenes
+from .pdm.export import export_scenes, missing_world_states
 from .planning import PlanningInputs, build_planning_npz, evaluate_planning
 
-__all__ = ["evaluate_tpsdrive", "oracle_row", "persistence_row"]
+__all__ = ["ROW_KEYS", "evaluate_tpsdrive", "oracle_row", "persistence_row"]
+
+# The keys every row has (`tpsdrive eval model`'s output format); a skipped metric's value is None.
+ROW_KEYS = ("n_keyframes", "stp3", "uniad", "nds", "map", "pdms", "epdms", "skipped")
+# Scalar metrics a row may hold; one that comes out non-finite is reported as skipped.
+_SCALAR_METRICS = ("nds", "map", "nds_frozen_head", "map_frozen_head", "pdms", "epdms", "reward_mean")
 
 
 def gt_reader(reader):
@@ -126,36 +140,71 @@ def evaluate_tpsdrive(planner, reader, out_dir: str | Path, max_samples: int | N
                 codes_by_future[t.future_token] = o.world_codes
                 poses[t.future_token] = t.future_ego_pose
     row: dict = {"head": planner.head_kind, "n_keyframes": len(indices)}
+    skipped: dict[str, str] = {}
     # planning: L2 / CR (first 6 poses) exactly as the baselines are scored
     gt_rd = gt_reader(reader)
     gt_inputs = build_planning_npz(gt_rd, None)
     tokens = list(reader.sample_tokens)
     pred = np.stack([plans[tokens[i]][:NUSCENES_FUTURE_STEPS, :2] for i in indices])
     inputs = dataclasses.replace(_subset(gt_inputs, indices), pred=np.nan_to_num(pred))
-    row["stp3"], row["uniad"] = evaluate_planning(inputs, "stp3"), evaluate_planning(inputs, "uniad")
+    if inputs.valid.any():
+        row["stp3"], row["uniad"] = evaluate_planning(inputs, "stp3"), evaluate_planning(inputs, "uniad")
+    else:
+        row["stp3"] = row["uniad"] = None
+        skipped["stp3"] = skipped["uniad"] = (f"none of the {len(indices)} keyframes has a full 3 s future "
+                                              f"({NUSCENES_FUTURE_STEPS} poses in its scene)")
     # PDMS / EPDMS (all 8 poses) on the exported scenes of the planned keyframes
-    scenes = [s for s in export_scenes(reader.dataroot, reader.split, version=reader.version, reader=gt_rd)
-              if s.token in plans]
+    missing = missing_world_states(reader)
+    if missing:
+        scenes = None
+        pdm_reason = (f"no world-state sidecar {missing[0]} ({len(missing)} of {len(reader._scenes)} scenes lack "
+                      "one; the PDM scenes need the agents at 10 Hz, which only the synthetic generator writes)")
+    else:
+        scenes = [s for s in export_scenes(reader.dataroot, reader.split, version=reader.version, reader=gt_rd)
+                  if s.token in plans]
+        pdm_reason = None if scenes else f"none of the {len(indices)} keyframes has a full 4 s future (8 poses)"
     # Stage 3's reward of the plans against the GT trajectory (all 8 poses, valid ones for L2; the
     # scene terms from the same PDM scenes when their weights are on)
     rcfg = reward_config or RewardConfig()
-    order = [tokens[i] for i in indices]
-    plan_t = torch.from_numpy(np.stack([plans[k] for k in order])).float()[:, None]  # (N, 1, 8, 3)
-    total, terms = full_reward(plan_t, torch.from_numpy(np.stack([gt_traj[k][0] for k in order])).float()[:, None],
-                               torch.from_numpy(np.stack([gt_traj[k][1] for k in order]))[:, None], rcfg, order,
-                               SceneRewards(scenes) if rcfg.uses_scene() else None)
-    row["reward_mean"] = float(total.mean())
-    row["reward_terms"] = {k: float(v.mean()) for k, v in terms.items()}
-    if scenes:
+    if rcfg.uses_scene() and scenes is None:
+        row["reward_mean"], row["reward_terms"] = None, None
+        skipped["reward_mean"] = f"its scene terms need the PDM scenes: {pdm_reason}"
+    else:
+        order = [tokens[i] for i in indices]
+        plan_t = torch.from_numpy(np.stack([plans[k] for k in order])).float()[:, None]  # (N, 1, 8, 3)
+        total, terms = full_reward(plan_t, torch.from_numpy(np.stack([gt_traj[k][0] for k in order])).float()[:, None],
+                                   torch.from_numpy(np.stack([gt_traj[k][1] for k in order]))[:, None], rcfg, order,
+                                   SceneRewards(scenes) if rcfg.uses_scene() else None)
+        row["reward_mean"] = float(total.mean())
+        row["reward_terms"] = {k: float(v.mean()) for k, v in terms.items()}
+    if pdm_reason is None:
         refs = references(scenes, pdm_config or PDMEvalConfig(), workers)
         for version, key in (("v1", "pdm_v1"), ("v2", "pdm_v2")):
             res = score_scenes(scenes, plans, version, cfg=pdm_config or PDMEvalConfig(), workers=workers, refs=refs)
             res.pop("per_scene")
             row[key], row[SCORE_NAME[version]] = res, res[SCORE_NAME[version]]
     else:
-        row["pdms"] = row["epdms"] = float("nan")
+        for key in ("pdm_v1", "pdm_v2", "pdms", "epdms"):
+            row[key] = None
+        skipped["pdms"] = skipped["epdms"] = pdm_reason
     # future-frame detection of the forecast
-    row.update(_detection_rows(planner, reader, codes_by_future, poses, out_dir))
+    det_keys = ["nds", "map"] + (["nds_frozen_head", "map_frozen_head"] if planner.head is not planner.frozen_head else [])
+    det_reason = None
+    if not codes_by_future:
+        det_reason = f"none of the {len(indices)} keyframes has a keyframe {reader.delta_keyframes} later in its scene"
+    elif not any(reader.nusc.get("sample", t)["anns"] for t in codes_by_future):
+        det_reason = (f"the {len(codes_by_future)} future keyframes of split {reader.split!r} carry no annotations "
+                      "(a test split?)")
+    if det_reason is None:
+        row.update(_detection_rows(planner, reader, codes_by_future, poses, out_dir))
+    else:
+        row.update({k: None for k in det_keys}, n_forecast=len(codes_by_future))
+        skipped.update({k: det_reason for k in det_keys})
+    for key in _SCALAR_METRICS:
+        if key not in skipped and key in row and not np.isfinite(row[key]):
+            skipped[key] = f"not finite ({row[key]})"
+            row[key] = None
+    row["skipped"] = skipped
     row["latency_s_per_sample"] = plan_s / len(indices)
     row["runtime_s"] = time.perf_counter() - t0
     return row

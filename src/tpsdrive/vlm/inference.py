@@ -102,6 +102,27 @@ def _resolve_model_dir(directory: str | Path) -> tuple[Path, dict]:
     return model_dir, (json.loads(rc_path.read_text()) if rc_path.is_file() else {})
 
 
+def run_config_of(directory: str | Path) -> dict:
+    """The run_config dict of a Stage-2/3 output dir or its model/ dir ({} when it has none), without loading weights."""
+    return _resolve_model_dir(directory)[1]
+
+
+def reader_of_run(run_config: dict, dataroot: str | Path, split: str | None, version: str | None = None):
+    """The reader (with the raster BEV source) of a run config's data / BEV settings.
+
+    version: the dataset version folder (e.g. v1.0-mini); default the run config's data.version
+    (DataConfig's default, v1.0-synthetic, when the run config names none).
+    """
+    from ..config import BEVConfig, DataConfig, build
+    from ..data.datasets import make_reader
+
+    data = build(DataConfig, run_config.get("data", {}))
+    if version is not None:
+        data = dataclasses.replace(data, version=version)
+    bev = build(BEVConfig, run_config.get("bev", {}))
+    return make_reader(SimpleNamespace(data=data, bev=bev), str(dataroot), split)
+
+
 def _tokenizer_dir(d: Path) -> Path:
     return d / "tokenizer" if (d / "tokenizer" / "config.json").is_file() else d
 
@@ -181,14 +202,9 @@ class TPSDrive:
         head = _load_head(Path(head_dir)) if head_dir is not None else None
         return cls(model, tokenizer, frozen, head, rc, decoding)
 
-    def make_reader(self, dataroot: str | Path, split: str | None):
-        """The reader (with the raster BEV source) of the checkpoint's data / BEV settings."""
-        from ..config import BEVConfig, DataConfig, build
-        from ..data.datasets import make_reader
-
-        data = build(DataConfig, self.run_config.get("data", {}))
-        bev = build(BEVConfig, self.run_config.get("bev", {}))
-        return make_reader(SimpleNamespace(data=data, bev=bev), str(dataroot), split)
+    def make_reader(self, dataroot: str | Path, split: str | None, version: str | None = None):
+        """The reader (with the raster BEV source) of the checkpoint's data / BEV settings (`reader_of_run`)."""
+        return reader_of_run(self.run_config, dataroot, split, version)
 
     @property
     def device(self) -> torch.device:

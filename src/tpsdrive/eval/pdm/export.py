@@ -520,8 +520,18 @@ class _SceneContext:
     radius_m: float
 
 
+def world_states_path(reader: NuScenesReader, scene_name: str) -> str:
+    """``<dataroot>/<version>/world_states/<scene>.npz``: the sidecar the export reads a scene's agents from."""
+    return os.path.join(reader.dataroot, reader.version, "world_states", f"{scene_name}.npz")
+
+
+def missing_world_states(reader: NuScenesReader) -> list[str]:
+    """The world-state sidecar files of ``reader``'s scenes that do not exist (real nuScenes has none)."""
+    return [p for p in (world_states_path(reader, s.name) for s in reader._scenes) if not os.path.isfile(p)]
+
+
 def _scene_context(reader: NuScenesReader, scene, speed_limit_mps: float, radius_m: float) -> _SceneContext:
-    ws = load_world_states(os.path.join(reader.dataroot, reader.version, "world_states", f"{scene.name}.npz"))
+    ws = load_world_states(world_states_path(reader, scene.name))
     info = map_info(os.path.join(reader.dataroot, "maps", "expansion", f"{scene.location}.json"))
     series = ego_series(ws)
     route = route_lanes(info, series[:, :3])

@@ -1,0 +1,91 @@
+"""`tpsdrive eval model` in-process on the session world with a tiny random TPS-Drive run (tests/tiny_tpsdrive.py):
+the row's keys, the PDM metrics skipped without the world-state sidecar, and one-line errors with no output file."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from tiny_tpsdrive import MODEL, TINY, build_tiny_run
+from tpsdrive.cli import main
+from tpsdrive.config import load_config
+from tpsdrive.eval.tpsdrive_eval import ROW_KEYS
+
+SPLIT = "synthetic_val"
+VERSION = "v1.0-synthetic"
+# what the row holds beside ROW_KEYS (tpsdrive_eval module docstring) and what the command adds
+EXTRA_KEYS = {"head", "n_forecast", "reward_mean", "reward_terms", "pdm_v1", "pdm_v2", "latency_s_per_sample",
+              "runtime_s", "checkpoint", "dataroot", "version", "split"}
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: tiny models, one intra-op thread
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> Path:
+    return build_tiny_run(load_config(None, TINY + MODEL), tmp_path_factory.mktemp("tpsdrive_run"))
+
+
+def _eval(run_dir: Path, dataroot: str, out: Path, *extra: str) -> int:
+    return main(["eval", "model", "--checkpoint", str(run_dir / "stage2"), "--dataroot", dataroot, "--split", SPLIT,
+                 "--out", str(out), *extra])
+
+
+def test_eval_model_writes_the_demo_row(run_dir, world, tmp_path, capsys):
+    out = tmp_path / "res" / "row.json"
+    assert _eval(run_dir, world.dataroot, out, "--max-samples", "3") == 0
+    row = json.loads(out.read_text())
+    assert set(ROW_KEYS) <= set(row) and set(row) - set(ROW_KEYS) <= EXTRA_KEYS, sorted(row)
+    assert row["n_keyframes"] == 3 and row["split"] == SPLIT and row["version"] == VERSION
+    for protocol in ("stp3", "uniad"):
+        for metric in ("L2", "CR"):
+            assert set(row[protocol][metric]) == {"1s", "2s", "3s", "avg"}
+            assert all(math.isfinite(v) for v in row[protocol][metric].values())
+    for key in ("nds", "map", "pdms", "epdms"):
+        assert math.isfinite(row[key]), (key, row[key])
+    assert row["skipped"] == {}
+    assert not list(out.parent.glob(".*.tmp")) and "wrote" in capsys.readouterr().out
+
+
+def _without_world_states(dataroot: Path, copy: Path) -> Path:
+    """A copy of the dataroot made of symlinks, without <version>/world_states (as on real nuScenes)."""
+    copy.mkdir()
+    for entry in dataroot.iterdir():
+        if entry.name != VERSION:
+            (copy / entry.name).symlink_to(entry.resolve())
+    (copy / VERSION).mkdir()
+    for entry in (dataroot / VERSION).iterdir():
+        if entry.name != "world_states":
+            (copy / VERSION / entry.name).symlink_to(entry.resolve())
+    return copy
+
+
+def test_without_the_world_state_sidecar_pdm_metrics_are_skipped(run_dir, world, tmp_path, capsys):
+    root = _without_world_states(Path(world.dataroot), tmp_path / "data")
+    out = tmp_path / "row.json"
+    assert _eval(run_dir, str(root), out, "--max-samples", "2", "--version", VERSION) == 0
+    row = json.loads(out.read_text())
+    assert row["pdms"] is None and row["epdms"] is None
+    assert set(row["skipped"]) == {"pdms", "epdms"}
+    assert "world-state sidecar" in row["skipped"]["pdms"] and "world_states" in row["skipped"]["pdms"]
+    assert math.isfinite(row["stp3"]["L2"]["avg"]) and math.isfinite(row["nds"])
+    assert "skipped pdms" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("what", ["checkpoint", "dataroot", "split"])
+def test_a_bad_checkpoint_dataroot_or_split_is_one_line_and_writes_nothing(what, run_dir, world, tmp_path, capsys):
+    out = tmp_path / "row.json"
+    args = {"checkpoint": str(run_dir / "stage2"), "dataroot": world.dataroot, "split": SPLIT}
+    bad = args[what] = "no_such_split" if what == "split" else str(tmp_path / f"no_such_{what}")
+    assert main(["eval", "model", *[f"--{k}={v}" for k, v in args.items()], "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("tpsdrive: error: ") and "\n" not in err and bad in err, err
+    assert "expected" in err or "not found" in err, err
+    assert not out.exists() and not list(tmp_path.glob("*.tmp")) and not list(tmp_path.glob(".*.tmp"))
