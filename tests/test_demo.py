@@ -22,7 +22,9 @@ def test_quick_demo_writes_the_report_and_every_metrics_row(tmp_path):
     assert set(rows) == {"tps_drive", "tps_drive_stage3", "tps_drive_ego", "persistence", "oracle_future_codes",
                          "constant_velocity", "constant_velocity_yaw_rate", "ego_status_mlp", "expert"}
     for key in ("tps_drive", "tps_drive_stage3", "tps_drive_ego"):
-        assert {"stp3", "uniad", "nds", "map", "nds_frozen_head", "map_frozen_head", "pdms", "epdms"} <= set(rows[key])
+        assert {"n_keyframes", "stp3", "uniad", "nds", "map", "nds_frozen_head", "map_frozen_head", "pdms", "epdms",
+                "skipped"} <= set(rows[key])
+        assert rows[key]["skipped"] == {}  # the synthetic world gives every metric
     assert set(rows["persistence"]) == set(rows["oracle_future_codes"]) == {"nds", "map", "nds_frozen_head",
                                                                            "map_frozen_head"}
     # each variant recorded the heads inference reads, and TPS-Drive* reads the ego status

@@ -141,7 +141,8 @@ def _stages(cfg: TPSDriveConfig, dataroot: Path, out: Path) -> list[str]:
 HEAD_DIR = "stage1_head"  # the head fine-tuned on decoded features
 STAGE2_DIRS = {"tps_drive": "stage2", "tps_drive_ego": "stage2_ego"}
 STAGE3_DIRS = {"tps_drive": "stage3", "tps_drive_ego": "stage3_ego"}
-ROW_KEYS = ("stp3", "uniad", "nds", "map", "nds_frozen_head", "map_frozen_head", "pdms", "epdms", "reward_mean")
+# a variant's metrics.json row: evaluate_tpsdrive's ROW_KEYS (what `tpsdrive eval model` writes) and these
+ROW_EXTRA_KEYS = ("nds_frozen_head", "map_frozen_head", "reward_mean")
 
 BASELINE_KEYS = {"Constant velocity": "constant_velocity", "Constant velocity + yaw rate": "constant_velocity_yaw_rate",
                  "Ego status MLP": "ego_status_mlp", "Human (expert)": "expert"}
@@ -155,7 +156,7 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
     from .data.datasets import make_reader
     from .eval.baseline_tables import run_baselines
     from .eval.report import pdm_table, planning_table
-    from .eval.tpsdrive_eval import evaluate_tpsdrive, oracle_row, persistence_row
+    from .eval.tpsdrive_eval import ROW_KEYS, evaluate_tpsdrive, oracle_row, persistence_row
     from .training.stage2_sft import train_sft
     from .training.stage3_grpo import train_grpo
     from .vlm.inference import TPSDrive
@@ -171,7 +172,7 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
         planner = TPSDrive.from_pretrained(directory)
         val = planner.make_reader(dataroot, cfg.data.val_split)
         results[key] = evaluate_tpsdrive(planner, val, out / "eval" / key, workers=2, reward_config=cfg.stage3.reward)
-        rows[key] = {k: results[key][k] for k in ROW_KEYS if k in results[key]}
+        rows[key] = {k: results[key][k] for k in (*ROW_KEYS, *ROW_EXTRA_KEYS) if k in results[key]}
         names[key] = name
         runtime[f"evaluation_{key}"] = time.perf_counter() - t0
 
