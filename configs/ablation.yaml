@@ -21,6 +21,8 @@ stage2:
   save_every: 100
   model:
     num_cells: 256
+    planner:
+      world_pool: 4         # 16 x 16 cells -> 4 x 4 world tokens (the demo's 5 does not divide 16)
 stage3:
   steps: 16               # 8 rounds of 4 prompts x 4 rollouts (32 prompts; the demo's 3 rounds x 2 prompts
   batch_size: 4           # are a smoke test: runs/learn3's Stage 3 saw 8 prompts and its updates were noise)

@@ -23,7 +23,7 @@ stage2:
   steps: 600              # the first run's world CE flattened from ~step 450 (scheduled sampling costs +1/3 a step)
   log_every: 20
   save_every: 100
-  variants: [tps_drive_ego]
+  variants: [tps_drive, tps_drive_ego]   # issue 13's Done-when compares both (TPS-Drive vs CV, TPS-Drive* vs the MLP)
   model:
     scheduled_sampling: 0.5
     vlm:
@@ -32,6 +32,9 @@ stage2:
         full_attention_interval: 2
     planner:
       prediction_type: sample
+  planner_fit:             # the demo's planner schedule, longer on 4x the data
+    steps: 3000
+    batch_size: 64
 stage3:
   steps: 8                # 4 rounds of 2 prompts x 4 rollouts (about 2 minutes a round on 2 cores at N = 625)
   save_every: 2
