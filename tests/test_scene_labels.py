@@ -5,11 +5,12 @@ against ground truth computed here independently, from the simulator's own state
 `world` fixture's results: the ego's route, every agent's 10 Hz history, the road layout) and
 the traffic-light sidecar file — never from the vector map or the boxes the labeler reads.
 
-Beyond its GT future trajectory (4 s) the labeler continues the ego path along the map's
-lanes by the command, which is a guess where the ego later turns. Facts that depend on the
-path beyond the trajectory are therefore compared on the keyframes where that guess matched
-the ego's true route over the whole horizon ("route-consistent" keyframes; the test reports
-how many there are).
+The labeler reads the present only: its ego path follows the ego's current lane and the
+command's successors, which is a guess of the route where the ego later turns beyond the
+command's horizon. Facts that depend on the path are therefore compared on the keyframes where
+that guess matched the ego's true route over the whole horizon ("route-consistent" keyframes;
+the test reports how many there are). A separate test checks that no label changes when only
+the future (trajectory, future boxes, future token) does.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from tpsdrive.data.scene_labels import (
     RIDERLESS_ATTRIBUTE,
     HTTPChatBackend,
     HTTPEndpointConfig,
+    LabelInputs,
     ReviewRecord,
     RuleConfig,
     RuleLabeler,
@@ -227,8 +229,9 @@ def labeled(world) -> list[Labeled]:
     out = []
     for i in range(len(reader)):
         sample, targets = reader[i]
-        facts = rule.measure(sample, targets, scene_description(reader, sample))
-        struct = rule.to_struct(facts, sample, targets)
+        inputs = LabelInputs.at(sample, targets, scene_description(reader, sample))
+        facts = rule.measure(inputs)
+        struct = rule.to_struct(facts, inputs)
         res, k = keyframes[sample.token]
         cap = res.captures[k]
         route = res.scenario.agents[0].route
@@ -324,7 +327,7 @@ def test_crosswalk_distance_follows_the_route(world, labeled):
             continue
         assert lab.struct.crosswalk == (_bin(min(gaps)) if gaps else "none"), (lab.scene, lab.keyframe, gaps)
         compared += 1
-    assert compared > 500
+    assert compared > 450  # of 545 route-consistent keyframes (P from the present: the lanes by the command)
 
 
 def test_lead_vehicle_agrees_with_the_simulator(world, labeled):
@@ -467,7 +470,8 @@ def samples(world):
     out = []
     for i in (0, 57, 123, 300):
         sample, targets = reader[i]
-        out.append((sample, rule.label(sample, targets, scene_description(reader, sample)), scene_description(reader, sample)))
+        description = scene_description(reader, sample)
+        out.append((sample, rule.label(LabelInputs.at(sample, targets, description)), description))
     return out
 
 
@@ -695,15 +699,127 @@ def test_rules_on_the_real_nuscenes_layout(tmp_path):
     rule = RuleLabeler(CFG)
     reader = NuScenesReader(W.build_real_layout(str(tmp_path / "real")), W.VERSION)
     sample, targets = reader[0]
-    facts = rule.measure(sample, targets, scene_description(reader, sample))
+    inputs = LabelInputs.at(sample, targets, scene_description(reader, sample))
+    facts = rule.measure(inputs)
     s_in = W.STRAIGHT_END_M + W.TURN_RADIUS_M * math.asin((24.0 - W.STRAIGHT_END_M) / W.TURN_RADIUS_M)
     assert facts.crosswalk_m == pytest.approx(s_in - EGO_FRONT_S_M, abs=0.05)
     assert facts.junction_arms == 2 and sample.kinematics.source == "can_bus"
-    assert TEMPLATE.render(rule.to_struct(facts, sample, targets)) == (
+    assert TEMPLATE.render(rule.to_struct(facts, inputs)) == (
         "area: curved road; lanes: 2; crosswalk: 20-30m; lighting: day; weather: clear; signal: unknown; "
         "lead: none; vru: crossing 20-30m; speed: 5-10m/s; braking: 5-10m dry; command: straight")
     sample, targets = reader[7]  # the front bumper (x = 17.5 + 2.54) is past the light at x = 18
-    assert rule.label(sample, targets).signal == "none"
+    assert rule.label(LabelInputs.at(sample, targets)).signal == "none"
     parking = NuScenesReader(W.build_real_layout(str(tmp_path / "lot"), description="Parking lot, peds"), W.VERSION)
     sample, targets = parking[0]
-    assert rule.label(sample, targets, scene_description(parking, sample)).area == "parking area"
+    assert rule.label(LabelInputs.at(sample, targets, scene_description(parking, sample))).area == "parking area"
+
+
+# ------------------------------------------------------------------------------------------
+# Present only: the future never changes a label; P follows the current lane
+# ------------------------------------------------------------------------------------------
+def _wild_futures(traj) -> dict[str, object]:
+    """Future trajectories unlike the driven one (same length and dt): a U-turn, a stop, a lane offset, a swerve."""
+    n = len(traj.poses)
+    t = np.arange(1, n + 1) * traj.dt
+    th = np.pi * t / t[-1]  # a half circle of radius 6 m: back the way it came
+    u_turn = np.column_stack([6.0 * np.sin(th), 6.0 * (1.0 - np.cos(th)), th])
+    stop = np.zeros((n, 3))
+    offset = traj.poses + np.array([0.0, 3.5, 0.0])
+    swerve = np.column_stack([8.0 * t, -4.0 * np.sin(th), np.full(n, -0.6)])
+    valid = np.ones(n, dtype=bool)
+    return {name: replace(traj, poses=poses, valid=valid) for name, poses in
+            (("u-turn", u_turn), ("stop", stop), ("offset", offset), ("swerve", swerve))}
+
+
+def test_labels_do_not_change_when_only_the_future_does(world):
+    """Same present, same command, any future: the rendered s_t is identical.
+
+    The same futures do move labels measured along them (``path_through`` the future poses, as
+    the labeler did before it read the present only), so the check has teeth.
+    """
+    from tpsdrive.types import Boxes
+
+    reader = NuScenesReader(world.dataroot, VERSION)
+    rule = RuleLabeler(CFG)
+    changed_if_read = compared = 0
+    for i in range(0, len(reader), 9):
+        sample, targets = reader[i]
+        description = scene_description(reader, sample)
+        inputs = LabelInputs.at(sample, targets, description)
+        text = rule.label_text(inputs)
+        for name, traj in _wild_futures(targets.trajectory).items():
+            other = replace(targets, trajectory=traj, future_boxes=Boxes.empty(), future_token="elsewhere",
+                            future_ego_pose=None)
+            assert rule.label_text(LabelInputs.at(sample, other, description)) == text, (sample.token, name)
+            along = rule.path_through(np.vstack([np.zeros((1, 3)), traj.poses]), targets.vector_map, inputs.command)
+            changed_if_read += TEMPLATE.render(rule.to_struct(rule.measure_along(inputs, along), inputs)) != text
+            compared += 1
+    assert compared >= 300 and changed_if_read > compared // 4, (changed_if_read, compared)
+
+
+def test_the_labeler_takes_present_inputs_only(world):
+    reader = NuScenesReader(world.dataroot, VERSION)
+    sample, targets = reader[0]
+    rule = RuleLabeler(CFG)
+    with pytest.raises(TypeError, match="RuleLabeler takes LabelInputs"):
+        rule.measure(targets)
+    with pytest.raises(TypeError):
+        rule.label(sample, targets)  # the old signature: no way to hand it the future
+    with pytest.raises(ValueError, match=r"LabelInputs.command='uturn'; expected one of straight, left, right"):
+        replace(LabelInputs.at(sample, targets), command="uturn")
+    with pytest.raises(ValueError, match=r"poses must be a finite \(K >= 1, 3\) array, got shape \(0, 3\)"):
+        rule.path_through(np.zeros((0, 3)), targets.vector_map, "straight")
+
+
+def _lane(token: str, xy: np.ndarray):
+    from tpsdrive.types import MapElement
+
+    heading = np.arctan2(*np.gradient(xy, axis=0).T[::-1])
+    return MapElement(token, np.column_stack([xy, heading]))
+
+
+def _arc(x0: float, y0: float, radius: float, left: bool, n: int = 40) -> np.ndarray:
+    th = np.linspace(0.0, np.pi / 2, n)
+    sign = 1.0 if left else -1.0
+    return np.column_stack([x0 + radius * np.sin(th), y0 + sign * radius * (1.0 - np.cos(th))])
+
+
+def _inputs(lanes, command: str, speed: float = 5.0) -> LabelInputs:
+    from tpsdrive.types import Boxes, EgoKinematics, VectorMap
+
+    kin = EgoKinematics(np.array([speed, 0.0]), np.zeros(2), 0.0, "can_bus")
+    return LabelInputs(Boxes.empty(), VectorMap(lanes=lanes), kin, {"lighting": "day", "weather": "clear"}, command)
+
+
+def test_ego_path_follows_the_current_lane_and_the_command():
+    """Hand-built lanes, ego frame: connectors sharing a start at the ego pick by command; offsets fade; no lane: straight."""
+    rule = RuleLabeler(CFG)
+    x = np.linspace(-2.0, 0.0, 5)
+    approach = _lane("approach", np.column_stack([np.linspace(-20.0, -2.0, 37), np.zeros(37)]))
+    straight = _lane("straight", np.column_stack([np.linspace(-2.0, 80.0, 165), np.zeros(165)]))
+    left = _lane("left", np.vstack([np.column_stack([x, np.zeros(5)])[:-1], _arc(0.0, 0.0, 12.0, True)]))
+    right = _lane("right", np.vstack([np.column_stack([x, np.zeros(5)])[:-1], _arc(0.0, 0.0, 8.0, False)]))
+    lanes = [approach, right, straight, left]
+    end = {c: rule.ego_path(_inputs(lanes, c)) for c in ("straight", "left", "right")}
+    at20 = {c: p.xy[np.searchsorted(p.s, 20.0)] for c, p in end.items()}
+    assert abs(at20["straight"][1]) < 1e-6 and at20["straight"][0] == pytest.approx(20.0, abs=0.1)
+    assert at20["left"][1] > 8.0 and at20["right"][1] < -6.0  # on the turning connectors
+    for c, p in end.items():
+        assert p.s[-1] == pytest.approx(CFG.path_length_m) and np.allclose(p.xy[0], 0.0), c
+    # The ego 1 m left of a straight lane: P starts at the ego and reaches the centre line after lane_join_m.
+    shifted = rule.ego_path(_inputs([_lane("lane", np.column_stack([np.linspace(-10.0, 80.0, 181), np.full(181, -1.0)]))], "straight"))
+    assert np.allclose(shifted.xy[0], 0.0)
+    assert np.allclose(shifted.xy[shifted.s >= CFG.lane_join_m + 0.5, 1], -1.0)
+    assert np.degrees(np.abs(shifted.heading)).max() < 7.0  # a gentle join, not a cut across
+    assert rule.label(_inputs([], "left")).area == "straight road"  # no lane: straight ahead whatever the command
+    assert np.allclose(rule.ego_path(_inputs([], "left")).xy[:, 1], 0.0)
+    # A lead in the ego's lane counts, one in the lane the driven path would reach (3.5 m left) does not.
+    from tpsdrive.types import Boxes
+
+    def car_at(y: float) -> Boxes:
+        return Boxes(np.array([[20.0, y, 0.0]]), np.array([[4.5, 1.9, 1.6]]), np.zeros(1), np.zeros((1, 2)),
+                     np.array([0]), np.array([4]), np.array([50]), ["car"], [""])
+    two = [_lane("ego", np.column_stack([np.linspace(-10.0, 80.0, 181), np.zeros(181)])),
+           _lane("next", np.column_stack([np.linspace(-10.0, 80.0, 181), np.full(181, 3.5)]))]
+    assert rule.label(replace(_inputs(two, "straight"), boxes=car_at(0.0))).lead == "stopped"
+    assert rule.label(replace(_inputs(two, "straight"), boxes=car_at(3.5))).lead == "none"

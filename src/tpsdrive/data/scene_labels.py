@@ -48,26 +48,36 @@ bad value and the legal ones; ``render(parse(text))`` is the canonical form.
 
 Rules (RuleLabeler; every threshold is a RuleConfig field)
 -----------------------------------------------------------
-Inputs: the reader's ``Sample`` (kinematics, command) and ``Targets`` (GT boxes at t,
-vector map with light states, GT future trajectory, scene labels), all in the ego frame at t
-(x forward, y left), plus the scene description where the caller has it. Exact on the
-synthetic world, whose map, boxes and light states are the simulator's own; on nuScenes the
-same rules read the map expansion, the annotations, the CAN bus and the description (light
-states are then 'unknown': nuScenes has none).
+Inputs (``LabelInputs``, built from a reader keyframe by ``LabelInputs.at``): only what exists at
+t — the GT boxes at t (the "current sensors"), the vector map with the light states at t, the
+ego kinematics at t, the scene labels (lighting, weather) and description — and the navigation
+command. The command is the ONE future-derived input: the reader derives it from the future GT
+trajectory as ST-P3 / UniAD / VAD do, standing in for a route planner, exactly as the planner
+gets it. The GT future trajectory, future boxes and future token are not in ``LabelInputs``, so
+no rule can read them (under teacher forcing the condition s_t must not carry the GT manoeuvre).
+All in the ego frame at t (x forward, y left). Exact on the synthetic world, whose map, boxes
+and light states are the simulator's own; on nuScenes the same rules read the map expansion,
+the annotations, the CAN bus and the description (light states are then 'unknown': nuScenes
+has none).
 
-- Ego path P: the ego origin, then the valid GT future poses (a pose is kept only once it is
-  ``path_min_advance_m`` beyond the last kept one), then continued along the map's lane centre
-  lines — the lane matched at the last pose (nearest centre-line point within
-  ``lane_match_max_m`` and ``lane_match_max_heading_deg`` of the pose's heading), from that point
-  on, then successors (lanes starting within ``successor_gap_m`` of the end, heading within the
-  same tolerance), choosing the one whose heading change best matches the command (straight:
-  smallest |change|, left: largest, right: smallest signed) — and finally straight along the
-  last heading, to arc length ``path_length_m``; resampled every ``path_step_m``. Objects are
+- Ego path P: from the ego origin (0, 0, heading 0) along the ego's current lane — the lane
+  matched to the ego pose (nearest centre-line point within ``lane_match_max_m`` and
+  ``lane_match_max_heading_deg`` of the ego heading; where several lanes overlap there, i.e.
+  their matched points lie within ``lane_match_tie_m`` of the nearest one's, as connectors do at
+  a shared start, the command picks among them as below), from that point on, the ego's lateral
+  offset from its centre line fading out linearly over ``lane_join_m`` (10 m) — then successors
+  (lanes starting within ``successor_gap_m`` of the end, heading within the same tolerance),
+  choosing the one whose heading change best matches the command (straight: smallest |change|,
+  left: largest, right: smallest signed) — and finally straight along the last heading, to arc
+  length ``path_length_m``; resampled every ``path_step_m``. Where no lane matches (off the
+  map's lanes, e.g. a car park), P is straight ahead along the current heading (the yaw rate is
+  not used: at a lane-less keyframe it says little about the next 60 m). P is the route the
+  lanes and the command imply, not the one the ego drives: where the ego later changes lane,
+  or turns beyond the command's 3 s horizon, facts along P follow the lanes, not the driven
+  route (scripts/label_agreement.py measures how often that changes a label). Objects are
   projected on P: s = arc length of the nearest sample plus the along-track offset, d = signed
   lateral offset (left +). "Ahead by g" means g = s - s_front in [0, lookahead_m], with
-  s_front = EGO_ORIGIN_TO_BOX_CENTRE_M + EGO_LENGTH_M / 2 (the front bumper). Beyond the GT
-  trajectory (4 s) P is a guess of the route: where the ego later turns against its 3 s
-  command, facts past the trajectory's end follow the guessed lanes, not the true route.
+  s_front = EGO_ORIGIN_TO_BOX_CENTRE_M + EGO_LENGTH_M / 2 (the front bumper).
 - area: a junction is where lane centre lines cross (conflict points: two lanes or lane
   connectors crossing at >= junction_crossing_deg (30°), undirected; merges and shared starts
   are not crossings). Conflict points with |d| <= junction_reach_m (15 m) and s in
@@ -89,12 +99,13 @@ states are then 'unknown': nuScenes has none).
   polygon intersection);
   the nearest with s_out >= s_front and s_in - s_front <= lookahead_m is reported at
   max(0, s_in - s_front); none: 'none'.
-- lighting / weather: ``Targets.scene_labels`` (the reader derives them from the description).
+- lighting / weather: ``LabelInputs.scene_labels`` (the reader derives them from the description).
 - signal: traffic lights ahead by g >= -signal_behind_tolerance_m (1 m) and <= lookahead_m,
   with |d| <= signal_lateral_max_m (10 m) and facing the ego (the light's yaw within
   signal_facing_max_deg (45°) of the path heading at the light + 180°); the nearest one's state
   ('red' | 'yellow' | 'green' | 'unknown'); none: 'none'.
-- lead: boxes of LEAD_CLASSES whose centre has |d| <= lead_half_width_m (1.75 m, half a lane),
+- lead (the vehicle ahead in the ego's current lane and the command's successors, i.e. along P):
+  boxes of LEAD_CLASSES whose centre has |d| <= lead_half_width_m (1.75 m, half a lane),
   lies ahead of the front bumper (s > s_front), within lookahead_m of it, and whose yaw is
   within lead_max_heading_deg (45°) of the path heading there; the smallest gap g = s -
   s_front - length / 2 (clipped at 0) wins. Relation from its speed along P, v_l, and the ego
@@ -105,13 +116,13 @@ states are then 'unknown': nuScenes has none).
   VRU with |d| <= vru_half_width_m (3 m), ahead, moving across P at >= vru_crossing_speed_mps
   (0.5 m/s) (distance = its g); else 'present' = any VRU with |d| <= vru_half_width_m ahead
   (distance g); the nearest of the highest status wins; none: 'none'.
-- speed: |v| of ``Sample.kinematics`` (CAN bus where the dataset has it), edges 0.5/5/10/15 m/s.
+- speed: |v| of ``LabelInputs.kinematics`` (CAN bus where the dataset has it), edges 0.5/5/10/15 m/s.
 - braking: stopping distance d = v t_r + v² / (2 μ g): reaction distance at speed v over the
   reaction time t_r (1 s) plus braking distance at the constant tyre-limited deceleration μ g
   — the classic stopping-distance model (e.g. the AASHTO "Green Book" stopping sight distance,
   written there with a deceleration a instead of μ g). μ = 0.7 dry, 0.4 wet; the surface is
   'wet' when weather is 'rain'. Edges 5/10/20/30 m.
-- command: ``Sample.command`` (the ST-P3 / UniAD rule of the reader).
+- command: ``LabelInputs.command`` (``Sample.command``: the ST-P3 / UniAD rule of the reader).
 
 VLM labeler and review file
 ---------------------------
@@ -139,7 +150,7 @@ import urllib.error
 import urllib.request
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
-from itertools import pairwise, product
+from itertools import product
 from typing import Literal, get_args
 
 import numpy as np
@@ -155,7 +166,7 @@ from ..constants import (
     EGO_ORIGIN_TO_BOX_CENTRE_M,
 )
 from ..frames import wrap_angle
-from ..types import Sample, Targets
+from ..types import Boxes, EgoKinematics, Sample, Targets, VectorMap
 
 # ---------------------------------------------------------------------------------------------
 # Vocabulary: every legal word, each tuple derived from its Literal type (one source of truth).
@@ -552,6 +563,9 @@ class SceneTemplate:
 # The rule labeler
 # ---------------------------------------------------------------------------------------------
 EGO_FRONT_S_M = EGO_ORIGIN_TO_BOX_CENTRE_M + EGO_LENGTH_M / 2  # ego origin -> front bumper, along the path
+# Which rule set produced a label; caches of labels (the SFT cache key) include it. 2: P from the
+# present only (the ego's current lane by the command); 1 (unnamed before): P through the GT future.
+RULES_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -562,9 +576,10 @@ class RuleConfig:
     lookahead_m: float = 50.0  # lead / vru / crosswalk / signal horizon, from the front bumper
     path_length_m: float = 60.0  # P is built to this arc length from the ego origin
     path_step_m: float = 0.5  # spacing of P's samples
-    path_min_advance_m: float = 0.2  # GT poses closer than this to the last kept one are dropped (standstill jitter)
-    lane_match_max_m: float = 2.5  # a pose matches a lane centre line within this distance ...
+    lane_match_max_m: float = 2.5  # the ego pose matches a lane centre line within this distance ...
     lane_match_max_heading_deg: float = 30.0  # ... and heading difference (also for successors)
+    lane_match_tie_m: float = 0.5  # lanes whose matched points lie this close to the nearest one's overlap there: the command picks
+    lane_join_m: float = 10.0  # the ego's lateral offset from its lane fades out over this arc length of P
     successor_gap_m: float = 1.0  # a successor lane starts within this of the current lane's end
     # area: junctions from crossing lanes, arms from the drivable area on a circle.
     junction_lookahead_m: float = 30.0  # conflict points up to this far ahead of the ego origin ...
@@ -605,7 +620,7 @@ class RuleConfig:
             raise ValueError(f"{self.path_length_m=} must cover lookahead_m + the ego front ({self.lookahead_m + EGO_FRONT_S_M:.2f} m)")
         if self.lookahead_m <= DISTANCE_EDGES_M[-1]:
             raise ValueError(f"{self.lookahead_m=} must exceed the last distance edge {DISTANCE_EDGES_M[-1]} m")
-        for name in ("path_step_m", "junction_ring_min_radius_m", "friction_dry", "friction_wet"):
+        for name in ("path_step_m", "lane_join_m", "junction_ring_min_radius_m", "friction_dry", "friction_wet"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be > 0")
         if self.junction_ring_points < 16:
@@ -652,7 +667,7 @@ class EgoPath:
 class SceneFacts:
     """The measurements behind one rule label (before binning); distances are gaps g from the front bumper.
 
-    Indices refer to ``Targets.boxes`` / ``Targets.vector_map.traffic_lights``; None = nothing found.
+    Indices refer to ``LabelInputs.boxes`` / ``LabelInputs.vector_map.traffic_lights``; None = nothing found.
     """
 
     path: EgoPath
@@ -675,8 +690,46 @@ class SceneFacts:
     stopping_distance_m: float
 
 
+@dataclass(frozen=True)
+class LabelInputs:
+    """What s_t is computed from: the keyframe's present (time t) and its navigation command, nothing later.
+
+    boxes: GT boxes at t, ego frame at t (the "current sensors").
+    vector_map: the map crop, ego frame at t (x forward, y left), light states at t.
+    kinematics: the ego's motion at t (speed |v|, m/s).
+    scene_labels: 'lighting' / 'weather' (``Targets.scene_labels``, from the scene description).
+    command: one of COMMANDS; the reader derives it from the future route (ST-P3 / UniAD), the
+        one future-derived input, as for the planner itself.
+    description: the scene description ('' if none), for 'parking area'.
+
+    There is no trajectory, future box or future token here, so a rule cannot read them.
+    """
+
+    boxes: Boxes
+    vector_map: VectorMap
+    kinematics: EgoKinematics
+    scene_labels: Mapping[str, str]
+    command: str
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        for name, kind in (("boxes", Boxes), ("vector_map", VectorMap), ("kinematics", EgoKinematics)):
+            if not isinstance(getattr(self, name), kind):
+                raise TypeError(f"LabelInputs.{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
+        if self.command not in COMMAND_NAMES:
+            raise ValueError(f"LabelInputs.command={self.command!r}; expected one of {', '.join(COMMAND_NAMES)}")
+        if not isinstance(self.description, str):
+            raise TypeError(f"LabelInputs.description must be a str, got {type(self.description).__name__}")
+
+    @classmethod
+    def at(cls, sample: Sample, targets: Targets, description: str | None = None) -> LabelInputs:
+        """The present-time pieces of a reader keyframe: ``targets``' trajectory and future fields are not read."""
+        return cls(boxes=targets.boxes, vector_map=targets.vector_map, kinematics=sample.kinematics,
+                   scene_labels=dict(targets.scene_labels), command=sample.command_name, description=description or "")
+
+
 class RuleLabeler:
-    """Fills s_t from ground truth by the rules of the module docstring."""
+    """Fills s_t from the present-time ground truth (``LabelInputs``) by the rules of the module docstring."""
 
     def __init__(self, config: RuleConfig | None = None, template: SceneTemplate | None = None) -> None:
         self.config = config or RuleConfig()
@@ -687,31 +740,43 @@ class RuleLabeler:
         self._lead_classes = np.array([DETECTION_CLASSES.index(c) for c in LEAD_CLASSES])
         self._vru_classes = np.array([DETECTION_CLASSES.index(c) for c in VRU_CLASSES])
 
-    def label(self, sample: Sample, targets: Targets, description: str | None = None) -> SceneStruct:
-        """s_t of one keyframe (``description``: the scene description, for 'parking area')."""
-        return self.to_struct(self.measure(sample, targets, description), sample, targets)
+    def label(self, inputs: LabelInputs) -> SceneStruct:
+        """s_t of one keyframe from its present-time inputs (``LabelInputs.at(sample, targets, description)``)."""
+        return self.to_struct(self.measure(inputs), inputs)
 
-    def label_text(self, sample: Sample, targets: Targets, description: str | None = None) -> str:
-        return self.template.render(self.label(sample, targets, description))
+    def label_text(self, inputs: LabelInputs) -> str:
+        """The canonical template text of ``label(inputs)``."""
+        return self.template.render(self.label(inputs))
 
     # --- measurement ---
-    def measure(self, sample: Sample, targets: Targets, description: str | None = None) -> SceneFacts:
+    def measure(self, inputs: LabelInputs) -> SceneFacts:
+        """The facts behind s_t, measured along P (``ego_path``: the ego's current lane by the command)."""
+        if not isinstance(inputs, LabelInputs):
+            raise TypeError(f"RuleLabeler takes LabelInputs (LabelInputs.at(sample, targets, description)), "
+                            f"got {type(inputs).__name__}")
+        return self.measure_along(inputs, self.ego_path(inputs))
+
+    def measure_along(self, inputs: LabelInputs, path: EgoPath) -> SceneFacts:
+        """The facts of the rules measured along a given ``path`` (ego frame at t).
+
+        ``measure`` passes P; analysis code may pass another path (e.g. the driven one, in
+        scripts/label_agreement.py) to see what the labels would have been along it.
+        """
         cfg = self.config
-        vmap = targets.vector_map
-        lanes = [np.asarray(e.points, dtype=np.float64) for e in vmap.lanes if len(e.points) >= 2]
-        path = self.ego_path(targets, lanes, sample.command_name)
-        weather = _scene_label(targets, WEATHER_KEY, WEATHERS)
+        vmap = inputs.vector_map
+        lanes = _lane_points(vmap)
+        weather = _scene_label(inputs.scene_labels, WEATHER_KEY, WEATHERS)
         surface = WET if weather == RAIN else DRY
-        v = sample.kinematics.speed
+        v = inputs.kinematics.speed
         friction = cfg.friction_wet if surface == WET else cfg.friction_dry
         crosswalks = self._crosswalk_intervals(path, vmap.ped_crossing)
         crosswalk_m = min((max(0.0, s_in - EGO_FRONT_S_M) for s_in, _ in crosswalks.values()), default=None)
         sig_i, sig_m = self._signal(path, vmap.traffic_lights)
-        lead_i, lead_m, lead_v = self._lead(path, targets)
-        vru_i, vru_crossing, vru_m = self._vru(path, targets, vmap.ped_crossing, crosswalks)
+        lead_i, lead_m, lead_v = self._lead(path, inputs.boxes)
+        vru_i, vru_crossing, vru_m = self._vru(path, inputs.boxes, vmap.ped_crossing, crosswalks)
         return SceneFacts(
             path=path, junction_arms=self._junction_arms(path, lanes, vmap.drivable_area),
-            heading_change_deg=self._heading_change_deg(path), parking=bool(PARKING_WORDS.search(description or "")),
+            heading_change_deg=self._heading_change_deg(path), parking=bool(PARKING_WORDS.search(inputs.description)),
             lanes=self._lane_count(lanes), crosswalk_m=crosswalk_m, signal_index=sig_i, signal_m=sig_m,
             signal_state=NONE if sig_i is None else vmap.light_states[sig_i],
             lead_index=lead_i, lead_m=lead_m, lead_speed_mps=lead_v, vru_index=vru_i, vru_crossing=vru_crossing,
@@ -719,7 +784,7 @@ class RuleLabeler:
             stopping_distance_m=stopping_distance_m(v, friction, cfg.reaction_time_s),
         )
 
-    def to_struct(self, facts: SceneFacts, sample: Sample, targets: Targets) -> SceneStruct:
+    def to_struct(self, facts: SceneFacts, inputs: LabelInputs) -> SceneStruct:
         """Bin the measurements into the vocabulary."""
         cfg = self.config
         if facts.junction_arms >= 4:
@@ -753,30 +818,41 @@ class RuleLabeler:
             vru, vru_d = ("crossing" if facts.vru_crossing else "present"), _distance_bin(facts.vru_m)
         return SceneStruct(
             area=area, lanes=lanes, crosswalk=NONE if facts.crosswalk_m is None else _distance_bin(facts.crosswalk_m),
-            lighting=_scene_label(targets, LIGHTING_KEY, LIGHTINGS), weather=_scene_label(targets, WEATHER_KEY, WEATHERS),
+            lighting=_scene_label(inputs.scene_labels, LIGHTING_KEY, LIGHTINGS),
+            weather=_scene_label(inputs.scene_labels, WEATHER_KEY, WEATHERS),
             signal=facts.signal_state, lead=lead, lead_distance=lead_d, vru=vru, vru_distance=vru_d,
             speed=SPEED_BINS[bin_index(v, SPEED_EDGES_MPS)],
             stopping_distance=STOPPING_BINS[bin_index(facts.stopping_distance_m, STOPPING_EDGES_M)],
-            surface=facts.surface, command=sample.command_name,
+            surface=facts.surface, command=inputs.command,
         )
 
     # --- the ego path ---
-    def ego_path(self, targets: Targets, lanes: list[np.ndarray], command: str) -> EgoPath:
-        """P of the module docstring, (ego frame at t)."""
+    def ego_path(self, inputs: LabelInputs) -> EgoPath:
+        """P of the module docstring (ego frame at t): from the ego origin along the ego's current lane."""
+        return self.path_through(np.zeros((1, 3)), inputs.vector_map, inputs.command)
+
+    def path_through(self, poses: np.ndarray, vector_map: VectorMap, command: str) -> EgoPath:
+        """A path through ``poses`` (K, 3) (x, y, heading; m, rad; ego frame at t), continued along lanes.
+
+        After the last pose: the lane matched there and command-chosen successors (module
+        docstring), the pose's lateral offset from that lane faded out over ``lane_join_m``;
+        then straight along the last heading, to arc length ``path_length_m``; resampled every
+        ``path_step_m``. The labeler passes the ego origin alone (``ego_path``); analysis code
+        (scripts/label_agreement.py) may pass a driven track to measure along it.
+        """
         cfg = self.config
-        traj = targets.trajectory
-        pts = [np.zeros(3)]
-        for pose in traj.poses[traj.valid]:
-            if np.hypot(*(pose[:2] - pts[-1][:2])) >= cfg.path_min_advance_m:
-                pts.append(np.asarray(pose, dtype=np.float64))
-        length = float(sum(np.hypot(*(b[:2] - a[:2])) for a, b in pairwise(pts)))
-        tail = self._lane_continuation(pts[-1], lanes, command, cfg.path_length_m - length)
-        xy = np.concatenate([np.array(pts)[:, :2], tail[:, :2]]) if len(tail) else np.array(pts)[:, :2]
-        seg = np.hypot(*np.diff(xy, axis=0).T)
-        keep = np.concatenate([[True], seg > 1e-6])
+        poses = np.asarray(poses, dtype=np.float64)
+        if poses.ndim != 2 or poses.shape[1] != 3 or not len(poses) or not np.isfinite(poses).all():
+            raise ValueError(f"path_through: poses must be a finite (K >= 1, 3) array, got shape {poses.shape}")
+        if command not in COMMAND_NAMES:
+            raise ValueError(f"path_through: command={command!r}; expected one of {', '.join(COMMAND_NAMES)}")
+        length = float(np.hypot(*np.diff(poses[:, :2], axis=0).T).sum())
+        tail = self._lane_continuation(poses[-1], _lane_points(vector_map), command, cfg.path_length_m - length)
+        xy = np.concatenate([poses[:, :2], tail[:, :2]])
+        keep = np.concatenate([[True], np.hypot(*np.diff(xy, axis=0).T) > 1e-6])
         xy = xy[keep]
         s_knots = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
-        last_heading = pts[-1][2] if len(xy) < 2 else math.atan2(*(xy[-1] - xy[-2])[::-1])
+        last_heading = poses[-1, 2] if len(xy) < 2 else math.atan2(*(xy[-1] - xy[-2])[::-1])
         missing = cfg.path_length_m + cfg.path_step_m - s_knots[-1]
         if missing > 0:  # straight on along the last heading
             end = xy[-1] + missing * np.array([math.cos(last_heading), math.sin(last_heading)])
@@ -788,24 +864,38 @@ class RuleLabeler:
         return EgoPath(np.stack([rx, ry], axis=1), np.arctan2(dy, dx), s)
 
     def _lane_continuation(self, pose: np.ndarray, lanes: list[np.ndarray], command: str, length: float) -> np.ndarray:
-        """(N, 3) centre-line points after ``pose`` along matched lanes and command-chosen successors, ~``length`` m."""
+        """(N, 3) centre-line points after ``pose`` along the matched lane and command-chosen successors, ~``length`` m.
+
+        The first lane's points are shifted sideways by the pose's lateral offset from it, fading
+        linearly to 0 over ``lane_join_m`` of arc length (P leaves the ego origin along the lane's
+        direction instead of cutting across to its centre line).
+        """
         cfg = self.config
         tol = math.radians(cfg.lane_match_max_heading_deg)
         if length <= 0 or not lanes:
             return np.zeros((0, 3))
-        best = None
+        matches = []  # (distance, lane, nearest point) of every lane the pose matches
         for li, pts in enumerate(lanes):
             d = np.hypot(pts[:, 0] - pose[0], pts[:, 1] - pose[1])
             ok = (np.abs(wrap_angle(pts[:, 2] - pose[2])) <= tol) & (d <= cfg.lane_match_max_m)
             if ok.any():
                 j = int(np.flatnonzero(ok)[np.argmin(d[ok])])
-                if best is None or d[j] < best[0]:
-                    best = (float(d[j]), li, j)
-        if best is None:
+                matches.append((float(d[j]), li, j))
+        if not matches:
             return np.zeros((0, 3))
-        _, li, j = best
-        out = [lanes[li][j + 1:]]
-        total = float(np.hypot(*np.diff(lanes[li][j:, :2], axis=0).T).sum())
+        _, li0, j0 = min(matches)
+        # Lanes overlapping the nearest one at the pose (connectors sharing a start): the command picks.
+        tied = [(float(wrap_angle(lanes[li][-1, 2] - lanes[li][j, 2])), li) for _, li, j in matches
+                if np.hypot(*(lanes[li][j, :2] - lanes[li0][j0, :2])) <= cfg.lane_match_tie_m]
+        li = _by_command(tied, command)
+        j = next(j for _, lj, j in matches if lj == li)
+        first = lanes[li][j:].copy()
+        normal = np.stack([-np.sin(first[:, 2]), np.cos(first[:, 2])], axis=1)  # (N, 2) left normals
+        offset = float((pose[:2] - first[0, :2]) @ normal[0])  # m, left +
+        arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(first[:, :2], axis=0).T))])
+        first[:, :2] += offset * np.clip(1.0 - arc / cfg.lane_join_m, 0.0, 1.0)[:, None] * normal
+        out = [first[1:]]
+        total = float(arc[-1])
         used = {li}
         while total < length and len(used) < len(lanes):
             end = lanes[li][-1]
@@ -818,16 +908,11 @@ class RuleLabeler:
                 cands.append((float(wrap_angle(pts[-1, 2] - pts[0, 2])), k))
             if not cands:
                 break
-            if command == "left":
-                _, li = max(cands)
-            elif command == "right":
-                _, li = min(cands)
-            else:
-                _, li = min(cands, key=lambda c: (abs(c[0]), c[1]))
+            li = _by_command(cands, command)
             used.add(li)
             out.append(lanes[li])
             total += float(np.hypot(*np.diff(lanes[li][:, :2], axis=0).T).sum())
-        return np.concatenate(out) if out else np.zeros((0, 3))
+        return np.concatenate(out)
 
     # --- one measurement per rule ---
     def _junction_arms(self, path: EgoPath, lanes: list[np.ndarray], drivable: Sequence) -> int:
@@ -952,10 +1037,9 @@ class RuleLabeler:
         k = int(np.flatnonzero(ok)[np.argmin(g[ok])])
         return k, float(max(g[k], 0.0))
 
-    def _lead(self, path: EgoPath, targets: Targets) -> tuple[int | None, float | None, float | None]:
+    def _lead(self, path: EgoPath, boxes: Boxes) -> tuple[int | None, float | None, float | None]:
         """(box index, gap g, speed along P) of the lead vehicle, or Nones."""
         cfg = self.config
-        boxes = targets.boxes
         if not len(boxes):
             return None, None, None
         s, d, h = path.project(boxes.center[:, :2])
@@ -969,11 +1053,10 @@ class RuleLabeler:
         v_along = float(boxes.velocity[k, 0] * math.cos(h[k]) + boxes.velocity[k, 1] * math.sin(h[k]))
         return k, float(max(gap[k], 0.0)), v_along
 
-    def _vru(self, path: EgoPath, targets: Targets, crossings: Sequence,
+    def _vru(self, path: EgoPath, boxes: Boxes, crossings: Sequence,
              kept: dict[int, tuple[float, float]]) -> tuple[int | None, bool, float | None]:
         """(box index, crossing?, distance) of the VRU the rule reports, or (None, False, None)."""
         cfg = self.config
-        boxes = targets.boxes
         if not len(boxes):
             return None, False, None
         riders = np.array([a != RIDERLESS_ATTRIBUTE for a in boxes.attributes], dtype=bool)
@@ -1001,15 +1084,32 @@ class RuleLabeler:
         return None, False, None
 
 
+def _by_command(candidates: list[tuple[float, int]], command: str) -> int:
+    """The lane of (heading change over the lane (rad, left +), lane index) candidates the command picks.
+
+    straight: smallest |change|; left: largest change; right: smallest signed change; ties: lowest index.
+    """
+    if command == "left":
+        return min(candidates, key=lambda c: (-c[0], c[1]))[1]
+    if command == "right":
+        return min(candidates)[1]
+    return min(candidates, key=lambda c: (abs(c[0]), c[1]))[1]
+
+
 def _distance_bin(gap_m: float) -> str:
     return DISTANCE_BINS[bin_index(gap_m, DISTANCE_EDGES_M)]
 
 
-def _scene_label(targets: Targets, key: str, legal: tuple[str, ...]) -> str:
-    value = targets.scene_labels.get(key)
+def _scene_label(scene_labels: Mapping[str, str], key: str, legal: tuple[str, ...]) -> str:
+    value = scene_labels.get(key)
     if value not in legal:
-        raise SceneParseError(f"Targets.scene_labels[{key!r}]={value!r}; expected one of {', '.join(legal)}")
+        raise SceneParseError(f"scene_labels[{key!r}]={value!r}; expected one of {', '.join(legal)}")
     return value
+
+
+def _lane_points(vmap: VectorMap) -> list[np.ndarray]:
+    """(N, 3) centre-line points (x, y, heading) of every lane with >= 2 points."""
+    return [np.asarray(e.points, dtype=np.float64) for e in vmap.lanes if len(e.points) >= 2]
 
 
 def scene_description(reader, sample: Sample) -> str:
@@ -1397,7 +1497,7 @@ def label_reader(reader, indices: Iterable[int] | None = None, rule: RuleLabeler
     for i in range(len(reader)) if indices is None else indices:
         sample, targets = reader[i]
         description = scene_description(reader, sample)
-        rules[sample.token] = rule.label(sample, targets, description)
+        rules[sample.token] = rule.label(LabelInputs.at(sample, targets, description))
         if vlm is not None:
             results.append(vlm.label(sample, context_metadata(sample, description)))
     return rules, results

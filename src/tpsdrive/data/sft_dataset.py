@@ -132,7 +132,7 @@ def encode_split(reader, tokenizer, labeler=None, labels: Mapping[str, object] |
     labeler: a RuleLabeler (default one when None) giving s_t; `labels` (token -> SceneStruct or
         template text, e.g. reviewed VLM labels) takes precedence where it has the token.
     """
-    from .scene_labels import RuleLabeler, scene_description
+    from .scene_labels import LabelInputs, RuleLabeler, scene_description
 
     labeler = labeler or RuleLabeler()
     was_training = tokenizer.training
@@ -166,7 +166,7 @@ def encode_split(reader, tokenizer, labeler=None, labels: Mapping[str, object] |
             continue
         text = labels.get(sample.token) if labels is not None else None
         if text is None:
-            text = labeler.label_text(sample, targets, scene_description(reader, sample))
+            text = labeler.label_text(LabelInputs.at(sample, targets, scene_description(reader, sample)))
         elif not isinstance(text, str):
             text = labeler.template.render(text)
         k = sample.kinematics

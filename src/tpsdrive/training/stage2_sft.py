@@ -99,12 +99,12 @@ def sft_samples(cfg: TPSDriveConfig, reader, tokenizer_dir: str | Path, cache_di
     tokenizer = AgentCentricTokenizer.from_pretrained(str(resolve_tokenizer_dir(tokenizer_dir)))
     check_code_sizes(cfg.stage2.model, tokenizer)
     tok_hash = _state_hash(tokenizer.state_dict())
-    from ..data.scene_labels import RuleLabeler
+    from ..data.scene_labels import RULES_VERSION, RuleLabeler
 
     labeler = RuleLabeler()
     key = {"tokenizer_sha256": tok_hash, "dataroot": str(Path(reader.dataroot).resolve()), "version": reader.version,
            "delta_keyframes": reader.delta_keyframes, "bev": to_dict(cfg.bev), "data_seed": cfg.data.seed,
-           "map_radius_m": cfg.data.map_radius_m, "labeler": to_dict(labeler.config)}
+           "map_radius_m": cfg.data.map_radius_m, "labeler": to_dict(labeler.config), "labeler_rules": RULES_VERSION}
     state = PartialState(cpu=not torch.cuda.is_available())
     with state.main_process_first():  # the main process encodes and writes the cache, the others read it
         samples, _ = load_or_encode(reader, tokenizer, cache_dir, key, labeler=labeler,
