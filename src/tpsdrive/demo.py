@@ -32,7 +32,8 @@ from .constants import COMMANDS, DETECTION_CLASSES
 # the numbers mean nothing.
 QUICK_OVERRIDES = ("data.n_scenes=5", "stage0.steps=3", "stage1_primary.steps=3", "stage1_residual.steps=3",
                    "head_finetune.steps=3", "stage2.steps=2", "stage2.save_every=2", "stage2.warmup_steps=0",
-                   "stage3.steps=2", "stage3.save_every=2")
+                   "stage3.steps=2", "stage3.save_every=2", "stage2.planner_fit.steps=2",
+                   "stage2.planner_fit.warmup_steps=0")
 
 PRIVILEGED_BEV_NOTE = ("The BEV is a privileged, simulated perception output (ground-truth map and agents of the "
                        "present frame plus a perception-noise model), standing in for BEVFormer features.")
@@ -175,6 +176,11 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
         rows[key] = {k: results[key][k] for k in (*ROW_KEYS, *ROW_EXTRA_KEYS) if k in results[key]}
         names[key] = name
         runtime[f"evaluation_{key}"] = time.perf_counter() - t0
+        write_metrics(complete=False)  # each row as soon as it exists: a stopped run keeps what it scored
+
+    def write_metrics(complete: bool) -> None:
+        (out / "metrics.json").write_text(json.dumps({"rows": rows, "runtime_s": runtime, "complete": complete},
+                                                     indent=1, default=float))
 
     variants = [v for v in VARIANTS if v[0] in cfg.stage2.variants]
     for i, (key, name, ego) in enumerate(variants):
@@ -205,7 +211,7 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
         rows[BASELINE_KEYS[r["name"]]] = {"stp3": r["stp3"], "uniad": r["uniad"], "pdms": r["v1"]["pdms"],
                                           "epdms": r["v2"]["epdms"]}
     runtime["baselines"] = time.perf_counter() - t0
-    (out / "metrics.json").write_text(json.dumps({"rows": rows, "runtime_s": runtime}, indent=1, default=float))
+    write_metrics(complete=True)
     tps = [(names[k], results[k]) for k in results]
     plan_rows = [{"name": n, "stp3": r["stp3"], "uniad": r["uniad"]} for n, r in tps]
     plan_rows += [{"name": r["name"], "stp3": r["stp3"], "uniad": r["uniad"]} for r in base["rows"]]
