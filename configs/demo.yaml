@@ -35,7 +35,7 @@ detector:
   score_threshold: 0.01   # evaluation keeps low-score boxes: mAP / NDS integrate over recall
   top_k: 300
 stage0:
-  steps: 300
+  steps: 150              # the demo's budget (<= 13 min on 2 cores); learn.yaml trains longer
   batch_size: 8
   lr: 0.002
 tokenizer:
@@ -51,15 +51,15 @@ stage1:
   heatmap_weight: 1.0
   box_weight: 1.0
 stage1_primary:
-  steps: 300
+  steps: 150
   batch_size: 8
   lr: 0.002
 stage1_residual:
-  steps: 150
+  steps: 100
   batch_size: 8
   lr: 0.002
 head_finetune:
-  steps: 150
+  steps: 100
   batch_size: 8
   lr: 0.001
 # Stage 2: tpsdrive train sft --tokenizer runs/demo/stage1r --config configs/demo.yaml --out runs/demo/stage2
@@ -106,8 +106,9 @@ stage2:
   # after the SFT steps: the detached planner fitted on the trained VLM's own decoded f_t of every training
   # sample, cached once (training/planner_fit.py)
   planner_fit:
-    steps: 800
+    steps: 400
     batch_size: 32
+    decode_batch_size: 32
     lr: 0.001
     warmup_steps: 50
     log_every: 100

@@ -16,8 +16,12 @@
 base: demo.yaml
 data:
   n_scenes: 40
+stage0:
+  steps: 300              # the budgets runs/learn was trained with (the demo's are smaller now)
+head_finetune:
+  steps: 150
 stage1_primary:
-  steps: 400              # the budgets runs/learn was trained with (the demo's are smaller now)
+  steps: 400
 stage1_residual:
   steps: 200
 stage2:

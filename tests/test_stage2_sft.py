@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from tiny_tpsdrive import MODEL  # the tiny model of every Stage-2 test
 from tpsdrive.cli import main
 from tpsdrive.config import ConfigError, load_config
 from tpsdrive.data.sft_dataset import SFTDataset, SFTSamples
@@ -44,15 +45,6 @@ SPLIT = "synthetic_val"  # 4 scenes, 156 keyframes with a keyframe 0.5 s later
 TINY = ["bev.grid.resolution_m=3.2", "tokenizer.downsample=8", "tokenizer.hidden_channels=8", "tokenizer.latent_dim=8",
         "tokenizer.codebook_size=16", "tokenizer.residual_codebook_size=16", "tokenizer.num_levels=3",
         f"data.train_split={SPLIT}"]
-MODEL = ["stage2.model.num_codes=16", "stage2.model.num_cells=16", "stage2.model.num_residual_levels=2",
-         "stage2.model.residual_codebook_size=16", "stage2.model.prompt.cameras=[]",
-         "stage2.model.vlm.tiny={hidden_size: 64, num_layers: 2, intermediate_size: 128, num_heads: 2, num_kv_heads: 1, "
-         "head_dim: 32, full_attention_interval: 2, linear_num_key_heads: 2, linear_num_value_heads: 2, "
-         "linear_head_dim: 16, vision_depth: 2, vision_hidden_size: 32, vision_num_heads: 2, "
-         "vision_intermediate_size: 64}",
-         "stage2.model.vlm.lora={r: 4, alpha: 8.0, dropout: 0.0}",
-         "stage2.model.planner={cond_dim: 64, d_model: 32, n_layers: 1, n_heads: 2, ffn_mult: 2, dropout: 0.0, "
-         "num_train_timesteps: 20, num_inference_steps: 4}"]
 STEPS = ["stage2.steps=2", "stage2.batch_size=2", "stage2.lr=0.001", "stage2.mixed_precision=fp32"]
 
 

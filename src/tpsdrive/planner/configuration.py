@@ -16,6 +16,7 @@ from ..constants import NAVSIM_FUTURE_STEPS
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
 PREDICTION_TYPES = ("epsilon", "sample")
 PRIORS = ("none", "cv_yaw_rate")
+POLICY_NOISES = ("zeros", "per_sample")
 TIMESTEP_SPACINGS = ("leading", "trailing", "linspace")
 
 
@@ -86,6 +87,13 @@ class PlannerConfig:
         positions on the arc, heading = yaw rate x t), so an untrained planner already plans
         the ego-status prior and training learns the corrections (issue 13's "a residual to
         the ego-status prior"). The normaliser is fitted on the residuals.
+    policy_noise: the initial noise tau^K of the DETERMINISTIC policy (`TPSDrive.plan` without a
+        generator, what every evaluation scores): "zeros" (the centre of N(0, I): the plan is a
+        function of the condition alone, so the plans of consecutive keyframes differ only as
+        their conditions do), or "per_sample" (a draw seeded by the sample token: consecutive
+        plans get independent noise). "zeros" was chosen after the first demo run with
+        "per_sample" scored NAVSIM v2's extended comfort (EC: the plan against the one made 0.5 s
+        earlier) at 37.5 on synthetic_val, below constant velocity's 56.2 (README).
     detach_condition: when True (the paper: the planner is trained "independently of the
         backbone"), `forward` detaches f_t so L_plan trains the planner only; False lets
         L_plan back-propagate into the VLM (end to end).
@@ -113,6 +121,7 @@ class PlannerConfig:
     grid: tuple[int, int] = (0, 0)
     world_pool: int = 1
     prior: str = "none"
+    policy_noise: str = "zeros"
     detach_condition: bool = True
 
     def __post_init__(self) -> None:
@@ -148,6 +157,8 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig: world_pool={self.world_pool!r} must be an integer >= 1")
         if self.grid != (0, 0) and (self.grid[0] % self.world_pool or self.grid[1] % self.world_pool):
             raise ValueError(f"PlannerConfig: world_pool={self.world_pool} must divide both sides of grid={self.grid}")
+        if self.policy_noise not in POLICY_NOISES:
+            raise ValueError(f"PlannerConfig: policy_noise={self.policy_noise!r} must be one of {POLICY_NOISES}")
         if self.prior not in PRIORS:
             raise ValueError(f"PlannerConfig: prior={self.prior!r} must be one of {PRIORS}")
 

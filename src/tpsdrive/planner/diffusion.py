@@ -100,8 +100,9 @@ class DenoisingTransformer(nn.Module):
             self.segment_emb = nn.Embedding(NUM_SEGMENTS, d)
             self.row_emb = nn.Parameter(torch.randn(config.grid[0] // k, d) * 0.02)  # (H'/k, d)
             self.col_emb = nn.Parameter(torch.randn(config.grid[1] // k, d) * 0.02)  # (W'/k, d)
-            if k > 1:  # k x k patches of cells -> one token (a linear map of the patch, as ViT's patchify)
-                self.world_proj = nn.Conv2d(config.cond_dim, d, kernel_size=k, stride=k)
+            if k > 1:  # k x k patches of cells -> one token: a linear map of the flattened patch (ViT's
+                # patchify; a stride-k convolution computes the same, measured 4x slower fwd + bwd on a CPU)
+                self.world_proj = nn.Linear(k * k * config.cond_dim, d)
 
     @property
     def num_world_cells(self) -> int:
@@ -128,15 +129,18 @@ class DenoisingTransformer(nn.Module):
         segments = segments.to(cond.device)
         if cond.shape[1] < n or not bool((segments[:, :n] == SEGMENT_WORLD).all() and cond_mask[:, :n].all()):
             raise ValueError(f"segments: the first {n} rows of f_t must be the world cells of grid {self.grid}")
-        normed = self.cond_norm(cond)  # (B, S, cond_dim)
+        # LayerNorm is per row: the two parts are normalised apart (slicing one normalised tensor would
+        # make its backward fill and copy a (B, S, cond_dim) gradient twice)
+        cells = self.cond_norm(cond[:, :n])  # (B, N, cond_dim)
         if k > 1:
-            cells = normed[:, :n].reshape(b, h, w, -1).permute(0, 3, 1, 2)  # (B, cond_dim, H', W')
-            world = self.world_proj(cells).flatten(2).transpose(1, 2)  # (B, H'W'/k^2, d), raster order of patches
+            cells = cells.reshape(b, h // k, k, w // k, k, -1)  # (B, H'/k, k, W'/k, k, cond_dim)
+            patches = cells.permute(0, 1, 3, 2, 4, 5).reshape(b, n // (k * k), -1)  # (B, P, k k cond_dim), raster
+            world = self.world_proj(patches)  # (B, P, d)
         else:
-            world = self.cond_proj(normed[:, :n])  # (B, N, d)
+            world = self.cond_proj(cells)  # (B, N, d)
         cell = (self.row_emb[:, None, :] + self.col_emb[None, :, :]).reshape(-1, world.shape[-1])  # (N / k^2, d)
         world = world + cell + self.segment_emb.weight[SEGMENT_WORLD]
-        rest = self.cond_proj(normed[:, n:]) + self.segment_emb(segments[:, n:].clamp(0, NUM_SEGMENTS - 1))
+        rest = self.cond_proj(self.cond_norm(cond[:, n:])) + self.segment_emb(segments[:, n:].clamp(0, NUM_SEGMENTS - 1))
         mask = torch.cat([cond_mask.new_ones(b, world.shape[1]), cond_mask[:, n:]], 1)
         return torch.cat([world, rest], 1), mask
 

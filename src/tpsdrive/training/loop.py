@@ -158,6 +158,10 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     accelerator = _accelerator(resolve_mixed_precision(cfg.mixed_precision))
+    if accelerator.device.type == "cpu":
+        # denormal floats (|x| < 1.2e-38: small gradients, Adam's second moments) take a slow path on x86
+        # CPUs; flushing them to 0 made the planner fit 2x faster with bit-identical losses (README)
+        torch.set_flush_denormal(True)
     last = out_dir / LAST
     if resume and not last.is_dir() and last.with_name(LAST + ".old").is_dir():  # a save interrupted mid-rename
         last = last.with_name(LAST + ".old")

@@ -20,9 +20,10 @@ the forecast with); without it the frozen Stage-0 head is used. `PlanOutput.head
 ("finetuned" | "frozen_stage0"); `TPSDrive.frozen_head` is always the Stage-0 head, so the
 evaluation can report it beside the fine-tuned one (`TPSDrive.detect(codes, head=...)`).
 
-Noise. With `generator=None` the initial planner noise of each sample is drawn from a
-generator seeded by the sample token (crc32), so a plan does not depend on the batch it was
-in; with a generator, one (B, 8, 4) draw from it. The decode is greedy by default
+Noise. With `generator=None` (the deterministic policy) the initial planner noise is the
+planner config's `policy_noise`: zeros (the default), or a draw from a generator seeded by the
+sample token (crc32, "per_sample"); either way a plan does not depend on the batch it was in.
+With a generator, one (B, 8, 4) draw from it. The decode is greedy by default
 (deterministic); `greedy=False` samples the scene / world tokens from `generator`.
 
 Checkpoint layout (what `tpsdrive train sft` writes): `<out>/model` (TPSDriveModel.save_pretrained)
@@ -248,6 +249,8 @@ class TPSDrive:
         shape = (self.model.planner.config.horizon, 4)
         if generator is not None:
             return torch.randn((len(tokens), *shape), generator=generator, device=generator.device)
+        if self.model.planner.config.policy_noise == "zeros":
+            return torch.zeros((len(tokens), *shape))
         return torch.stack([torch.randn(shape, generator=torch.Generator().manual_seed(zlib.crc32(t.encode())))
                             for t in tokens])
 
