@@ -35,7 +35,7 @@ detector:
   score_threshold: 0.01   # evaluation keeps low-score boxes: mAP / NDS integrate over recall
   top_k: 300
 stage0:
-  steps: 150              # the demo's budget (<= 13 min on 2 cores); learn.yaml trains longer
+  steps: 100              # the demo's budget (<= 13 min on 2 cores); learn.yaml trains longer
   batch_size: 8
   lr: 0.002
 tokenizer:
@@ -51,15 +51,15 @@ stage1:
   heatmap_weight: 1.0
   box_weight: 1.0
 stage1_primary:
-  steps: 150
+  steps: 100
   batch_size: 8
   lr: 0.002
 stage1_residual:
-  steps: 100
+  steps: 60
   batch_size: 8
   lr: 0.002
 head_finetune:
-  steps: 100
+  steps: 60
   batch_size: 8
   lr: 0.001
 # Stage 2: tpsdrive train sft --tokenizer runs/demo/stage1r --config configs/demo.yaml --out runs/demo/stage2
@@ -70,7 +70,7 @@ head_finetune:
 # cameras (configs/paper.yaml), here `--set stage2.model.prompt.cameras=[CAM_FRONT]` etc. (and set
 # vision_encoder: lora, projector: full).
 stage2:
-  steps: 60               # the 20-minute budget; configs/learn.yaml trains 600
+  steps: 40               # the 20-minute budget; configs/learn.yaml trains 600
   variants: [tps_drive_ego]   # TPS-Drive* only, to fit the budget: the variant without ego status is in learn.yaml
   batch_size: 4           # global batch (processes x micro-batches x per-micro batch)
   grad_accum_steps: 1
@@ -106,9 +106,9 @@ stage2:
   # after the SFT steps: the detached planner fitted on the trained VLM's own decoded f_t of every training
   # sample, cached once (training/planner_fit.py)
   planner_fit:
-    steps: 400
+    steps: 300
     batch_size: 32
-    decode_batch_size: 32
+    decode_batch_size: 64
     lr: 0.001
     warmup_steps: 50
     log_every: 100

@@ -93,6 +93,22 @@ def test_greedy_is_deterministic_and_batching_does_not_change_plans(planner, ite
         np.testing.assert_allclose(x.trajectory, z.trajectory, atol=1e-4)
 
 
+def test_policy_noise_zeros_starts_every_plan_from_the_same_noise(planner, items, monkeypatch):
+    """The deterministic policy's initial noise: zeros for every sample (default), or one draw per sample token."""
+    import dataclasses
+
+    tokens = [s.token for s, _ in items]
+    assert planner.model.planner.config.policy_noise == "zeros"
+    assert not planner._noise(tokens, None).any()
+    cfg = dataclasses.replace(planner.model.planner.config, policy_noise="per_sample")
+    monkeypatch.setattr(planner.model.planner, "config", cfg)
+    per_sample = planner._noise(tokens, None)
+    assert torch.equal(per_sample, planner._noise(tokens, None))  # seeded by the token: reproducible
+    assert not torch.equal(per_sample[0], per_sample[1])  # and a different draw for another keyframe
+    with pytest.raises(ValueError, match="policy_noise='gauss'"):
+        dataclasses.replace(cfg, policy_noise="gauss")
+
+
 def test_a_sample_without_bev_is_refused(planner, items):
     import dataclasses
 

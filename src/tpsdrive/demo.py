@@ -172,7 +172,8 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
         print(f"[demo] evaluating {name} on {cfg.data.val_split}")
         planner = TPSDrive.from_pretrained(directory)
         val = planner.make_reader(dataroot, cfg.data.val_split)
-        results[key] = evaluate_tpsdrive(planner, val, out / "eval" / key, workers=2, reward_config=cfg.stage3.reward)
+        results[key] = evaluate_tpsdrive(planner, val, out / "eval" / key, batch_size=16, workers=2,
+                                         reward_config=cfg.stage3.reward)
         rows[key] = {k: results[key][k] for k in (*ROW_KEYS, *ROW_EXTRA_KEYS) if k in results[key]}
         names[key] = name
         runtime[f"evaluation_{key}"] = time.perf_counter() - t0
