@@ -93,7 +93,8 @@ class PlannerConfig:
         their conditions do), or "per_sample" (a draw seeded by the sample token: consecutive
         plans get independent noise). "zeros" was chosen after the first demo run with
         "per_sample" scored NAVSIM v2's extended comfort (EC: the plan against the one made 0.5 s
-        earlier) at 37.5 on synthetic_val, below constant velocity's 56.2 (README).
+        earlier) at 37.5 on synthetic_val, below constant velocity's 56.2; the next run with
+        "zeros" scored 35.9, so the plans' jumps come from their conditions, not the noise.
     detach_condition: when True (the paper: the planner is trained "independently of the
         backbone"), `forward` detaches f_t so L_plan trains the planner only; False lets
         L_plan back-propagate into the VLM (end to end).
