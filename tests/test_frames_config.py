@@ -95,5 +95,7 @@ def test_a_preset_can_start_from_another(tmp_path):
     (tmp_path / "d.yaml").write_text("base: missing.yaml\n")
     with pytest.raises(ConfigError, match="missing.yaml does not exist"):
         load_config(tmp_path / "d.yaml")
-    learn = load_config("configs/learn.yaml")
-    assert learn.stage2.variants == ("tps_drive_ego",) and learn.stage0 == load_config("configs/demo.yaml").stage0
+    learn, demo = load_config("configs/learn.yaml"), load_config("configs/demo.yaml")
+    assert learn.stage2.variants == ("tps_drive", "tps_drive_ego") and demo.stage2.variants == ("tps_drive_ego",)
+    assert learn.bev == demo.bev and learn.stage2.model.planner.prior == demo.stage2.model.planner.prior  # inherited
+    assert learn.stage2.planner_fit.steps == 3000 and learn.stage2.planner_fit.condition == demo.stage2.planner_fit.condition
