@@ -540,4 +540,4 @@ def test_cv_yaw_rate_prior_is_the_baseline_and_the_planner_denoises_the_residual
     torch.testing.assert_close(with_prior(trajectory=poses, **x)[OUT_LOSS],
                                plain(trajectory=to_residual(poses, prior), **x)[OUT_LOSS])
     blind = DiffusionPlanner(tiny_config(prior="cv_yaw_rate"))  # no ego status: nothing to roll out, no prior
-    assert blind.prior(None, 3, torch.device("cpu")) is None
+    assert blind.prior(None, torch.device("cpu")) is None

@@ -196,7 +196,7 @@ class DiffusionPlanner(nn.Module):
         return self
 
     # --- the prior ---------------------------------------------------------------------------------
-    def prior(self, ego: torch.Tensor | None, batch: int, device: torch.device) -> torch.Tensor | None:
+    def prior(self, ego: torch.Tensor | None, device: torch.device) -> torch.Tensor | None:
         """(B, T, 3) prior poses of `config.prior` (None for "none", and without the ego status: ego_dim = 0)."""
         if self.config.prior == "none" or not self.config.ego_dim:
             return None
@@ -204,7 +204,7 @@ class DiffusionPlanner(nn.Module):
 
     def _target_poses(self, poses: torch.Tensor, ego: torch.Tensor | None) -> torch.Tensor:
         """What the network denoises: the poses themselves, or their residual to the prior (B, T, 3)."""
-        prior = self.prior(ego, poses.shape[0], poses.device)
+        prior = self.prior(ego, poses.device)
         return poses if prior is None else to_residual(poses, prior)
 
     # --- input checks ----------------------------------------------------------------------------
@@ -371,7 +371,7 @@ class DiffusionPlanner(nn.Module):
         finally:
             self.denoiser.train(was_training)
         poses = features_to_poses(self.normalizer.unnormalize(x))  # (B, T, 3): the trajectory, or its residual
-        prior = self.prior(ego, b, device)
+        prior = self.prior(ego, device)
         return poses if prior is None else from_residual(poses, prior)
 
     # --- checkpoints -----------------------------------------------------------------------------
