@@ -461,6 +461,40 @@ def test_ego_token_lets_one_condition_plan_many_speeds():
     assert float(err.mean()) < 0.25 * float(spread_of_targets.mean()), (err, spread_of_targets)
 
 
+def test_command_token_lets_one_condition_plan_left_straight_and_right(tmp_path):
+    """With f_t identical for every sample, only the command token tells the left turn from the right one:
+    trained on (left, straight, right) = (+0.3, 0, -0.3) rad/s arcs, each command plans its own turn."""
+    torch.manual_seed(0)
+    yaw_rate = torch.tensor([0.0, 0.3, -0.3])  # COMMANDS order: straight, left, right
+    traj = arcs(torch.full((3,), 8.0), yaw_rate)
+    command = torch.tensor([0, 1, 2])
+    cond, mask = condition(1, seed=6)
+    cond, mask = cond.expand(3, -1, -1), mask.expand(3, -1)
+    planner = DiffusionPlanner(tiny_config(num_commands=3, prediction_type="sample", train_noise_samples=8))
+    planner.fit_normalizer(traj)
+    opt = torch.optim.Adam(planner.parameters(), lr=3e-3)
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(150):
+        loss = planner(cond, mask, traj, generator=gen, command=command)[OUT_LOSS]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    noise = torch.zeros(3, T, 4)
+    out = planner.sample(cond, mask, noise=noise, command=command)
+    assert out[1, -1, 1] > 2.0 and out[2, -1, 1] < -2.0 and abs(float(out[0, -1, 1])) < 1.0, out[:, -1]
+    assert float(mean_l2(out, traj).max()) < 0.5
+    planner.save_pretrained(tmp_path / "p")  # the embedding table is saved with the weights
+    assert torch.equal(DiffusionPlanner.from_pretrained(tmp_path / "p").sample(cond, mask, noise=noise, command=command), out)
+    with pytest.raises(ValueError, match="reads the navigation command"):
+        planner.sample(cond, mask, noise=noise)
+    with pytest.raises(ValueError, match=r"command ids \[0, 3\] must lie in \[0, 3\)"):
+        planner.sample(cond, mask, noise=noise, command=torch.tensor([0, 3, 0]))
+    with pytest.raises(ValueError, match=r"command must be \(3,\) integer"):
+        planner.sample(cond, mask, noise=noise, command=torch.tensor([0.0, 1.0, 2.0]))
+    with pytest.raises(ValueError, match="num_commands=0"):
+        fitted_planner().sample(cond, mask, noise=noise, command=command)
+
+
 # --- the memory layout (cells and segments), world pooling, the ego-status prior ---------------------
 GRID = (4, 4)  # 16 world cells at the head of f_t
 

@@ -33,6 +33,7 @@ from tpsdrive.vlm.model import (
     WorldModelConfig,
 )
 from tpsdrive.vlm.prompt import (
+    COMMAND,
     COND_MASK,
     COND_POSITIONS,
     IGNORE_INDEX,
@@ -275,6 +276,7 @@ def test_collate_padding_and_batch_equals_single(base_model):
             c = batch[COND_POSITIONS][i][batch[COND_MASK][i]]
             assert torch.equal(c, s.cond_positions + off)
             assert int(batch[PREFIX_LEN][i]) == s.prefix_len + off
+        assert batch[COMMAND].tolist() == [1, 1]  # the command each prompt states: the planner's command input
     # masked == unpadded: the right-padded batch's per-sample losses average the single-sample ones
     futures = torch.stack([s.input_ids[s.world_positions] - model.backbone.vocab.bev_start for s in seqs])
     res = residual_of(futures)
@@ -478,6 +480,26 @@ def test_ego_status_variant_feeds_the_planner_the_kinematics():
     a = model({**batch, EGO_STATUS: ego}, noise=noise, timesteps=steps)[OUT_L_PLAN]
     b = model({**batch, EGO_STATUS: ego * 2}, noise=noise, timesteps=steps)[OUT_L_PLAN]
     assert torch.isfinite(a) and not torch.equal(a, b)
+
+
+def test_planner_reads_the_command_each_prompt_states():
+    """planner_command (default) sets planner.num_commands = 3; L_plan then reads COMMAND, which the
+    collated batch carries from the prompts (a mismatching COMMAND changes the loss)."""
+    from tpsdrive.vlm.prompt import COMMAND
+
+    assert model_cfg().planner.num_commands == 3
+    assert model_cfg(planner_command=False).planner.num_commands == 0
+    torch.manual_seed(0)
+    model = TPSDriveModel(model_cfg())
+    batch, _ = make_batch(model, seed=3)
+    model.fit_planner_normalizer(batch["trajectory"])
+    gen = torch.Generator().manual_seed(1)
+    noise, steps = torch.randn(4, HORIZON, 4, generator=gen), torch.randint(0, 20, (4,), generator=gen)
+    a = model(batch, noise=noise, timesteps=steps)[OUT_L_PLAN]
+    b = model({**batch, COMMAND: (batch[COMMAND] + 1) % 3}, noise=noise, timesteps=steps)[OUT_L_PLAN]
+    assert torch.isfinite(a) and not torch.equal(a, b)
+    with pytest.raises(KeyError, match="command"):
+        model({k: v for k, v in batch.items() if k != COMMAND}, noise=noise, timesteps=steps)
 
 
 # -- scheduled sampling -----------------------------------------------------------------------

@@ -63,6 +63,13 @@ class PlannerConfig:
         planner also reads (5 = vx, vy, ax, ay, yaw rate; TPS-Drive*, the ego-status
         variant): they are standardised with statistics fitted beside the trajectory
         normaliser and embedded (MLP) as one more memory token after f_t.
+    num_commands: 0 (the paper's form: the navigation command reaches the planner only through
+        the VLM's hidden states of the prompt), or the number of navigation commands (3: left,
+        straight, right): the command id is embedded (a learned table) as one more memory token,
+        as UniAD's, VAD's and DiffusionDrive's planning heads read it. Measured on the demo
+        world (seed 0, one planner fit on the same cached conditions, synthetic_val): without
+        it the planner turned in none of the 22 turning scenes (EPDMS 0 on every one, as
+        constant velocity), with it EPDMS went from 46.4 to 62.8 (README).
     train_noise_samples: m, noisings of every trajectory per training step (independent
         noise and k; the per-sample loss is their mean). The planner is detached from the
         VLM, so m > 1 multiplies its training signal for the cost of m small forward passes
@@ -118,6 +125,7 @@ class PlannerConfig:
     timestep_spacing: str = "trailing"
     eta: float = 0.0
     ego_dim: int = 0
+    num_commands: int = 0
     train_noise_samples: int = 1
     grid: tuple[int, int] = (0, 0)
     world_pool: int = 1
@@ -126,8 +134,10 @@ class PlannerConfig:
     detach_condition: bool = True
 
     def __post_init__(self) -> None:
-        if isinstance(self.ego_dim, bool) or not isinstance(self.ego_dim, int) or self.ego_dim < 0:
-            raise ValueError(f"PlannerConfig: ego_dim={self.ego_dim!r} must be an integer >= 0")
+        for name in ("ego_dim", "num_commands"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"PlannerConfig: {name}={value!r} must be an integer >= 0")
         for name in ("cond_dim", "horizon", "d_model", "n_layers", "n_heads", "ffn_mult",
                      "num_train_timesteps", "num_inference_steps", "train_noise_samples"):
             value = getattr(self, name)

@@ -18,11 +18,16 @@ Ego status (`ego_dim` > 0, TPS-Drive*). The kinematics k_t (B, ego_dim) are stan
 with the mean / std fitted by `fit_normalizer` and embedded as one more memory token, so the
 planner reads the speed as a number rather than only through the digits of the prompt.
 
+Navigation command (`num_commands` > 0). The command id c (B,) long is embedded by a learned
+table as one more memory token (after the ego token), so the planner is told where to go
+rather than having to find the command among the prompt's hidden states.
+
 Network (`DenoisingTransformer`).
 
     tokens = in_proj(tau^k) + pos_emb + time_mlp(sinusoid(k))        (B, T, d_model)
     memory = cond_proj(LayerNorm(f_t))                                (B, S, d_model)
              [, ego_mlp((k_t - mean) / std)]                          (B, S + 1, d_model) with ego_dim
+             [, command_emb(c)]                                       (+1 row) with num_commands
     n_layers x [self-attn over pose tokens, cross-attn to memory (padding masked), FFN]  (pre-norm)
     out = out_proj(LayerNorm(tokens))                                 (B, T, F)
 
@@ -94,6 +99,8 @@ class DenoisingTransformer(nn.Module):
         self.out_proj = nn.Linear(d, FEATURE_DIM)
         if config.ego_dim:
             self.ego_mlp = nn.Sequential(nn.Linear(config.ego_dim, d), nn.GELU(), nn.Linear(d, d))
+        if config.num_commands:
+            self.command_emb = nn.Embedding(config.num_commands, d)
         self.grid, self.pool = config.grid, config.world_pool
         if config.grid != (0, 0):  # memory layout: where each memory token comes from
             k = config.world_pool
@@ -226,10 +233,27 @@ class DiffusionPlanner(nn.Module):
                              f"m/s^2, rad/s")
         return ego
 
+    def _check_command(self, command: torch.Tensor | None, batch: int) -> torch.Tensor | None:
+        n = self.config.num_commands
+        if not n:
+            if command is not None:
+                raise ValueError("a navigation command was given to a planner built with num_commands=0")
+            return None
+        if command is None:
+            raise ValueError(f"this planner reads the navigation command (num_commands={n}): pass command ({batch},)")
+        command = torch.as_tensor(command)
+        if tuple(command.shape) != (batch,) or command.is_floating_point():
+            raise ValueError(f"command must be ({batch},) integer command ids, got {tuple(command.shape)} {command.dtype}")
+        if len(command) and (int(command.min()) < 0 or int(command.max()) >= n):
+            raise ValueError(f"command ids {sorted(set(command.tolist()))} must lie in [0, {n})")
+        return command.long()
+
     def _encode(self, cond: torch.Tensor, cond_mask: torch.Tensor, ego: torch.Tensor | None = None,
-                segments: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Checked condition -> (memory (B, M[+1], d), padding (B, M[+1]) True = pad); the ego token last
-        (M = S, or fewer with a pooled world grid: `DenoisingTransformer.encode_condition`)."""
+                segments: torch.Tensor | None = None,
+                command: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Checked condition -> (memory (B, M[+1][+1], d), padding (same, True = pad)); the ego token
+        and the command token last (M = S, or fewer with a pooled world grid:
+        `DenoisingTransformer.encode_condition`)."""
         if cond.dim() != 3 or cond.shape[-1] != self.config.cond_dim:
             raise ValueError(f"cond must be (B, S, {self.config.cond_dim}), got {tuple(cond.shape)}")
         if tuple(cond_mask.shape) != tuple(cond.shape[:2]):
@@ -237,18 +261,24 @@ class DiffusionPlanner(nn.Module):
         mask = cond_mask.to(device=cond.device, dtype=torch.bool)
         if not mask.any(dim=1).all():
             raise ValueError(f"cond_mask: rows {mask.any(dim=1).logical_not().nonzero().flatten().tolist()} hold no real position")
+        command = self._check_command(command, cond.shape[0])
         memory, mask = self.denoiser.encode_condition(cond, mask, segments)
+        extra = []  # (B, d) tokens after f_t
         if not self.config.ego_dim:
             if ego is not None:
                 raise ValueError("ego kinematics were given to a planner built with ego_dim=0")
+        else:
+            if ego is None:
+                raise ValueError(f"this planner reads the ego status (ego_dim={self.config.ego_dim}): pass ego (B, "
+                                 f"{self.config.ego_dim})")
+            ego = self._check_ego(ego, cond.shape[0]).to(memory.device)
+            extra.append(self.denoiser.ego_token(((ego - self.ego_mean) / self.ego_std).to(memory.dtype)))
+        if command is not None:
+            extra.append(self.denoiser.command_emb(command.to(memory.device)).to(memory.dtype))
+        if not extra:
             return memory, ~mask
-        if ego is None:
-            raise ValueError(f"this planner reads the ego status (ego_dim={self.config.ego_dim}): pass ego (B, "
-                             f"{self.config.ego_dim})")
-        ego = self._check_ego(ego, cond.shape[0]).to(memory.device)
-        token = self.denoiser.ego_token(((ego - self.ego_mean) / self.ego_std).to(memory.dtype))  # (B, d)
-        memory = torch.cat([memory, token[:, None]], 1)
-        return memory, torch.cat([~mask, mask.new_zeros(mask.shape[0], 1)], 1)
+        memory = torch.cat([memory, torch.stack(extra, 1)], 1)
+        return memory, torch.cat([~mask, mask.new_zeros(mask.shape[0], len(extra))], 1)
 
     def _noise_like(self, shape: tuple[int, ...], noise: torch.Tensor | None, generator: torch.Generator | None,
                     device: torch.device) -> torch.Tensor:
@@ -263,7 +293,8 @@ class DiffusionPlanner(nn.Module):
                 noise: torch.Tensor | None = None, timesteps: torch.Tensor | None = None,
                 generator: torch.Generator | None = None, weights: torch.Tensor | None = None,
                 valid: torch.Tensor | None = None, ego: torch.Tensor | None = None,
-                segments: torch.Tensor | None = None, noise_samples: int | None = None) -> dict[str, torch.Tensor]:
+                segments: torch.Tensor | None = None, noise_samples: int | None = None,
+                command: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Denoising loss L_plan (Eq. 5) on a batch.
 
         cond: (B, S, cond_dim) f_t; cond_mask: (B, S) True = real position.
@@ -273,6 +304,7 @@ class DiffusionPlanner(nn.Module):
         timesteps: (m B,) int k in [0, K); drawn uniformly from `generator` if None (after noise).
         ego: (B, ego_dim) kinematics, required iff the config has ego_dim > 0.
         segments: (B, S) SEGMENT_* of each row of cond, required iff the config has a grid.
+        command: (B,) long navigation command ids, required iff the config has num_commands > 0.
         noise_samples: m for this call (default: config.train_noise_samples).
         weights: (B,) per-sample weights w_i (Stage 3's reward weights); None = all 1.
         valid: (B, T) bool, False where the target pose is padding (scene ended); those poses
@@ -284,7 +316,7 @@ class DiffusionPlanner(nn.Module):
         cfg = self.config
         if cfg.detach_condition:
             cond = cond.detach()
-        memory, padding = self._encode(cond, cond_mask, ego, segments)
+        memory, padding = self._encode(cond, cond_mask, ego, segments, command)
         b, device = memory.shape[0], memory.device
         self._check_trajectory(trajectory, "trajectory", batch=b)
         m = cfg.train_noise_samples if noise_samples is None else int(noise_samples)
@@ -330,11 +362,11 @@ class DiffusionPlanner(nn.Module):
     def sample(self, cond: torch.Tensor, cond_mask: torch.Tensor, num_inference_steps: int | None = None,
                generator: torch.Generator | None = None, noise: torch.Tensor | None = None,
                eta: float | None = None, scheduler: str = "ddim", ego: torch.Tensor | None = None,
-               segments: torch.Tensor | None = None) -> torch.Tensor:
+               segments: torch.Tensor | None = None, command: torch.Tensor | None = None) -> torch.Tensor:
         """Trajectories (B, T, 3) (x, y, heading), ego frame, denoised from tau^K = noise.
 
         cond: (B, S, cond_dim); cond_mask: (B, S) True = real position; ego: (B, ego_dim) with ego_dim;
-        segments: (B, S) with a grid (see `forward`).
+        segments: (B, S) with a grid; command: (B,) with num_commands (see `forward`).
         scheduler: "ddim" (default; `num_inference_steps` defaults to the config's, `eta` to
             `config.eta`) or "ddpm" (ancestral sampling, stochastic; steps default to K;
             `eta` does not apply).
@@ -358,7 +390,7 @@ class DiffusionPlanner(nn.Module):
         steps = default_steps if num_inference_steps is None else int(num_inference_steps)
         if not 1 <= steps <= cfg.num_train_timesteps:
             raise ValueError(f"num_inference_steps={steps} must be in [1, {cfg.num_train_timesteps}]")
-        memory, padding = self._encode(cond, cond_mask, ego, segments)
+        memory, padding = self._encode(cond, cond_mask, ego, segments, command)
         b, device = memory.shape[0], memory.device
         x = self._noise_like((b, cfg.horizon, FEATURE_DIM), noise, generator, device)  # (B, T, F)
         was_training = self.denoiser.training

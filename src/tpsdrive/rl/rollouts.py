@@ -14,7 +14,7 @@
 Sampling. The decoder samples the scene text and the world codes under the same constraints
 as inference (`ConstrainedDecoder`, temperature / top-p of `decoding`); the planner then
 denoises from fresh noise with stochastic DDIM (eta > 0) or DDPM, conditioned on that
-rollout's own hidden states (and the ego status when the planner reads it).
+rollout's own hidden states (and the ego status and the command when the planner reads them).
 
 Log-probabilities. `world_logprobs` recomputes, by one teacher-forced pass of the backbone over
 the rollout sequences (M-RoPE grid positions included, `Backbone.forward`), the log-probability
@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import torch
 
 from ..vlm.decoding import ConstrainedDecoder, DecodingConfig
-from ..vlm.prompt import ATTENTION_MASK, EGO_STATUS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
+from ..vlm.prompt import ATTENTION_MASK, COMMAND, EGO_STATUS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
 
 __all__ = ["Rollouts", "generate_rollouts", "repeat_prompts", "world_logprobs"]
 
@@ -53,6 +53,11 @@ class Rollouts:
     pixel_values: torch.Tensor | None = None
     image_grid_thw: torch.Tensor | None = None
     ego: torch.Tensor | None = None
+    command: torch.Tensor | None = None
+
+    def planner_inputs(self) -> dict[str, torch.Tensor | None]:
+        """The planner's ego / command inputs of every rollout row (None where it reads none)."""
+        return {"ego": self.ego, "command": self.command}
 
 
 def repeat_prompts(batch: dict, group_size: int) -> dict:
@@ -64,8 +69,9 @@ def repeat_prompts(batch: dict, group_size: int) -> dict:
     ids, mask = batch[INPUT_IDS], batch[ATTENTION_MASK]
     b = ids.shape[0]
     out = {INPUT_IDS: ids.repeat_interleave(group_size, 0), ATTENTION_MASK: mask.repeat_interleave(group_size, 0)}
-    if batch.get(EGO_STATUS) is not None:
-        out[EGO_STATUS] = batch[EGO_STATUS].repeat_interleave(group_size, 0)
+    for key in (EGO_STATUS, COMMAND):
+        if batch.get(key) is not None:
+            out[key] = batch[key].repeat_interleave(group_size, 0)
     if batch.get(PIXEL_VALUES) is not None:
         thw = batch[IMAGE_GRID_THW]
         if thw.shape[0] % b:
@@ -130,13 +136,13 @@ def generate_rollouts(model, decoder: ConstrainedDecoder, batch: dict, group_siz
     n, a = decoder.num_world_tokens, len(decoder.action_ids)
     world, cond_pos, cond_mask = _positions(out.prompt_length, out.scene_lengths, n, a)
     cond, mask = out.condition()
-    ego = rep.get(EGO_STATUS) if model.config.planner.ego_dim else None
-    kwargs = {"generator": generator, "scheduler": planner_scheduler, "ego": ego,
-              "segments": model.condition_segments(mask)}
+    inputs = model.planner_inputs(rep, mask)  # ego / command / segments
+    kwargs = {"generator": generator, "scheduler": planner_scheduler, **inputs}
     if planner_scheduler == "ddim":
         kwargs["eta"] = planner_eta
     traj = model.planner.sample(cond, mask, **kwargs)  # (R, 8, 3)
     return Rollouts(group_size=group_size, sequences=out.sequences, attention_mask=out.attention_mask,
                     prompt_length=out.prompt_length, world_positions=world, world_codes=out.world_codes,
                     cond_positions=cond_pos, cond_mask=cond_mask, trajectories=traj,
-                    pixel_values=rep.get(PIXEL_VALUES), image_grid_thw=rep.get(IMAGE_GRID_THW), ego=ego)
+                    pixel_values=rep.get(PIXEL_VALUES), image_grid_thw=rep.get(IMAGE_GRID_THW), ego=inputs["ego"],
+                    command=inputs["command"])

@@ -40,7 +40,7 @@ from .loop import TrainConfig, train
 CONDITIONS = ("decoded", "teacher_forced")
 CACHE_NAME = "conditions.safetensors"
 # Keys of a cached batch
-COND, MASK, SEGMENTS, TRAJ, VALID, EGO = "cond", "mask", "segments", "trajectory", "valid", "ego"
+COND, MASK, SEGMENTS, TRAJ, VALID, EGO, COMMAND = "cond", "mask", "segments", "trajectory", "valid", "ego", "command"
 
 
 @dataclass(frozen=True)
@@ -111,13 +111,14 @@ def condition_cache(model, dataset, cfg: PlannerFitConfig, progress: bool = True
 
 
 class ConditionDataset(torch.utils.data.Dataset):
-    """Cached conditions + the samples' trajectories and kinematics; item i -> dict of (…) tensors."""
+    """Cached conditions + the samples' trajectories, kinematics and commands; item i -> dict of (…) tensors."""
 
     def __init__(self, cache: dict[str, torch.Tensor], samples, segments: torch.Tensor) -> None:
         self.cache, self.segments = cache, segments
         self.traj = torch.from_numpy(samples.trajectory).float()  # (M, 8, 3)
         self.valid = torch.from_numpy(samples.trajectory_valid)  # (M, 8)
         self.ego = torch.from_numpy(samples.kinematics).float()  # (M, 5)
+        self.command = torch.from_numpy(samples.command).long()  # (M,)
         if len(self.traj) != len(cache[COND]):
             raise ValueError(f"{len(cache[COND])} cached conditions for {len(self.traj)} samples")
 
@@ -126,7 +127,7 @@ class ConditionDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int) -> dict:
         return {COND: self.cache[COND][i], MASK: self.cache[MASK][i], SEGMENTS: self.segments[i], TRAJ: self.traj[i],
-                VALID: self.valid[i], EGO: self.ego[i]}
+                VALID: self.valid[i], EGO: self.ego[i], COMMAND: self.command[i]}
 
 
 class PlannerOnConditions(nn.Module):
@@ -137,8 +138,9 @@ class PlannerOnConditions(nn.Module):
         self.planner, self.noise_samples = planner, noise_samples
 
     def forward(self, batch: dict) -> dict:
-        ego = batch[EGO] if self.planner.config.ego_dim else None
-        out = self.planner(batch[COND], batch[MASK], batch[TRAJ], valid=batch[VALID], ego=ego, segments=batch[SEGMENTS],
+        pc = self.planner.config
+        out = self.planner(batch[COND], batch[MASK], batch[TRAJ], valid=batch[VALID], ego=batch[EGO] if pc.ego_dim else None,
+                           command=batch[COMMAND] if pc.num_commands else None, segments=batch[SEGMENTS],
                            noise_samples=self.noise_samples)
         return {"loss": out[OUT_LOSS]}
 

@@ -169,10 +169,9 @@ class GRPOModule(nn.Module):
         kl = k3_kl(logp, rd["logp_ref"], mask)
         cond, cond_mask = self.model.planner_condition(hidden, ro.cond_positions, ro.cond_mask)
         planner = self.model.planner
-        segments = self.model.condition_segments(cond_mask)
-        l_rl = planner(cond, cond_mask, ro.trajectories, weights=rd["weights"].reshape(-1), ego=ro.ego,
-                       segments=segments)[PLANNER_LOSS]
-        l_bc = planner(cond, cond_mask, rd["gt"], valid=rd["valid"], ego=ro.ego, segments=segments)[PLANNER_LOSS]
+        inputs = dict(ro.planner_inputs(), segments=self.model.condition_segments(cond_mask))
+        l_rl = planner(cond, cond_mask, ro.trajectories, weights=rd["weights"].reshape(-1), **inputs)[PLANNER_LOSS]
+        l_bc = planner(cond, cond_mask, rd["gt"], valid=rd["valid"], **inputs)[PLANNER_LOSS]
         loss = s3.world_weight * (l_clip + s3.kl_weight * kl) + s3.plan_weight * (l_rl + s3.bc_weight * l_bc)
         out = {"loss": loss, "l_clip": l_clip, "kl": kl, "l_plan_rl": l_rl, "l_bc": l_bc,
                "clip_fraction": stats["clip_fraction"], "ratio_mean": stats["ratio_mean"],

@@ -53,7 +53,7 @@ from ..tokenizer.model import AgentCentricTokenizer
 from ..types import Boxes, Sample
 from .decoding import DecodingConfig
 from .model import META_NAME, TPSDriveModel
-from .prompt import ATTENTION_MASK, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
+from .prompt import ATTENTION_MASK, EGO_STATUS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
 
 RUN_CONFIG = "run_config.json"  # = training.stage2_sft.RUN_CONFIG (not imported: keeps inference free of training)
 MODEL_DIR = "model"
@@ -290,13 +290,12 @@ class TPSDrive:
         t_det = clock()
         cond, mask = out.condition()
         noise = self._noise([s.token for s in samples], generator)
-        ego = None
         if self.model.config.planner.ego_dim:
             if any(s.kinematics is None for s in samples):
                 raise ValueError("TPSDrive.plan: this planner reads the ego status; a sample has no kinematics")
-            ego = torch.from_numpy(np.stack([s.kinematics.vector() for s in samples])).to(cond.device)
-        traj = self.model.planner.sample(cond, mask, generator=generator, noise=noise.to(cond.device), ego=ego,
-                                         segments=self.model.condition_segments(mask)).cpu()
+            batch[EGO_STATUS] = torch.from_numpy(np.stack([s.kinematics.vector() for s in samples])).float()
+        inputs = {k: (None if v is None else v.to(cond.device)) for k, v in self.model.planner_inputs(batch, mask).items()}
+        traj = self.model.planner.sample(cond, mask, generator=generator, noise=noise.to(cond.device), **inputs).cpu()
         t_plan = clock()
         timings = {**{f"decode_{k}": v for k, v in out.timings.items()}, "encode": t_enc - t0,
                    "decode": t_dec - t_enc, "residual_heads": t_res - t_dec, "detect": t_det - t_res,

@@ -42,7 +42,8 @@ which the constrained decoder never needs).
 Planner condition f_t = hidden states at [world_positions, scene span, action positions]
 (COND_POSITIONS, per row packed, padded under COND_MASK) -> (B, S, D); with
 `planner.ego_dim` (TPS-Drive*: set it with `prompt.ego_status`) the planner also reads the
-batch's EGO_STATUS (B, 5) as one embedded memory token. With
+batch's EGO_STATUS (B, 5) as one embedded memory token, and with `planner_command` (default)
+the batch's COMMAND (B,) as another (`planner_inputs`). With
 `detach_planner_condition` (default, the paper trains the planner "independently of the
 backbone") L_plan trains the planner only.
 
@@ -76,12 +77,14 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from ..constants import COMMANDS
 from ..planner import OUT_LOSS as PLANNER_LOSS
 from ..planner import SEGMENT_ACTION, SEGMENT_SCENE, SEGMENT_WORLD, DiffusionPlanner, PlannerConfig
 from .backbone import Backbone, _effective_weight, build_backbone
 from .configuration import VLMConfig
 from .prompt import (
     ATTENTION_MASK,
+    COMMAND,
     COND_MASK,
     COND_POSITIONS,
     EGO_STATUS,
@@ -146,6 +149,10 @@ class WorldModelConfig:
         0 otherwise). False = they enter through the prompt text only. planner.prior (a residual
         to the kinematics' constant-velocity + yaw-rate rollout) is used by the ego-status
         variant only (PlannerConfig.prior).
+    planner_command: the planner reads the navigation command as a learned embedding, one more
+        memory token (sets planner.num_commands = len(COMMANDS); PlannerConfig.num_commands), in
+        both variants: the command is an input the literature gives every planner. False = it
+        reaches the planner only through the prompt's hidden states (the paper's form).
     planner_memory_layout: the planner's memory knows where each state comes from (sets
         planner.grid to the square cell grid of num_cells: world cells carry row / column
         embeddings, every token a world / scene / action / ego segment embedding; see
@@ -173,6 +180,7 @@ class WorldModelConfig:
     primary_logits: str = "spatial"
     detach_planner_condition: bool = True
     planner_ego_status: bool = True
+    planner_command: bool = True
     planner_memory_layout: bool = True
     scheduled_sampling: float = 0.0
     seed: int = 0
@@ -206,7 +214,7 @@ class WorldModelConfig:
                 raise ValueError(f"WorldModelConfig: planner_memory_layout needs a square cell grid, num_cells="
                                  f"{self.num_cells} is not a square (set planner_memory_layout: false)")
             grid = (side, side)
-        derived = {"ego_dim": ego_dim, "grid": grid}
+        derived = {"ego_dim": ego_dim, "grid": grid, "num_commands": len(COMMANDS) if self.planner_command else 0}
         if any(getattr(self.planner, k) != v for k, v in derived.items()):
             try:
                 object.__setattr__(self, "planner", dataclasses.replace(self.planner, **derived))
@@ -333,6 +341,20 @@ class TPSDriveModel(nn.Module):
         seg[real & (after <= a)] = SEGMENT_ACTION
         seg[:, :n] = SEGMENT_WORLD
         return seg
+
+    def planner_inputs(self, batch: dict, cond_mask: torch.Tensor) -> dict[str, torch.Tensor | None]:
+        """The planner's keyword inputs besides f_t, from a prompt batch (prompt.py's keys):
+        {"ego": EGO_STATUS (B, 5) or None, "command": COMMAND (B,) or None, "segments": (B, S) or None},
+        each present exactly when the planner reads it (planner.ego_dim, num_commands, grid)."""
+        pc = self.config.planner
+        out: dict[str, torch.Tensor | None] = {"ego": None, "command": None,
+                                               "segments": self.condition_segments(cond_mask)}
+        for name, key, needed in (("ego", EGO_STATUS, pc.ego_dim), ("command", COMMAND, pc.num_commands)):
+            if needed:
+                if batch.get(key) is None:
+                    raise KeyError(f"batch[{key!r}] is required: the planner reads it (planner.{name} input)")
+                out[name] = batch[key]
+        return out
 
     def lm_head_weight(self) -> torch.Tensor:
         """(V, D) effective LM head matrix (trained new-token rows swapped in; differentiable in them)."""
@@ -465,15 +487,9 @@ class TPSDriveModel(nn.Module):
             if TRAJECTORY not in batch:
                 raise KeyError(f"batch[{TRAJECTORY!r}] (B, 8, 3) is required with lambda_plan={cfg.lambda_plan}")
             cond, cond_mask = self.planner_condition(hidden, batch[COND_POSITIONS], batch[COND_MASK])
-            ego = None
-            if cfg.planner.ego_dim:
-                if EGO_STATUS not in batch:
-                    raise KeyError(f"batch[{EGO_STATUS!r}] (B, {cfg.planner.ego_dim}) is required: the planner reads "
-                                   "the ego status (planner.ego_dim > 0)")
-                ego = batch[EGO_STATUS]
             l_plan = self.planner(cond, cond_mask, batch[TRAJECTORY], noise=noise, timesteps=timesteps,
-                                  generator=generator, valid=batch.get(TRAJECTORY_VALID), ego=ego,
-                                  segments=self.condition_segments(cond_mask))[PLANNER_LOSS]
+                                  generator=generator, valid=batch.get(TRAJECTORY_VALID),
+                                  **self.planner_inputs(batch, cond_mask))[PLANNER_LOSS]
 
         loss = (cfg.lambda_scene * l_scene + cfg.lambda_world * l_world + cfg.lambda_plan * l_plan
                 + cfg.lambda_markers * l_markers)

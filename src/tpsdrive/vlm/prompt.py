@@ -70,6 +70,9 @@ PAD_POSITION under a False mask.
     TRAJECTORY / TRAJECTORY_VALID          (B, 8, 3) float / (B, 8) bool (optional)
     EGO_STATUS                             (B, 5) float (vx, vy, ax, ay, yaw rate), the planner's ego
                                            input with PlannerConfig.ego_dim = 5 (optional)
+    COMMAND                                (B,)   long   the navigation command each prompt states
+                                           (index into COMMANDS), the planner's command input
+                                           with PlannerConfig.num_commands > 0 (always present)
 """
 
 from __future__ import annotations
@@ -116,6 +119,7 @@ COND_POSITIONS, COND_MASK = "cond_positions", "cond_mask"
 RESIDUAL_CODES = "residual_codes"
 TRAJECTORY, TRAJECTORY_VALID = "trajectory", "trajectory_valid"
 EGO_STATUS = "ego_status"
+COMMAND = "command"
 
 DEFAULT_TASK_PROMPT = ("You are the planner of an autonomous vehicle. First describe the scene, then forecast the "
                        "world, then plan the action.")
@@ -184,6 +188,7 @@ class EncodedSequence:
     action_positions: (A,) long, `<action>` and the action prompt (empty in a prefix).
     marker_positions: (M,) long, supervised marker tokens.
     prefix_len: tokens of the prompt, up to and including `<scene>`: the first generated position.
+    command: the navigation command the prompt states (index into COMMANDS).
     """
 
     input_ids: torch.Tensor
@@ -196,6 +201,7 @@ class EncodedSequence:
     action_positions: torch.Tensor
     marker_positions: torch.Tensor
     prefix_len: int
+    command: int
 
     @property
     def length(self) -> int:
@@ -210,6 +216,15 @@ class EncodedSequence:
     def cond_positions(self) -> torch.Tensor:
         """(N + S + A,) positions whose hidden states form f_t: world, scene, action."""
         return torch.cat([self.world_positions, self.scene_positions, self.action_positions])
+
+
+def command_name(command) -> str:
+    """An index into COMMANDS or a command's name -> the name; ValueError otherwise."""
+    ok = isinstance(command, (int, np.integer)) and not isinstance(command, bool) and 0 <= command < len(COMMANDS)
+    name = COMMANDS[command] if ok else command
+    if not isinstance(name, str) or name not in COMMAND_TEXT:
+        raise ValueError(f"command={command!r} must be an index into {COMMANDS} or one of them")
+    return name
 
 
 def _flat_codes(codes, name: str) -> torch.Tensor:
@@ -351,9 +366,7 @@ class SequenceBuilder:
         ids += self._text("Bird's-eye view: ")
         ids += [self.bev_open] + self._code_ids(current_codes, "current_codes") + [self.bev_close]
         ids += self._text("\n")
-        name = COMMANDS[command] if isinstance(command, (int, np.integer)) else str(command)
-        if name not in COMMAND_TEXT:
-            raise ValueError(f"command={command!r} must be an index into {COMMANDS} or one of them")
+        name = command_name(command)
         ids += self._text(f"Navigation command: {COMMAND_TEXT[name]}.\n")
         if cfg.ego_status:
             if kinematics is None:
@@ -417,7 +430,8 @@ class SequenceBuilder:
             input_ids=input_ids, attention_mask=torch.ones_like(input_ids), labels=labels,
             pixel_values=extra.get(PIXEL_VALUES), image_grid_thw=extra.get(IMAGE_GRID_THW), scene_span=scene_span,
             world_positions=torch.tensor(world, dtype=torch.long), action_positions=torch.tensor(action, dtype=torch.long),
-            marker_positions=torch.tensor(markers, dtype=torch.long), prefix_len=prefix_len)
+            marker_positions=torch.tensor(markers, dtype=torch.long), prefix_len=prefix_len,
+            command=COMMANDS.index(command_name(command)))
 
     def build_prefix(self, images, current_codes, command, kinematics: EgoKinematics | None = None) -> EncodedSequence:
         """The inference prompt: everything up to and including `<scene>` (= build(...)[:prefix_len])."""
@@ -428,7 +442,7 @@ class SequenceBuilder:
             input_ids=input_ids, attention_mask=torch.ones_like(input_ids), labels=torch.full_like(input_ids, IGNORE_INDEX),
             pixel_values=extra.get(PIXEL_VALUES), image_grid_thw=extra.get(IMAGE_GRID_THW),
             scene_span=(len(ids), len(ids)), world_positions=empty, action_positions=empty.clone(),
-            marker_positions=empty.clone(), prefix_len=len(ids))
+            marker_positions=empty.clone(), prefix_len=len(ids), command=COMMANDS.index(command_name(command)))
 
     def build_from_sample(self, sample: Sample, current_codes, scene: SceneStruct | str, future_codes) -> EncodedSequence:
         """`build` with the cameras, command and kinematics of a reader Sample."""
@@ -556,6 +570,7 @@ def collate(seqs: Sequence[EncodedSequence], pad_token_id: int, padding_side: st
         WORLD_POSITIONS: world, SCENE_POSITIONS: scene_pos, SCENE_MASK: scene_mask,
         ACTION_POSITIONS: action_pos, ACTION_MASK: action_mask, MARKER_POSITIONS: marker_pos, MARKER_MASK: marker_mask,
         COND_POSITIONS: cond_pos, COND_MASK: cond_mask,
+        COMMAND: torch.tensor([s.command for s in seqs], dtype=torch.long),
     }
     with_images = [s for s in seqs if s.pixel_values is not None]
     if with_images:
