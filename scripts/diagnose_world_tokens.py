@@ -36,7 +36,7 @@ for i in range(0, n, 4):
         h = out.hidden_states
         w = batch["world_positions"]
         hp = h.gather(1, (w - 1)[..., None].expand(-1, -1, h.shape[-1]))
-        logits = hp @ model.lm_head_weight()[vocab.bev_start:vocab.bev_end].t()
+        logits = model.world_code_logits(hp, batch["input_ids"])  # (b, N, K), the persistence prior included
         pred = logits.argmax(-1).numpy()
         tgt = np.stack([samples.future_codes[j, 0].reshape(-1) for j in idx[i:i + 4]])
         cur = np.stack([samples.current_codes[j].reshape(-1) for j in idx[i:i + 4]])

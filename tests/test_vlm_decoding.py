@@ -373,3 +373,48 @@ def test_grid_decoding_matches_a_full_forward_and_the_recompute_path(grid_bb):
                    image_grid_thw=batch["image_grid_thw"])
     bb.spatial_grid = GRID
     assert not torch.allclose(other.hidden_states[0, t:], full.hidden_states[0, t:], atol=1e-3)
+
+
+# -- the persistence prior ----------------------------------------------------------------------
+
+def test_persistence_prior_biases_the_world_steps_only_and_matches_a_full_forward(bb):
+    """beta at each cell's current code (read from the prompt's map): a huge beta copies the map, the scene
+    decode is untouched, and sampled log-probs equal a full forward's constrained softmax with beta added."""
+    from tpsdrive.vlm.persistence_prior import PersistencePrior, current_codes
+
+    batch = map_prompts(bb, texts=TEXTS)
+    cur = current_codes(batch["input_ids"], bb.vocab, N)  # (B, N)
+    copied = generate(ConstrainedDecoder(bb, N, persistence=PersistencePrior(1e4)), batch, greedy=True,
+                      max_scene_tokens=120)
+    plain = generate(ConstrainedDecoder(bb, N), batch, greedy=True, max_scene_tokens=120)
+    assert torch.equal(copied.world_codes, cur) and not torch.equal(plain.world_codes, cur)
+    assert copied.scene_texts == plain.scene_texts
+    beta, temp = 2.0, 0.7
+    dec = ConstrainedDecoder(bb, N, persistence=PersistencePrior(beta))
+    out = generate(dec, batch, greedy=False, temperature=temp, top_p=0.95, max_scene_tokens=200,
+                   generator=torch.Generator().manual_seed(3))
+    check_structure(dec, out, N)
+    assert len(set(out.scene_lengths.tolist())) > 1  # rows enter <world> at different steps: both decode paths
+    with torch.no_grad():
+        full = bb(input_ids=out.sequences, attention_mask=out.attention_mask, pixel_values=batch["pixel_values"],
+                  image_grid_thw=batch["image_grid_thw"])
+    t, g = out.prompt_length, out.generated.shape[1]
+    logits = full.logits[:, t - 1: t - 1 + g].clone()  # (B, g, V)
+    for i in range(logits.shape[0]):
+        s = int(out.scene_lengths[i])
+        logits[i, torch.arange(s + 2, s + 2 + N), bb.vocab.bev_start + cur[i]] += beta
+    lp = masked_logprobs(logits, dec.allowed_masks(out, full_vocab=True), temperature=temp)
+    lp = lp.gather(2, out.generated[..., None])[..., 0]
+    m = out.generated_mask
+    torch.testing.assert_close(lp[m], out.logprobs[m], atol=1e-4, rtol=1e-4)
+
+
+def test_current_codes_reads_the_prompt_map_and_names_what_is_missing(bb):
+    from tpsdrive.vlm.persistence_prior import current_codes
+
+    batch = map_prompts(bb, texts=TEXTS[:2], images=False)
+    rng = np.random.default_rng(5)
+    want = torch.from_numpy(np.stack([rng.integers(0, K, N) for _ in range(2)]))
+    assert torch.equal(current_codes(batch["input_ids"], bb.vocab, N), want)
+    with pytest.raises(ValueError, match=r"rows \[0, 1\] hold no current map"):
+        current_codes(prompts(bb, TEXTS[:2], images=False)["input_ids"], bb.vocab, N)

@@ -502,6 +502,48 @@ def test_planner_reads_the_command_each_prompt_states():
         model({k: v for k, v in batch.items() if k != COMMAND}, noise=noise, timesteps=steps)
 
 
+@pytest.mark.parametrize("primary_logits", ["spatial", "full"])
+def test_persistence_prior_adds_beta_at_the_current_codes_trains_and_round_trips(base_model, primary_logits, tmp_path):
+    """persistence_prior: the world logits equal the plain model's plus beta at each cell's current code
+    (the prompt's map), L_world's gradient reaches beta, beta starts from the persistence rate and is saved."""
+    from tpsdrive.vlm.persistence_prior import current_codes
+
+    plain = fit(fresh(base_model))
+    cfg = dataclasses.replace(plain.config, persistence_prior=True, primary_logits=primary_logits)
+    model = TPSDriveModel(cfg, backbone=plain.backbone, planner=plain.planner)
+    current = torch.arange(8).repeat(10, 1)  # (10, 8): 3 of 4 cells unchanged
+    future = torch.where(torch.arange(8) % 4 == 0, (current + 1) % K, current)
+    model.fit_persistence_prior(current, future)
+    assert float(model.persistence.beta) == pytest.approx(math.log(0.75 / 0.25) + math.log(K - 1))
+    with torch.no_grad():
+        model.persistence.beta.fill_(3.0)
+    model.residual_heads.load_state_dict(plain.residual_heads.state_dict())
+    batch, futures = make_batch(model, seed=8)
+    vocab = model.backbone.vocab
+    h = torch.randn(4, N, SMALL.hidden_size, generator=torch.Generator().manual_seed(0))
+    cur = current_codes(batch[INPUT_IDS], vocab, N)
+    assert torch.equal(cur + vocab.bev_start, batch[INPUT_IDS].gather(1, batch[INPUT_IDS].eq(vocab.marker_id("<bev>"))
+                                                                  .float().argmax(1, keepdim=True) + 1 + torch.arange(N)))
+    with torch.no_grad():
+        bias = model.world_code_logits(h, batch[INPUT_IDS]) - plain.world_code_logits(h, batch[INPUT_IDS])
+    torch.testing.assert_close(bias, 3.0 * F.one_hot(cur, K).float())
+    model.train()
+    out = model(batch, noise=torch.zeros(4, HORIZON, 4), timesteps=torch.full((4,), 3))
+    with torch.no_grad():
+        ref = plain(batch, noise=torch.zeros(4, HORIZON, 4), timesteps=torch.full((4,), 3))
+    assert not torch.allclose(out[OUT_L_WORLD_PRIMARY], ref[OUT_L_WORLD_PRIMARY])
+    out[OUT_L_WORLD_PRIMARY].backward()
+    assert model.persistence.beta.grad is not None and float(model.persistence.beta.grad.abs()) > 0
+    with torch.no_grad():
+        model.persistence.beta.fill_(4.5)
+    model.save_pretrained(tmp_path / "m")
+    again = TPSDriveModel.from_pretrained(tmp_path / "m")
+    assert float(again.persistence.beta) == 4.5 and not again.persistence.beta.requires_grad
+    (tmp_path / "m" / "persistence_prior.safetensors").unlink()
+    with pytest.raises(FileNotFoundError, match="persistence_prior=True but no persistence_prior.safetensors"):
+        TPSDriveModel.from_pretrained(tmp_path / "m")
+
+
 # -- scheduled sampling -----------------------------------------------------------------------
 
 def test_scheduled_sampling_feeds_the_teacher_forced_argmax_at_world_inputs_only(base_model):

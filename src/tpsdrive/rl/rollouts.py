@@ -19,7 +19,8 @@ rollout's own hidden states (and the ego status and the command when the planner
 Log-probabilities. `world_logprobs` recomputes, by one teacher-forced pass of the backbone over
 the rollout sequences (M-RoPE grid positions included, `Backbone.forward`), the log-probability
 of each sampled code under the distribution the decoder drew it from inside `<world>`:
-log softmax over the K `<bev_k>` logits / temperature (the constraint there is the `<bev_*>`
+log softmax over the K `<bev_k>` logits (with the persistence prior's beta at each cell's
+current code when the model has one) / temperature (the constraint there is the `<bev_*>`
 range itself; the nucleus truncation of top-p < 1 is not part of it, as in decoding.py). The
 state at the position before z_n predicts z_n. The backbone runs in eval mode for this pass
 (no LoRA dropout), so the policy that is scored is the policy that sampled.
@@ -115,11 +116,10 @@ def world_logprobs(model, sequences: torch.Tensor, attention_mask: torch.Tensor,
     finally:
         bb.train(was_training)
     hidden = out.hidden_states  # (R, T', D)
-    vocab = bb.vocab
-    rows = model.lm_head_weight()[vocab.bev_start:vocab.bev_end]  # (K, D)
     d = hidden.shape[-1]
     h = hidden.gather(1, (world_positions - 1)[..., None].expand(-1, -1, d))  # (R, N, D): the state before z_n
-    logp = torch.log_softmax((h.float() @ rows.float().t()) / temperature, -1)  # (R, N, K)
+    logits = model.world_code_logits(h.float(), sequences)  # (R, N, K), the persistence prior included
+    logp = torch.log_softmax(logits.float() / temperature, -1)  # (R, N, K)
     return logp.gather(2, world_codes[..., None].long())[..., 0], hidden
 
 

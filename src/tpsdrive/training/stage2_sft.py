@@ -86,9 +86,13 @@ def freeze_unfed_parts(model: TPSDriveModel) -> list[str]:
 
 
 def build_model(cfg: TPSDriveConfig, samples: SFTSamples) -> TPSDriveModel:
-    """The Stage-2 model of the config (deterministic initialisation), normaliser fitted on `samples`."""
+    """The Stage-2 model of the config (deterministic initialisation), normaliser (and the persistence
+    prior's start) fitted on `samples`."""
     model = TPSDriveModel(cfg.stage2.model)
     freeze_unfed_parts(model)
+    n = len(samples.current_codes)
+    model.fit_persistence_prior(torch.from_numpy(samples.current_codes.reshape(n, -1)).long(),  # (M, N)
+                                torch.from_numpy(samples.future_codes[:, 0].reshape(n, -1)).long())  # (M, N)
     return model.fit_planner_normalizer(torch.from_numpy(samples.trajectory),  # (M, 8, 3)
                                         torch.from_numpy(samples.kinematics))  # (M, 5)
 

@@ -34,7 +34,9 @@ Constraints (one column set U, masks precomputed once per tokenizer, `Constraint
   (b) then `<world>` (forced), exactly N steps whose mask is the `<bev_*>` range only,
       `</world>` and the action ids (forced, teacher-forced prompt tokens).
   The LM head is evaluated on the rows of U only (logits (B, |U|)); softmax over the allowed
-  entries of U equals the full-vocabulary masked softmax.
+  entries of U equals the full-vocabulary masked softmax. With a persistence prior
+  (`persistence`, persistence_prior.py) the logit of z_n's current code -- the n-th code of the
+  prompt's `<bev>` map -- gets + beta at each world step, before the temperature.
 
 Choice. greedy: argmax of the masked logits (deterministic; ties -> lowest column). Sampling:
 softmax(masked logits / temperature), truncated to the top-p nucleus, drawn with
@@ -84,6 +86,7 @@ import torch
 import torch.nn.functional as F
 
 from ..data.scene_labels import SceneTemplate
+from .persistence_prior import current_codes
 from .positions import world_grid_positions
 from .vocab import (
     ACTION,
@@ -619,10 +622,12 @@ class ConstrainedDecoder:
     num_world_tokens: N, the world codes per sample.
     action_ids: the teacher-forced action prompt after `</world>` (default: [`<action>`]).
     template: the scene template (default SceneTemplate()).
+    persistence: the model's PersistencePrior (persistence_prior.py) or None: its beta is added to
+        the logit of each cell's current code (read from the prompt) at every world step.
     """
 
     def __init__(self, backbone, num_world_tokens: int, action_ids: Sequence[int] | None = None,
-                 template: SceneTemplate | None = None) -> None:
+                 template: SceneTemplate | None = None, persistence=None) -> None:
         if backbone.vocab is None:
             raise ValueError("ConstrainedDecoder: the backbone has no spatial vocabulary (build it with num_codes=K)")
         self.bb = backbone
@@ -633,6 +638,7 @@ class ConstrainedDecoder:
         self.tables = constraint_tables(backbone.tokenizer, self.vocab, num_world_tokens, self.tail_ids, template,
                                         num_ids=backbone.num_embeddings)
         self.num_world_tokens = int(num_world_tokens)
+        self.persistence = persistence
 
     @property
     def columns(self) -> torch.Tensor:
@@ -730,6 +736,16 @@ class ConstrainedDecoder:
             end = gen_max
             world = (gen_max, gen_max)  # steps where every row is inside <world> (set once all rows closed)
             bev_rows = head_rows[tb.bev_col0: tb.bev_col0 + self.vocab.num_codes]  # (K, D)
+            prior = self.persistence
+            # the persistence prior: the current code of each cell, read from the prompt
+            cur = None if prior is None else current_codes(ids, self.vocab, n)  # (B, N)
+
+            def current_code(step: int) -> tuple[torch.Tensor, torch.Tensor]:
+                """(B,) current code of the cell each row decodes at `step`, (B,) bool inside <world>."""
+                j = step - close_step - 2  # z_1 is chosen two steps after </scene>
+                inside = (close_step >= 0) & (j >= 0) & (j < n)
+                return cur.gather(1, j.clamp(0, n - 1)[:, None])[:, 0], inside
+
             s = 0
             while s < end:
                 budget = cfg.max_scene_tokens + 1 - s
@@ -739,7 +755,10 @@ class ConstrainedDecoder:
                     marks["world"] = _clock(device)
                 if world[0] <= s < world[1]:
                     # fast path: all rows decode world codes, the mask is the <bev_*> range itself
-                    logp = torch.log_softmax((h.float() @ bev_rows.T) / temperature, -1)  # (B, K)
+                    logits = h.float() @ bev_rows.T  # (B, K)
+                    if prior is not None:
+                        logits = prior(logits, current_code(s)[0])
+                    logp = torch.log_softmax(logits / temperature, -1)  # (B, K)
                     tok = (logp.argmax(-1) if cfg.greedy else _sample(logp, cfg.top_p, generator))
                     logprobs[:, s] = logp.gather(1, tok[:, None])[:, 0]
                     tok = tok + tb.bev_col0
@@ -751,7 +770,11 @@ class ConstrainedDecoder:
                     scene_allowed = torch.cat([cost.index_select(0, state) <= budget, pad_cols], 1)
                     allowed = torch.where(closed[:, None], pseudo.index_select(0, (row - q).clamp(min=0)),
                                           scene_allowed)
-                    logp = masked_logprobs(h.float() @ head_rows.T, allowed, temperature)  # (B, |U|)
+                    logits = h.float() @ head_rows.T  # (B, |U|)
+                    if prior is not None:
+                        code, inside = current_code(s)
+                        logits = prior(logits, code + tb.bev_col0, inside)
+                    logp = masked_logprobs(logits, allowed, temperature)  # (B, |U|)
                     tok = logp.argmax(-1) if cfg.greedy else _sample(logp, cfg.top_p, generator)
                     logprobs[:, s] = logp.gather(1, tok[:, None])[:, 0]
                     rows_log[:, s] = row

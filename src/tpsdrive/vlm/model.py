@@ -82,6 +82,7 @@ from ..planner import OUT_LOSS as PLANNER_LOSS
 from ..planner import SEGMENT_ACTION, SEGMENT_SCENE, SEGMENT_WORLD, DiffusionPlanner, PlannerConfig
 from .backbone import Backbone, _effective_weight, build_backbone
 from .configuration import VLMConfig
+from .persistence_prior import PersistencePrior, current_codes
 from .prompt import (
     ATTENTION_MASK,
     COMMAND,
@@ -110,6 +111,7 @@ EGO_DIM = 5  # vx, vy, ax, ay, yaw rate (EgoKinematics.vector)
 FORMAT = "tpsdrive.world_model/1"
 META_NAME = "world_model.json"
 HEADS_NAME = "residual_heads.safetensors"
+PRIOR_NAME = "persistence_prior.safetensors"
 
 # Keys of the dict `TPSDriveModel.forward` returns (always all of them, () tensors).
 OUT_LOSS = "loss"
@@ -157,6 +159,12 @@ class WorldModelConfig:
         planner.grid to the square cell grid of num_cells: world cells carry row / column
         embeddings, every token a world / scene / action / ego segment embedding; see
         PlannerConfig.grid). False = the paper's unordered set (planner.grid = (0, 0)).
+    persistence_prior: False (the paper's form: the forecast's logits come from the LM head
+        alone), or True: beta, a learned logit, is added to each cell's CURRENT code when its
+        future code is predicted (persistence_prior.py), so copying the present is the easy
+        default and the network learns the changes. beta starts from the training split's
+        persistence rate (`fit_persistence_prior`). Used by the training CE, scheduled sampling,
+        the decoder and Stage 3 alike; saved as persistence_prior.safetensors.
     scheduled_sampling: p in [0, 1), the probability that a world input token is the model's
         own teacher-forced argmax instead of the true code during training (module docstring);
         0 = plain teacher forcing.
@@ -182,6 +190,7 @@ class WorldModelConfig:
     planner_ego_status: bool = True
     planner_command: bool = True
     planner_memory_layout: bool = True
+    persistence_prior: bool = False
     scheduled_sampling: float = 0.0
     seed: int = 0
 
@@ -292,6 +301,7 @@ class TPSDriveModel(nn.Module):
         if planner.config != cfg.planner:
             raise ValueError(f"TPSDriveModel: planner config {planner.config} != config.planner {cfg.planner}")
         self.planner = planner
+        self.persistence = PersistencePrior() if cfg.persistence_prior else None
         self.builder = SequenceBuilder.from_backbone(self.backbone, cfg.prompt, cfg.num_cells)
         self.backbone.spatial_grid = None
         if cfg.prompt.bev_positions == "grid":
@@ -325,6 +335,7 @@ class TPSDriveModel(nn.Module):
         from .decoding import ConstrainedDecoder
 
         return ConstrainedDecoder(self.backbone, num_world_tokens=self.config.num_cells, action_ids=self.action_ids,
+                                  persistence=self.persistence,
                                   template=self.builder.template)
 
     def condition_segments(self, cond_mask: torch.Tensor) -> torch.Tensor:
@@ -380,6 +391,13 @@ class TPSDriveModel(nn.Module):
         self.planner.fit_normalizer(torch.as_tensor(trajectories).float(), ego=ego)
         return self
 
+    def fit_persistence_prior(self, current: torch.Tensor, future: torch.Tensor) -> TPSDriveModel:
+        """Start beta from (M, N) current and future primary codes of the training split
+        (PersistencePrior.fit); a no-op without the prior. Returns self."""
+        if self.persistence is not None:
+            self.persistence.fit(torch.as_tensor(current), torch.as_tensor(future), self.config.num_codes)
+        return self
+
     # -- losses -------------------------------------------------------------------------------
 
     @torch.no_grad()
@@ -390,8 +408,20 @@ class TPSDriveModel(nn.Module):
         hidden = self.backbone(input_ids=batch[INPUT_IDS] if input_ids is None else input_ids,
                                attention_mask=batch[ATTENTION_MASK], pixel_values=batch.get(PIXEL_VALUES),
                                image_grid_thw=batch.get(IMAGE_GRID_THW), compute_logits=False).hidden_states
-        logits = _select(hidden, batch[WORLD_POSITIONS] - 1) @ self.lm_head_weight()[vocab.bev_start:vocab.bev_end].t()
-        return logits.argmax(-1)  # (B, N)
+        ids = batch[INPUT_IDS] if input_ids is None else input_ids
+        return self.world_code_logits(_select(hidden, batch[WORLD_POSITIONS] - 1), ids).argmax(-1)  # (B, N)
+
+    def world_code_logits(self, h_pred: torch.Tensor, input_ids: torch.Tensor, full_vocab: bool = False) -> torch.Tensor:
+        """(B, N, D) states one position before each z(1)_n, (B, T) ids holding the prompt's current map
+        -> (B, N, K) logits over the K primary codes ((B, N, V) over the vocabulary with full_vocab),
+        the persistence prior's beta added at each cell's current code when the model has one."""
+        vocab = self.backbone.vocab
+        head = self.lm_head_weight()
+        logits = h_pred @ (head if full_vocab else head[vocab.bev_start:vocab.bev_end]).t()
+        if self.persistence is None:
+            return logits
+        cur = current_codes(input_ids, vocab, h_pred.shape[1])  # (B, N)
+        return self.persistence(logits, cur + vocab.bev_start if full_vocab else cur)
 
     @torch.no_grad()
     def feed_own_predictions(self, batch: dict[str, torch.Tensor], prob: float,
@@ -454,12 +484,9 @@ class TPSDriveModel(nn.Module):
         if n and not bool(vocab.is_bev(target_ids).all()):
             raise ValueError("labels at world_positions are not <bev_*> ids: the batch's indices and labels disagree")
         h_pred = _select(hidden, world - 1)  # (B, N, D)
-        if cfg.primary_logits == "spatial":
-            logits = h_pred @ head[vocab.bev_start:vocab.bev_end].t()  # (B, N, K)
-            target = target_ids - vocab.bev_start
-        else:
-            logits = h_pred @ head.t()  # (B, N, V)
-            target = target_ids
+        full = cfg.primary_logits != "spatial"
+        logits = self.world_code_logits(h_pred, batch[INPUT_IDS], full_vocab=full)  # (B, N, K) or (B, N, V)
+        target = target_ids if full else target_ids - vocab.bev_start
         l_primary = F.cross_entropy(logits.reshape(b * n, -1).float(), target.reshape(-1)) if n else hidden.new_zeros(())
 
         # L_world, parallel residual: g_l read the state AT z(1)_n.
@@ -504,6 +531,7 @@ class TPSDriveModel(nn.Module):
             world_model.json            {"format", "config": WorldModelConfig}
             backbone/                   Backbone.save_pretrained (adapter, tokenizer, tiny base)
             residual_heads.safetensors  g_l weights
+            persistence_prior.safetensors  beta of the persistence prior (with config.persistence_prior > 0)
             planner/                    DiffusionPlanner.save_pretrained (weights + normaliser + config)
         """
         from ..config import to_dict
@@ -518,6 +546,8 @@ class TPSDriveModel(nn.Module):
         save_file({k: v.detach().cpu().contiguous() for k, v in self.residual_heads.state_dict().items()},
                   str(tmp / HEADS_NAME))
         self.planner.save_pretrained(tmp / "planner")
+        if self.persistence is not None:
+            save_file({"beta": self.persistence.beta.detach().cpu().reshape(1)}, str(tmp / PRIOR_NAME))
         if directory.exists():
             shutil.rmtree(directory)
         os.replace(tmp, directory)
@@ -544,10 +574,17 @@ class TPSDriveModel(nn.Module):
         planner = DiffusionPlanner.from_pretrained(directory / "planner")
         model = cls(cfg, backbone=backbone, planner=planner)
         model.residual_heads.load_state_dict(load_file(str(directory / HEADS_NAME)))
+        if model.persistence is not None:
+            if not (directory / PRIOR_NAME).is_file():
+                raise FileNotFoundError(f"{directory}: config.persistence_prior={cfg.persistence_prior} but no {PRIOR_NAME}")
+            with torch.no_grad():
+                model.persistence.beta.copy_(load_file(str(directory / PRIOR_NAME))["beta"].reshape(()))
         if trainable:
             model.train()
         else:
             model.residual_heads.requires_grad_(False)
+            if model.persistence is not None:
+                model.persistence.requires_grad_(False)
             model.planner.requires_grad_(False)
             model.eval()
         return model
