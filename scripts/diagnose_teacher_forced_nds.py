@@ -30,7 +30,7 @@ for i in range(0, len(samples), 4):
         w = batch["world_positions"]
         hp = hid.gather(1, (w - 1)[..., None].expand(-1, -1, hid.shape[-1]))
         prim = model.world_code_logits(hp, batch["input_ids"]).argmax(-1)  # (b, N)
-        res = model.residual_logits(hid, w).argmax(-1)  # (b, N, L-1)
+        res = model.residual_logits(hid, w, batch.get("current_residual_codes")).argmax(-1)  # (b, N, L-1)
     world = torch.cat([prim[:, None], res.permute(0, 2, 1)], 1).reshape(len(items), -1, h_, w_)
     for k, j in enumerate(range(i, i + len(items))):
         _, t = val[int(samples.reader_index[j])]

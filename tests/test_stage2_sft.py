@@ -93,10 +93,13 @@ def test_samples_hold_the_supervision(samples, cfg):
     # consecutive keyframes of a scene: the future codes of t are the current codes of t + 1
     i = next(i for i in range(m - 1) if samples.reader_index[i + 1] == samples.reader_index[i] + 1)
     assert (samples.future_codes[i, 0] == samples.current_codes[i + 1]).all()
+    assert samples.current_residual_codes.shape == (m, 2, 4, 4)  # B_t's residual levels: the t + 1 sample's future
+    assert (samples.future_codes[i, 1:] == samples.current_residual_codes[i + 1]).all()
     model = TPSDriveModel(cfg.stage2.model)
     data = SFTDataset(samples, model.builder)
     batch = data.collate([data[0], data[1]])
     assert batch[RESIDUAL_CODES].shape == (2, 2, 16) and batch[TRAJECTORY].shape == (2, 8, 3)
+    assert torch.equal(batch["current_residual_codes"][1], torch.from_numpy(samples.current_residual_codes[1].reshape(2, 16)))
     assert batch[TRAJECTORY_VALID].dtype == torch.bool and batch[WORLD_POSITIONS].shape == (2, 16)
     struct, codes = model.builder.parse(batch["input_ids"][0])
     assert model.builder.scene_text(struct) == samples.scene_texts[0]

@@ -12,6 +12,7 @@ import os
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -174,3 +175,28 @@ def test_oracle_row_scores_the_codes_of_the_true_future_map(planner, reader, tmp
             assert (seen["oracle_"][f] == seen["persistence_"][futures[tokens[i + 1]]]).all()
             checked += 1
     assert checked >= 1
+
+
+def test_a_dominant_persistence_prior_forecasts_the_current_codes_at_every_level(run_dir, items, tmp_path):
+    """persistence_prior with huge beta / beta_l: the forecast (primary from the decoder, residual levels from
+    the heads) is B_t's own encoding at every level -- the prior reaches both decode paths of inference."""
+    import shutil
+
+    from tpsdrive.vlm.inference import TPSDrive
+    from tpsdrive.vlm.model import TPSDriveModel
+
+    base = TPSDriveModel.from_pretrained(run_dir / "stage2" / "model")
+    cfg = dataclasses.replace(base.config, persistence_prior=True)
+    model = TPSDriveModel(cfg, backbone=base.backbone, planner=base.planner)
+    model.residual_heads.load_state_dict(base.residual_heads.state_dict())
+    with torch.no_grad():
+        model.persistence.beta.fill_(1e4)
+        model.residual_persistence.beta.fill_(1e4)
+    run = tmp_path / "stage2"
+    shutil.copytree(run_dir / "stage2", run)
+    shutil.rmtree(run / "model")
+    model.save_pretrained(run / "model")
+    planner = TPSDrive.from_pretrained(run, detector_dir=run_dir / "stage0")
+    outs = planner.plan([s for s, _ in items], future_poses=[t.future_ego_pose for _, t in items])
+    for o in outs:
+        np.testing.assert_array_equal(o.world_codes, o.current_codes)

@@ -513,8 +513,9 @@ def test_persistence_prior_adds_beta_at_the_current_codes_trains_and_round_trips
     model = TPSDriveModel(cfg, backbone=plain.backbone, planner=plain.planner)
     current = torch.arange(8).repeat(10, 1)  # (10, 8): 3 of 4 cells unchanged
     future = torch.where(torch.arange(8) % 4 == 0, (current + 1) % K, current)
-    model.fit_persistence_prior(current, future)
-    assert float(model.persistence.beta) == pytest.approx(math.log(0.75 / 0.25) + math.log(K - 1))
+    model.fit_persistence_prior(current, future, torch.zeros(10, LEVELS, 8, dtype=torch.long),
+                                torch.zeros(10, LEVELS, 8, dtype=torch.long))
+    assert float(model.persistence.beta.detach()) == pytest.approx(math.log(0.75 / 0.25) + math.log(K - 1))
     with torch.no_grad():
         model.persistence.beta.fill_(3.0)
     model.residual_heads.load_state_dict(plain.residual_heads.state_dict())
@@ -527,18 +528,36 @@ def test_persistence_prior_adds_beta_at_the_current_codes_trains_and_round_trips
     with torch.no_grad():
         bias = model.world_code_logits(h, batch[INPUT_IDS]) - plain.world_code_logits(h, batch[INPUT_IDS])
     torch.testing.assert_close(bias, 3.0 * F.one_hot(cur, K).float())
+    # the residual levels: one beta_l per level at each cell's current level-l code (batch CURRENT_RESIDUAL_CODES)
+    cur_res = torch.randint(0, K_RES, (4, LEVELS, N), generator=torch.Generator().manual_seed(2))
+    model.fit_persistence_prior(current, future, cur_res, torch.where(cur_res % 2 == 0, cur_res, (cur_res + 1) % K_RES))
+    p_same = (cur_res % 2 == 0).double().mean(dim=(0, 2))
+    torch.testing.assert_close(model.residual_persistence.beta.double(),
+                               torch.log(p_same / (1 - p_same)) + math.log(K_RES - 1), atol=1e-5, rtol=1e-5)
+    with torch.no_grad():
+        model.persistence.beta.fill_(3.0)
+        model.residual_persistence.beta.copy_(torch.arange(1.0, LEVELS + 1))
+        res_bias = model.residual_code_logits(h, cur_res) - plain.residual_code_logits(h)  # (4, N, L-1, K_res)
+    torch.testing.assert_close(res_bias, F.one_hot(cur_res.transpose(1, 2), K_RES).float()
+                               * torch.arange(1.0, LEVELS + 1)[:, None])
+    with pytest.raises(KeyError, match="current_residual_codes"):
+        model.residual_code_logits(h)
     model.train()
+    batch["current_residual_codes"] = cur_res
     out = model(batch, noise=torch.zeros(4, HORIZON, 4), timesteps=torch.full((4,), 3))
     with torch.no_grad():
         ref = plain(batch, noise=torch.zeros(4, HORIZON, 4), timesteps=torch.full((4,), 3))
     assert not torch.allclose(out[OUT_L_WORLD_PRIMARY], ref[OUT_L_WORLD_PRIMARY])
-    out[OUT_L_WORLD_PRIMARY].backward()
+    assert not torch.allclose(out[OUT_L_WORLD_RESIDUAL], ref[OUT_L_WORLD_RESIDUAL])
+    out[OUT_L_WORLD].backward()
     assert model.persistence.beta.grad is not None and float(model.persistence.beta.grad.abs()) > 0
+    assert bool((model.residual_persistence.beta.grad.abs() > 0).all())
     with torch.no_grad():
         model.persistence.beta.fill_(4.5)
     model.save_pretrained(tmp_path / "m")
     again = TPSDriveModel.from_pretrained(tmp_path / "m")
     assert float(again.persistence.beta) == 4.5 and not again.persistence.beta.requires_grad
+    assert torch.equal(again.residual_persistence.beta, torch.arange(1.0, LEVELS + 1))
     (tmp_path / "m" / "persistence_prior.safetensors").unlink()
     with pytest.raises(FileNotFoundError, match="persistence_prior=True but no persistence_prior.safetensors"):
         TPSDriveModel.from_pretrained(tmp_path / "m")

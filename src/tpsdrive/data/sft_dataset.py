@@ -7,6 +7,8 @@
 One sample per keyframe t of the split that has a keyframe Δt later (`Targets.future_token`):
 
     current_codes     (M, H', W') long     primary codes z(1)_t of B_t (the prompt's purified BEV)
+    current_residual_codes (M, L-1, H', W') long  residual levels of B_t (the residual persistence
+                                           prior's input; not in the prompt)
     future_codes      (M, L, H', W') long  all L levels of B_{t+Δt} (ego frame at t+Δt): level 0 is
                                            the <world> span, levels 1..L-1 the residual heads' targets
     scene_texts       M strings            s_t (RuleLabeler, or given labels), canonical template text
@@ -40,9 +42,10 @@ from safetensors.numpy import load_file, save_file
 from ..types import EgoKinematics
 from .datasets import INDEX
 
-FORMAT = "tpsdrive.sft_samples/1"
+FORMAT = "tpsdrive.sft_samples/2"  # /2: + current_residual_codes
 SEQUENCE, RESIDUAL, TRAJ, TRAJ_VALID = "sequence", "residual_codes", "trajectory", "trajectory_valid"
-_ARRAYS = ("current_codes", "future_codes", "command", "kinematics", "trajectory", "trajectory_valid", "reader_index")
+CURRENT_RESIDUAL = "current_residual_codes"
+_ARRAYS = ("current_codes", "current_residual_codes", "future_codes", "command", "kinematics", "trajectory", "trajectory_valid", "reader_index")
 _STRINGS = ("tokens", "scene_texts", "kinematics_source")
 
 
@@ -52,6 +55,7 @@ class SFTSamples:
 
     tokens: list[str]
     current_codes: np.ndarray
+    current_residual_codes: np.ndarray
     future_codes: np.ndarray
     scene_texts: list[str]
     command: np.ndarray
@@ -66,6 +70,10 @@ class SFTSamples:
         if self.current_codes.ndim != 3 or self.future_codes.ndim != 4:
             raise ValueError(f"SFTSamples: codes must be (M, H', W') and (M, L, H', W'), got "
                              f"{self.current_codes.shape} and {self.future_codes.shape}")
+        want = (self.future_codes.shape[0], self.future_codes.shape[1] - 1, *self.future_codes.shape[2:])
+        if tuple(self.current_residual_codes.shape) != want:
+            raise ValueError(f"SFTSamples: current_residual_codes must be {want} like the future's residual levels, "
+                             f"got {tuple(self.current_residual_codes.shape)}")
         shapes = {"current_codes": self.current_codes.shape[0], "future_codes": self.future_codes.shape[0],
                   "scene_texts": len(self.scene_texts), "command": len(self.command),
                   "kinematics": len(self.kinematics), "kinematics_source": len(self.kinematics_source),
@@ -183,6 +191,7 @@ def encode_split(reader, tokenizer, labeler=None, labels: Mapping[str, object] |
     return SFTSamples(
         tokens=[r["token"] for r in rows],
         current_codes=np.stack([codes[r["i"]][0] for r in rows]).astype(np.int64),
+        current_residual_codes=np.stack([codes[r["i"]][1:] for r in rows]).astype(np.int64),
         future_codes=np.stack([codes[r["future"]] for r in rows]).astype(np.int64),
         scene_texts=[r["text"] for r in rows],
         command=np.array([r["command"] for r in rows], dtype=np.int64),
@@ -222,7 +231,8 @@ class SFTDataset(torch.utils.data.Dataset):
 
     builder: the model's SequenceBuilder (its PromptConfig decides cameras and ego status).
     image_reader: the reader the samples came from; needed only when the prompt has cameras.
-    Item i -> {SEQUENCE: EncodedSequence, RESIDUAL: (L-1, N) long, TRAJ: (8, 3), TRAJ_VALID: (8,), INDEX: i}.
+    Item i -> {SEQUENCE: EncodedSequence, RESIDUAL: (L-1, N) long, CURRENT_RESIDUAL: (L-1, N) long, TRAJ: (8, 3),
+    TRAJ_VALID: (8,), INDEX: i}.
     """
 
     def __init__(self, samples: SFTSamples, builder, image_reader=None) -> None:
@@ -242,7 +252,9 @@ class SFTDataset(torch.utils.data.Dataset):
         else:
             seq = self.builder.build(None, current, int(s.command[i]), s.kinematics_of(i), s.scene_texts[i], future[0])
         # (L-1, N): empty (0, N) for a one-level (primary-phase) tokenizer
-        return {SEQUENCE: seq, RESIDUAL: torch.from_numpy(future[1:].reshape(future.shape[0] - 1, future[0].size)),
+        levels, cells = future.shape[0] - 1, future[0].size
+        return {SEQUENCE: seq, RESIDUAL: torch.from_numpy(future[1:].reshape(levels, cells)),
+                CURRENT_RESIDUAL: torch.from_numpy(s.current_residual_codes[i].reshape(levels, cells)),
                 TRAJ: torch.from_numpy(s.trajectory[i]), TRAJ_VALID: torch.from_numpy(s.trajectory_valid[i]), INDEX: i}
 
     def prefix(self, i: int):
@@ -257,6 +269,7 @@ class SFTDataset(torch.utils.data.Dataset):
         """prompt.py's batch (RESIDUAL_CODES, TRAJECTORY, TRAJECTORY_VALID, EGO_STATUS included) + INDEX (B,) long."""
         batch = self.builder.collate([it[SEQUENCE] for it in items],
                                      residual_codes=torch.stack([it[RESIDUAL] for it in items]),
+                                     current_residual_codes=torch.stack([it[CURRENT_RESIDUAL] for it in items]),
                                      trajectory=torch.stack([it[TRAJ] for it in items]),
                                      trajectory_valid=torch.stack([it[TRAJ_VALID] for it in items]),
                                      ego_status=torch.from_numpy(self.samples.kinematics[[it[INDEX] for it in items]]))

@@ -91,8 +91,11 @@ def build_model(cfg: TPSDriveConfig, samples: SFTSamples) -> TPSDriveModel:
     model = TPSDriveModel(cfg.stage2.model)
     freeze_unfed_parts(model)
     n = len(samples.current_codes)
+    levels = samples.future_codes.shape[1] - 1
     model.fit_persistence_prior(torch.from_numpy(samples.current_codes.reshape(n, -1)).long(),  # (M, N)
-                                torch.from_numpy(samples.future_codes[:, 0].reshape(n, -1)).long())  # (M, N)
+                                torch.from_numpy(samples.future_codes[:, 0].reshape(n, -1)).long(),  # (M, N)
+                                torch.from_numpy(samples.current_residual_codes.reshape(n, levels, -1)).long(),
+                                torch.from_numpy(samples.future_codes[:, 1:].reshape(n, levels, -1)).long())
     return model.fit_planner_normalizer(torch.from_numpy(samples.trajectory),  # (M, 8, 3)
                                         torch.from_numpy(samples.kinematics))  # (M, 5)
 

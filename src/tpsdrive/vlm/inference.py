@@ -282,7 +282,8 @@ class TPSDrive:
         primary = out.world_codes.cpu()  # (B, N)
         levels = [primary]
         if self.model.config.num_residual_levels:
-            res = self.model.residual_heads(out.world_hidden.float()).argmax(-1)  # (B, N, L-1)
+            cur_res = current[:, 1:].reshape(b, current.shape[1] - 1, -1)  # (B, L-1, N) B_t's residual codes
+            res = self.model.residual_code_logits(out.world_hidden.float(), cur_res).argmax(-1)  # (B, N, L-1)
             levels += list(res.permute(2, 0, 1).cpu())
         world = torch.stack(levels, 1).reshape(b, -1, h, w).long()  # (B, L, H', W')
         t_res = clock()

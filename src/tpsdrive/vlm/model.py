@@ -88,6 +88,7 @@ from .prompt import (
     COMMAND,
     COND_MASK,
     COND_POSITIONS,
+    CURRENT_RESIDUAL_CODES,
     EGO_STATUS,
     IGNORE_INDEX,
     IMAGE_GRID_THW,
@@ -164,7 +165,9 @@ class WorldModelConfig:
         future code is predicted (persistence_prior.py), so copying the present is the easy
         default and the network learns the changes. beta starts from the training split's
         persistence rate (`fit_persistence_prior`). Used by the training CE, scheduled sampling,
-        the decoder and Stage 3 alike; saved as persistence_prior.safetensors.
+        the decoder and Stage 3 alike; the residual heads get one beta_l per level at each
+        cell's current level-l code (batch CURRENT_RESIDUAL_CODES). Saved as
+        persistence_prior.safetensors.
     scheduled_sampling: p in [0, 1), the probability that a world input token is the model's
         own teacher-forced argmax instead of the true code during training (module docstring);
         0 = plain teacher forcing.
@@ -302,6 +305,8 @@ class TPSDriveModel(nn.Module):
             raise ValueError(f"TPSDriveModel: planner config {planner.config} != config.planner {cfg.planner}")
         self.planner = planner
         self.persistence = PersistencePrior() if cfg.persistence_prior else None
+        self.residual_persistence = (PersistencePrior(levels=cfg.num_residual_levels)
+                                     if cfg.persistence_prior and cfg.num_residual_levels else None)
         self.builder = SequenceBuilder.from_backbone(self.backbone, cfg.prompt, cfg.num_cells)
         self.backbone.spatial_grid = None
         if cfg.prompt.bev_positions == "grid":
@@ -371,10 +376,26 @@ class TPSDriveModel(nn.Module):
         """(V, D) effective LM head matrix (trained new-token rows swapped in; differentiable in them)."""
         return _effective_weight(self.backbone.hf_model.lm_head)
 
-    def residual_logits(self, hidden: torch.Tensor, world_positions: torch.Tensor) -> torch.Tensor:
-        """hidden (B, T, D), world_positions (B, N) -> (B, N, L-1, K_l) logits of g_l."""
+    def residual_logits(self, hidden: torch.Tensor, world_positions: torch.Tensor,
+                        current_residual: torch.Tensor | None = None) -> torch.Tensor:
+        """hidden (B, T, D), world_positions (B, N) -> (B, N, L-1, K_l) logits of g_l (the residual
+        persistence prior added at current_residual (B, L-1, N), B_t's residual codes, when the model has one)."""
         h = _select(hidden, self.residual_source_positions(world_positions))  # (B, N, D)
-        return self.residual_heads(h)
+        return self.residual_code_logits(h, current_residual)
+
+    def residual_code_logits(self, h: torch.Tensor, current_residual: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, N, D) states AT each z(1)_n -> (B, N, L-1, K_l) logits of g_l, + beta_l at each cell's current
+        level-l code with the residual persistence prior (current_residual (B, L-1, N) then required)."""
+        logits = self.residual_heads(h)
+        if self.residual_persistence is None:
+            return logits
+        if current_residual is None:
+            raise KeyError(f"the residual persistence prior needs B_t's residual codes: pass batch[{CURRENT_RESIDUAL_CODES!r}]"
+                           f" ({h.shape[0]}, {self.config.num_residual_levels}, {h.shape[1]})")
+        want = (h.shape[0], self.config.num_residual_levels, h.shape[1])
+        if tuple(current_residual.shape) != want:
+            raise ValueError(f"current residual codes must be {want}, got {tuple(current_residual.shape)}")
+        return self.residual_persistence(logits, current_residual.to(h.device).long().transpose(1, 2))
 
     def planner_condition(self, hidden: torch.Tensor, cond_positions: torch.Tensor,
                           cond_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -391,11 +412,19 @@ class TPSDriveModel(nn.Module):
         self.planner.fit_normalizer(torch.as_tensor(trajectories).float(), ego=ego)
         return self
 
-    def fit_persistence_prior(self, current: torch.Tensor, future: torch.Tensor) -> TPSDriveModel:
-        """Start beta from (M, N) current and future primary codes of the training split
-        (PersistencePrior.fit); a no-op without the prior. Returns self."""
+    def fit_persistence_prior(self, current: torch.Tensor, future: torch.Tensor,
+                              current_residual: torch.Tensor | None = None,
+                              future_residual: torch.Tensor | None = None) -> TPSDriveModel:
+        """Start beta from (M, N) current and future primary codes of the training split, and beta_l
+        from (M, L-1, N) current and future residual codes (PersistencePrior.fit); a no-op without
+        the prior. Returns self."""
         if self.persistence is not None:
             self.persistence.fit(torch.as_tensor(current), torch.as_tensor(future), self.config.num_codes)
+        if self.residual_persistence is not None:
+            if current_residual is None or future_residual is None:
+                raise ValueError("fit_persistence_prior: the residual prior needs the current and future residual codes")
+            self.residual_persistence.fit(torch.as_tensor(current_residual), torch.as_tensor(future_residual),
+                                          self.config.residual_codebook_size)
         return self
 
     # -- losses -------------------------------------------------------------------------------
@@ -501,7 +530,7 @@ class TPSDriveModel(nn.Module):
             if int(res.min()) < 0 or int(res.max()) >= cfg.residual_codebook_size:
                 raise ValueError(f"residual codes span [{int(res.min())}, {int(res.max())}], outside "
                                  f"[0, {cfg.residual_codebook_size})")
-            res_logits = self.residual_logits(hidden, world)  # (B, N, L-1, K_l)
+            res_logits = self.residual_logits(hidden, world, batch.get(CURRENT_RESIDUAL_CODES))  # (B, N, L-1, K_l)
             per_level = F.cross_entropy(res_logits.permute(0, 3, 2, 1).float(), res, reduction="none")  # (B, L-1, N)
             cells = per_level.permute(0, 2, 1)  # (B, N, L-1)
             kept = cells if fed is None else cells[~fed]  # scheduled sampling: the cells fed their true code
@@ -531,7 +560,7 @@ class TPSDriveModel(nn.Module):
             world_model.json            {"format", "config": WorldModelConfig}
             backbone/                   Backbone.save_pretrained (adapter, tokenizer, tiny base)
             residual_heads.safetensors  g_l weights
-            persistence_prior.safetensors  beta of the persistence prior (with config.persistence_prior > 0)
+            persistence_prior.safetensors  beta (and beta_l of the residual levels) of the persistence prior
             planner/                    DiffusionPlanner.save_pretrained (weights + normaliser + config)
         """
         from ..config import to_dict
@@ -547,7 +576,10 @@ class TPSDriveModel(nn.Module):
                   str(tmp / HEADS_NAME))
         self.planner.save_pretrained(tmp / "planner")
         if self.persistence is not None:
-            save_file({"beta": self.persistence.beta.detach().cpu().reshape(1)}, str(tmp / PRIOR_NAME))
+            tensors = {"beta": self.persistence.beta.detach().cpu().reshape(1)}
+            if self.residual_persistence is not None:
+                tensors["residual_beta"] = self.residual_persistence.beta.detach().cpu().contiguous()
+            save_file(tensors, str(tmp / PRIOR_NAME))
         if directory.exists():
             shutil.rmtree(directory)
         os.replace(tmp, directory)
@@ -577,14 +609,18 @@ class TPSDriveModel(nn.Module):
         if model.persistence is not None:
             if not (directory / PRIOR_NAME).is_file():
                 raise FileNotFoundError(f"{directory}: config.persistence_prior={cfg.persistence_prior} but no {PRIOR_NAME}")
+            saved = load_file(str(directory / PRIOR_NAME))
             with torch.no_grad():
-                model.persistence.beta.copy_(load_file(str(directory / PRIOR_NAME))["beta"].reshape(()))
+                model.persistence.beta.copy_(saved["beta"].reshape(()))
+                if model.residual_persistence is not None:
+                    model.residual_persistence.beta.copy_(saved["residual_beta"])
         if trainable:
             model.train()
         else:
             model.residual_heads.requires_grad_(False)
-            if model.persistence is not None:
-                model.persistence.requires_grad_(False)
+            for prior in (model.persistence, model.residual_persistence):
+                if prior is not None:
+                    prior.requires_grad_(False)
             model.planner.requires_grad_(False)
             model.eval()
         return model

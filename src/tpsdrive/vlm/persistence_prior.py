@@ -17,7 +17,14 @@ predicts "unchanged" with the training split's persistence rate p:
 
     beta_0 = log(p / (1 - p)) + log(K - 1)        (p = 0.73, K = 512 on the demo world: 7.2)
 
-so the start depends on the data, not on a hand-set number. The bias enters every
+so the start depends on the data, not on a hand-set number.
+
+The residual levels get the same prior, one beta_l per level: the parallel head g_l's logits
+for cell n get + beta_l at the cell's current level-l code r_{l,n} (the tokenizer's residual
+codes of B_t; they are not in the prompt, so the batch carries them as CURRENT_RESIDUAL_CODES
+and inference passes its own encoding of B_t), beta_l started from level l's persistence rate.
+
+The bias enters every
 place the forecast's distribution is computed -- the training CE, scheduled sampling's
 argmax, the constrained decoder (greedy and sampled) and Stage 3's log-probabilities -- so
 the policy that is trained is the policy that decodes.
@@ -61,27 +68,33 @@ def current_codes(input_ids: torch.Tensor, vocab: SpatialVocab, num_cells: int) 
 
 
 class PersistencePrior(nn.Module):
-    """beta (a learned scalar) added to the logit of each cell's current code (module docstring)."""
+    """beta (learned; a scalar, or one per level with `levels`) added to the logit of each cell's
+    current code (module docstring)."""
 
-    def __init__(self, init: float = 0.0) -> None:
+    def __init__(self, init: float = 0.0, levels: int | None = None) -> None:
         super().__init__()
-        self.beta = nn.Parameter(torch.tensor(float(init)))
+        shape = () if levels is None else (int(levels),)
+        self.beta = nn.Parameter(torch.full(shape, float(init)))
 
     @torch.no_grad()
-    def fit(self, current: torch.Tensor, future: torch.Tensor, num_codes: int) -> float:
-        """Set beta to beta_0 (module docstring) from (M, N) current and future codes; returns it."""
-        if current.shape != future.shape or current.dim() != 2 or not current.numel():
+    def fit(self, current: torch.Tensor, future: torch.Tensor, num_codes: int) -> torch.Tensor:
+        """Set beta to beta_0 (module docstring) from current and future codes, (M, N) for a scalar beta or
+        (M, levels, N) for one per level; returns it."""
+        want = 2 + self.beta.dim()
+        if current.shape != future.shape or current.dim() != want or not current.numel() or (
+                self.beta.dim() and current.shape[1] != self.beta.shape[0]):
             raise ValueError(f"persistence prior: current {tuple(current.shape)} and future {tuple(future.shape)} codes "
-                             "must be the same non-empty (M, N)")
-        p = float((current == future).double().mean().clamp(1e-3, 1 - 1e-3))
-        beta = math.log(p / (1 - p)) + math.log(max(num_codes - 1, 1))
-        self.beta.fill_(beta)
-        return beta
+                             f"must be the same non-empty {'(M, N)' if not self.beta.dim() else f'(M, {self.beta.shape[0]}, N)'}")
+        same = (current == future).double()
+        p = (same.mean() if not self.beta.dim() else same.mean(dim=(0, 2))).clamp(1e-3, 1 - 1e-3)
+        self.beta.copy_((torch.log(p / (1 - p)) + math.log(max(num_codes - 1, 1))).to(self.beta.dtype))
+        return self.beta.detach().clone()
 
     def forward(self, logits: torch.Tensor, columns: torch.Tensor, where: torch.Tensor | None = None) -> torch.Tensor:
         """logits (..., V) + beta at column `columns` (...) long of the last dim (the current code's
-        column: c_n for logits over the K codes, bev_start + c_n over the whole vocabulary);
-        where (...) bool: add only there (None = everywhere). Differentiable in beta."""
+        column: c_n for logits over the K codes, bev_start + c_n over the whole vocabulary; with
+        one beta per level the last dim of `columns` is the level); where (...) bool: add only
+        there (None = everywhere). Differentiable in beta."""
         bias = self.beta.to(logits.dtype).expand(columns.shape)
         if where is not None:
             bias = bias * where.to(logits.dtype)

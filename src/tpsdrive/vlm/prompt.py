@@ -67,6 +67,8 @@ PAD_POSITION under a False mask.
     MARKER_POSITIONS / MARKER_MASK         (B, M)
     COND_POSITIONS / COND_MASK             (B, N + S + A) f_t = [world, scene, action], per row packed
     RESIDUAL_CODES                         (B, L-1, N) long  targets of the residual heads (optional)
+    CURRENT_RESIDUAL_CODES                 (B, L-1, N) long  the residual codes of B_t, the residual
+                                           persistence prior's input (optional)
     TRAJECTORY / TRAJECTORY_VALID          (B, 8, 3) float / (B, 8) bool (optional)
     EGO_STATUS                             (B, 5) float (vx, vy, ax, ay, yaw rate), the planner's ego
                                            input with PlannerConfig.ego_dim = 5 (optional)
@@ -117,6 +119,7 @@ ACTION_POSITIONS, ACTION_MASK = "action_positions", "action_mask"
 MARKER_POSITIONS, MARKER_MASK = "marker_positions", "marker_mask"
 COND_POSITIONS, COND_MASK = "cond_positions", "cond_mask"
 RESIDUAL_CODES = "residual_codes"
+CURRENT_RESIDUAL_CODES = "current_residual_codes"
 TRAJECTORY, TRAJECTORY_VALID = "trajectory", "trajectory_valid"
 EGO_STATUS = "ego_status"
 COMMAND = "command"
@@ -534,13 +537,13 @@ def _pad_index(rows: Sequence[torch.Tensor], offsets: Sequence[int]) -> tuple[to
 
 def collate(seqs: Sequence[EncodedSequence], pad_token_id: int, padding_side: str = "right",
             residual_codes: torch.Tensor | None = None, trajectory: torch.Tensor | None = None,
-            trajectory_valid: torch.Tensor | None = None, ego_status: torch.Tensor | None = None
-            ) -> dict[str, torch.Tensor]:
+            trajectory_valid: torch.Tensor | None = None, ego_status: torch.Tensor | None = None,
+            current_residual_codes: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Pad a batch (see the module docstring for the keys and shapes); nothing is shifted.
 
     residual_codes: (B, L-1, N) long targets of the residual heads; trajectory: (B, T, 3)
-    ego-frame poses; trajectory_valid: (B, T) bool; ego_status: (B, 5) kinematics. Each is
-    added under its key when given.
+    ego-frame poses; trajectory_valid: (B, T) bool; ego_status: (B, 5) kinematics;
+    current_residual_codes: (B, L-1, N) long. Each is added under its key when given.
     """
     if not seqs:
         raise ValueError("collate: empty batch")
@@ -582,6 +585,12 @@ def collate(seqs: Sequence[EncodedSequence], pad_token_id: int, padding_side: st
         if residual_codes.dim() != 3 or residual_codes.shape[0] != b or residual_codes.shape[2] != n:
             raise ValueError(f"collate: residual_codes must be ({b}, L-1, {n}), got {tuple(residual_codes.shape)}")
         batch[RESIDUAL_CODES] = residual_codes
+    if current_residual_codes is not None:
+        current_residual_codes = torch.as_tensor(current_residual_codes).long()
+        if current_residual_codes.dim() != 3 or current_residual_codes.shape[0] != b or current_residual_codes.shape[2] != n:
+            raise ValueError(f"collate: current_residual_codes must be ({b}, L-1, {n}), got "
+                             f"{tuple(current_residual_codes.shape)}")
+        batch[CURRENT_RESIDUAL_CODES] = current_residual_codes
     if trajectory is not None:
         trajectory = torch.as_tensor(trajectory).float()
         if trajectory.dim() != 3 or trajectory.shape[0] != b or trajectory.shape[2] != 3:
