@@ -21,6 +21,7 @@ stage2:
   save_every: 100
   model:
     num_cells: 256
+    persistence_prior: true   # every row needs a non-zero future NDS (issue 13); the demo keeps it off
     planner:
       world_pool: 4         # 16 x 16 cells -> 4 x 4 world tokens (the demo's 5 does not divide 16)
 stage3:

@@ -85,8 +85,10 @@ stage2:
     num_cells: 625              # its 25 x 25 token grid (100 x 100 BEV / 4)
     num_residual_levels: 3      # L - 1 = 4 - 1
     residual_codebook_size: 512
-    persistence_prior: true     # + a learned logit at each cell's current code (every level): the forecast copies
-                                # the present by default and learns the changes (vlm/persistence_prior.py)
+    persistence_prior: false    # true: + a learned logit at each cell's current code (every level), so the forecast
+                                # copies the present by default (vlm/persistence_prior.py). Measured here (seed 0):
+                                # future NDS 0.000 -> 0.138 (persistence 0.134) but EPDMS 52.9-59.2 -> 43.1 (README), so
+                                # the demo keeps the paper's form; learn.yaml and ablation.yaml turn it on
     prompt:
       cameras: []
       ego_status: false         # true = TPS-Drive* (ego kinematics in the prompt)
@@ -108,17 +110,17 @@ stage2:
   # after the SFT steps: the detached planner fitted on the trained VLM's own decoded f_t of every training
   # sample, cached once (training/planner_fit.py)
   planner_fit:
-    steps: 600                  # 300 -> 600: over three fit seeds of one SFT model 300 steps gave EPDMS 50.7-55.6,
-    batch_size: 32              # 1,200 steps 56.7 / 57.4 (README); 600 is what the 13-minute budget affords
+    steps: 300                  # the 13-minute budget; over three fit seeds of one SFT model 300 steps gave EPDMS
+    batch_size: 32              # 50.7 / 52.9 / 55.6, 1,200 steps 56.7 / 57.4 (README): longer helps where time allows
     decode_batch_size: 64
     lr: 0.001
     warmup_steps: 50
     log_every: 100
 # Stage 3: tpsdrive train grpo --sft runs/demo/stage2 --config configs/demo.yaml --out runs/demo/stage3
-# 2 rounds of 2 prompts x 4 rollouts, 2 inner epochs each (about 25 s a round on 2 cores): a smoke run of
+# 3 rounds of 2 prompts x 4 rollouts, 2 inner epochs each (about 25 s a round on 2 cores): a smoke run of
 # the stage inside the 13-minute budget (configs/ablation.yaml runs 8 rounds of 4 prompts).
 stage3:
-  steps: 4
+  steps: 6
   batch_size: 2
   group_size: 4
   inner_epochs: 2

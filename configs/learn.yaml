@@ -30,6 +30,8 @@ stage2:
   save_every: 100
   variants: [tps_drive, tps_drive_ego]   # issue 13's Done-when compares both (TPS-Drive vs CV, TPS-Drive* vs the MLP)
   model:
+    persistence_prior: true   # the forecast copies the present by default (issue 13's forecast lever; the demo
+                              # measured NDS 0 -> 0.138, above persistence's 0.134, and a weaker planner: README)
     scheduled_sampling: 0.5
     vlm:
       language_model: full    # tiny random backbones only (LoRA adapts a pretrained base; this one is random)

@@ -67,9 +67,9 @@ class PlannerConfig:
         the VLM's hidden states of the prompt), or the number of navigation commands (3: left,
         straight, right): the command id is embedded (a learned table) as one more memory token,
         as UniAD's, VAD's and DiffusionDrive's planning heads read it. Measured on the demo
-        world (seed 0, one planner fit on the same cached conditions, synthetic_val): without
-        it the planner turned in none of the 22 turning scenes (EPDMS 0 on every one, as
-        constant velocity), with it EPDMS went from 46.4 to 62.8 (README).
+        world (seed 0, synthetic_val): without it TPS-Drive* turned in none of the 22 turning
+        PDM scenes (EPDMS 0 on every one, as constant velocity); the demo with it scored EPDMS
+        52.9 against 50.5 without (README, "What `make demo` gets").
     train_noise_samples: m, noisings of every trajectory per training step (independent
         noise and k; the per-sample loss is their mean). The planner is detached from the
         VLM, so m > 1 multiplies its training signal for the cost of m small forward passes

@@ -446,7 +446,7 @@ class TPSDriveModel(nn.Module):
         the persistence prior's beta added at each cell's current code when the model has one."""
         vocab = self.backbone.vocab
         head = self.lm_head_weight()
-        logits = h_pred @ (head if full_vocab else head[vocab.bev_start:vocab.bev_end]).t()
+        logits = h_pred @ (head if full_vocab else head[vocab.bev_start:vocab.bev_end]).to(h_pred.dtype).t()
         if self.persistence is None:
             return logits
         cur = current_codes(input_ids, vocab, h_pred.shape[1])  # (B, N)
