@@ -53,9 +53,10 @@ def batch_of(model: TPSDriveModel, b: int, seed: int = 0) -> dict:
                                 torch.randint(0, cfg.num_codes, (side, side), generator=g)) for _ in range(b)]
     x = torch.linspace(0, 30, 8)
     traj = torch.stack([x, torch.zeros(8), torch.zeros(8)], -1).expand(b, 8, 3).clone()
-    return model.builder.collate(seqs, residual_codes=torch.randint(0, cfg.residual_codebook_size,
-                                                                    (b, cfg.num_residual_levels, cfg.num_cells),
-                                                                    generator=g),
+    def residual():  # (B, L-1, N) codes of the residual levels
+        return torch.randint(0, cfg.residual_codebook_size, (b, cfg.num_residual_levels, cfg.num_cells), generator=g)
+
+    return model.builder.collate(seqs, residual_codes=residual(), current_residual_codes=residual(),
                                  trajectory=traj, trajectory_valid=torch.ones(b, 8, dtype=torch.bool),
                                  ego_status=torch.from_numpy(np.stack([kin.vector()] * b)))
 
@@ -110,7 +111,8 @@ def main() -> None:
         m = cfg.stage2.model
         m = dataclasses.replace(m, prompt=dataclasses.replace(m.prompt, ego_status=True))
         torch.manual_seed(0)
-        model = TPSDriveModel(m).fit_planner_normalizer(torch.randn(16, 8, 3), torch.randn(16, 5)).train()
+        model = TPSDriveModel(m).fit_planner_normalizer(torch.randn(16, 8, 3), torch.randn(16, 5),
+                                                      torch.zeros(16, dtype=torch.long)).train()
         batch = batch_of(model, cfg.stage2.batch_size)
         step = time_step(model, batch, args.repeats)
         flops = step_flops(model, batch)

@@ -1,18 +1,18 @@
-# tpsdrive demo --config configs/learn.yaml --out runs/learn
+# tpsdrive demo --config configs/learn.yaml --out runs/learn        (--set data.seed=S for the other worlds)
 #
 # The demo scaled up until TPS-Drive learns on a CPU (issue 13: does the method beat its baselines on
-# its own world?): four times the world (40 scenes: ~1,250 training keyframes, 8 val scenes), Stage 2
-# trained for 600 steps, both variants (TPS-Drive, compared with constant velocity; TPS-Drive*,
-# compared with the ego-status MLP). It inherits the demo's temporal BEV, present-only s_t, and
-# planner (cell-aware memory with a 5 x 5 world patchify, clean-trajectory target, TPS-Drive*'s
-# residual to the CV + yaw-rate prior, the planner fitted on cached decoded conditions; here 3,000
-# steps of 64). The backbone keeps the demo's 4 x 256 tiny Qwen3.5 but alternates Gated DeltaNet and
-# full attention (2:2 instead of 3:1), so two layers can attend across the maps. Against what the
-# first run of this preset diagnosed (README, "Does it learn?"): scheduled sampling at p = 0.5 (half
-# the world inputs are the model's own teacher-forced argmax: its free-running 625-cell greedy decode
-# had collapsed onto ~40 frequent codes), and the decoder layers trained in full (language_model:
-# full): with LoRA on the random frozen base the model forecast from the previous forecast cells and
-# hardly from the current map. Runtime in the README.
+# its own world?): four times the world (40 scenes: ~1,250 training keyframes, 8 val scenes), both
+# variants (TPS-Drive, compared with constant velocity; TPS-Drive*, compared with the ego-status MLP),
+# 400 SFT steps each, no Stage 3 (Table 4 measures it: configs/ablation.yaml). It inherits the demo's
+# temporal BEV, present-only s_t and planner (cell-aware memory with a 5 x 5 world patchify, the
+# command token, clean-trajectory target, TPS-Drive*'s learned ego-status prior, the planner fitted on
+# cached decoded conditions; here 1,200 steps of 64) and adds, against what the first runs of this
+# preset diagnosed (README, "Does it learn?"): the persistence prior on every code level, scheduled
+# sampling at p = 0.5 (half the world inputs are the model's own teacher-forced argmax: its
+# free-running greedy decode had collapsed onto ~40 frequent codes), the decoder layers trained in
+# full (language_model: full; with LoRA on the random frozen base the model forecast from the previous
+# forecast cells and hardly from the current map), and full attention in all four layers (below).
+# Budget: at most 90 minutes on 2 cores from an empty run directory (README, measured).
 base: demo.yaml
 data:
   n_scenes: 40
@@ -25,7 +25,7 @@ stage1_primary:
 stage1_residual:
   steps: 200
 stage2:
-  steps: 600              # the first run's world CE flattened from ~step 450 (scheduled sampling costs +1/3 a step)
+  steps: 400              # the 90-minute budget for two variants (the first run's world CE flattened from ~step 450)
   log_every: 20
   save_every: 100
   variants: [tps_drive, tps_drive_ego]   # issue 13's Done-when compares both (TPS-Drive vs CV, TPS-Drive* vs the MLP)
@@ -36,13 +36,15 @@ stage2:
     vlm:
       language_model: full    # tiny random backbones only (LoRA adapts a pretrained base; this one is random)
       tiny:
-        full_attention_interval: 2
+        full_attention_interval: 1   # every layer full attention, so all four can read across the two maps; on a
+                                     # CPU transformers' reference Gated DeltaNet kernels cost ~1 s of a 3.8 s step
+                                     # (2.8 s with full attention; benchmarks/bench_sft_step.py). The 2B model keeps
+                                     # Qwen3.5's 3:1 hybrid (configs/paper.yaml)
     planner:
       prediction_type: sample
-  planner_fit:             # the demo's planner schedule, longer on 4x the data
-    steps: 3000
+  planner_fit:             # the demo's planner schedule, longer on 4x the data (61 epochs of 1,248 conditions)
+    steps: 1200
     batch_size: 64
-    decode_batch_size: 32
+    decode_batch_size: 64
 stage3:
-  steps: 8                # 4 rounds of 2 prompts x 4 rollouts (about 2 minutes a round on 2 cores at N = 625)
-  save_every: 2
+  in_demo: false          # the 90-minute budget; Stage 3 is measured by configs/ablation.yaml

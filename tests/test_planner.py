@@ -575,3 +575,68 @@ def test_cv_yaw_rate_prior_is_the_baseline_and_the_planner_denoises_the_residual
                                plain(trajectory=to_residual(poses, prior), **x)[OUT_LOSS])
     blind = DiffusionPlanner(tiny_config(prior="cv_yaw_rate"))  # no ego status: nothing to roll out, no prior
     assert blind.prior(None, torch.device("cpu")) is None
+
+
+def braking_arcs(speed: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
+    """(N,) m/s, (N,) command ids -> (N, 8, 3) straight poses that brake at 0.5 * command m/s^2 (ego frame)."""
+    t = 0.5 * torch.arange(1, T + 1)
+    decel = 0.5 * command.float()[:, None]
+    x = (speed[:, None] * t - 0.5 * decel * t ** 2).clamp_min(0.0)
+    return torch.stack([x, torch.zeros_like(x), torch.zeros_like(x)], -1)
+
+
+def test_ego_mlp_prior_is_fitted_on_the_kinematics_frozen_saved_and_denoised_around(tmp_path):
+    """prior="ego_mlp": an MLP of (kinematics, command) -- the ego-status MLP baseline's model -- fitted once by
+    fit_normalizer on the valid poses, never moved by the planner's loss, and the planner denoises residuals to it."""
+    from tpsdrive.planner.prior import cv_yaw_rate_prior, from_residual, to_residual
+
+    g = torch.Generator().manual_seed(0)
+    n = 48
+    speed, command = 2 + 10 * torch.rand(n, generator=g), torch.randint(0, 3, (n,), generator=g)
+    poses, ego = braking_arcs(speed, command), ego_vectors(speed)
+    cfg = tiny_config(ego_dim=5, num_commands=3, prior="ego_mlp", prior_fit_steps=400)
+    unfitted = DiffusionPlanner(cfg)  # zero last layer: an unfitted prior plans standing still
+    assert torch.equal(unfitted.prior(ego, torch.device("cpu"), command), torch.zeros(n, T, 3))
+    valid = torch.ones(n, T, dtype=torch.bool)
+    valid[::4, 5:] = False
+    garbage = poses.clone()
+    garbage[::4, 5:] = 1e3  # padding past a scene's end must not move the fit
+    torch.manual_seed(0)
+    planner = DiffusionPlanner(cfg).fit_normalizer(garbage, ego=ego, command=command, valid=valid)
+    torch.manual_seed(1)
+    clean = DiffusionPlanner(cfg).fit_normalizer(poses, ego=ego, command=command, valid=valid)
+    prior = planner.prior(ego, torch.device("cpu"), command)  # (n, T, 3)
+    torch.testing.assert_close(prior, clean.prior(ego, torch.device("cpu"), command))  # seeded fit, padding ignored
+    err = mean_l2(prior, poses)
+    cv_err = mean_l2(cv_yaw_rate_prior(ego, T), poses)  # blind to the command's braking
+    assert float(err.mean()) < 0.25 * float(cv_err.mean()), (err.mean(), cv_err.mean())
+    assert not any(p.requires_grad for p in planner.prior_mlp.parameters())
+    # the normaliser is fitted on the residuals to the learned prior
+    want = TrajectoryNormalizer(T, 4).fit(poses_to_features(to_residual(garbage, prior)))
+    torch.testing.assert_close(planner.normalizer.data_max, want.data_max)
+    # the planner's loss trains the denoiser, never the prior (even with every parameter set to train)
+    before = {k: v.clone() for k, v in planner.prior_mlp.state_dict().items()}
+    planner.requires_grad_(True)
+    opt = torch.optim.AdamW(planner.parameters(), lr=1e-2, weight_decay=0.1)
+    cond, mask = condition(n, seed=3)
+    for _ in range(3):
+        planner(cond, mask, poses, ego=ego, command=command)[OUT_LOSS].backward()
+        opt.step()
+        opt.zero_grad()
+    for k, v in planner.prior_mlp.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    # sample = the prior + the denoised residual, and save / load keeps the prior
+    noise = torch.randn(n, T, 4, generator=g)
+    out = planner.sample(cond, mask, noise=noise, ego=ego, command=command)
+    planner.save_pretrained(tmp_path / "p")
+    loaded = DiffusionPlanner.from_pretrained(tmp_path / "p")
+    assert torch.equal(loaded.sample(cond, mask, noise=noise, ego=ego, command=command), out)
+    other = command.roll(1)  # another command, same condition and noise: another prior, another plan
+    assert not torch.allclose(planner.sample(cond, mask, noise=noise, ego=ego, command=other), out)
+    residual = out[..., :2] - prior[..., :2]
+    assert float(residual.abs().max()) <= float((planner.normalizer.data_max - planner.normalizer.data_min)[..., :2].max())
+    torch.testing.assert_close(from_residual(to_residual(out, prior), prior)[..., :2], out[..., :2])
+    with pytest.raises(ValueError, match="reads the navigation command"):
+        DiffusionPlanner(cfg).fit_normalizer(poses, ego=ego)
+    with pytest.raises(ValueError, match=r"valid must be \(48, 8\)"):
+        DiffusionPlanner(cfg).fit_normalizer(poses, ego=ego, command=command, valid=valid[:, :6])

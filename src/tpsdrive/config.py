@@ -156,6 +156,8 @@ class Stage3Config(TrainConfig):
         across rounds shows whether the objective improves the policy where it is trained.
     reward: the offline reward's terms and weights (rl/rewards.py; the optional collision /
         drivable / pdm terms read the keyframe's PDM scene, rl/scene_rewards.py).
+    in_demo: whether `tpsdrive demo` runs this stage on its first Stage-2 variant (and scores it);
+        False skips it there (configs/learn.yaml: its question is Stage 2's, Table 4 measures Stage 3).
     """
 
     steps: int = 20
@@ -178,6 +180,7 @@ class Stage3Config(TrainConfig):
     plan_weight: float = 1.0
     max_prompts: int = 0
     reward: RewardConfig = field(default_factory=RewardConfig)
+    in_demo: bool = True
 
     def __post_init__(self) -> None:
         super().__post_init__()

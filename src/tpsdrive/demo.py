@@ -194,7 +194,7 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
         runtime[f"stage2_sft_{key}"] = time.perf_counter() - t0
         trained.append((key, f"Stage 2 SFT of {name}", cfg.stage2.steps, f"stage2_sft_{key}"))
         evaluate(key, name, out / STAGE2_DIRS[key])
-        if i == 0:  # Stage 3 refines the first variant
+        if i == 0 and cfg.stage3.in_demo:  # Stage 3 refines the first variant
             t0 = time.perf_counter()
             print(f"[demo] Stage 3: reward-driven refinement of {name}")
             train_grpo(vcfg, train, out / STAGE2_DIRS[key], out / STAGE3_DIRS[key])
@@ -228,6 +228,11 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
     def value(r: dict, key) -> float:
         return r[key[0]][key[1]]["avg"] if isinstance(key, tuple) else r[key]
 
+    stage3_lines = [f"Stage 2 vs Stage 3 ({names[k2]}):", "",
+                    "| metric | Stage 2 | Stage 3 |", "|---|---|---|",
+                    *[f"| {label} | {fmt.format(value(results[k2], key))} | {fmt.format(value(results[k3], key))} |"
+                      for label, key, fmt in compare], ""] if k3 in results else []
+
     return ["## Stage 2, Stage 3 and the evaluation", "",
             *[f"{what}: {steps} steps in {runtime[rt]:.0f} s (0 = reused); evaluation {runtime[f'evaluation_{k}']:.0f} s, "
               f"planning latency {results[k]['latency_s_per_sample']:.2f} s per sample." for k, what, steps, rt in trained],
@@ -235,10 +240,7 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
             f"Evaluation on {cfg.data.val_split}: {first['n_keyframes']} keyframes, {first['n_forecast']} with a "
             f"forecast. TPS-Drive* reads the ego status (prompt and planner); TPS-Drive does not. Deterministic "
             "policy: greedy world tokens, DDIM with fixed noise.", "",
-            f"Stage 2 vs Stage 3 ({names[k2]}):", "",
-            "| metric | Stage 2 | Stage 3 |", "|---|---|---|",
-            *[f"| {label} | {fmt.format(value(results[k2], key))} | {fmt.format(value(results[k3], key))} |"
-              for label, key, fmt in compare], "",
+            *stage3_lines,
             "Open-loop planning (L2 m, CR %):", "", planning_table(plan_rows),
             "Future-frame detection (t+Δt, devkit; head fine-tuned on decoded features, the frozen Stage-0 head "
             "beside it):", "",

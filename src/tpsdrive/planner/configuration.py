@@ -15,7 +15,7 @@ from ..constants import NAVSIM_FUTURE_STEPS
 
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
 PREDICTION_TYPES = ("epsilon", "sample")
-PRIORS = ("none", "cv_yaw_rate")
+PRIORS = ("none", "cv_yaw_rate", "ego_mlp")
 POLICY_NOISES = ("zeros", "per_sample")
 TIMESTEP_SPACINGS = ("leading", "trailing", "linspace")
 
@@ -93,7 +93,13 @@ class PlannerConfig:
         yaw-rate rollout of the current kinematics (the baseline of eval/baselines.py:
         positions on the arc, heading = yaw rate x t), so an untrained planner already plans
         the ego-status prior and training learns the corrections (issue 13's "a residual to
-        the ego-status prior"). The normaliser is fitted on the residuals.
+        the ego-status prior"). The normaliser is fitted on the residuals. "ego_mlp" (also with
+        ego_dim > 0 only): the prior is a learned MLP of the standardised kinematics and the
+        command (`planner.prior.EgoPriorMLP`: the ego-status MLP baseline's model, with the
+        heading), fitted full-batch on the training trajectories by `fit_normalizer` and frozen,
+        so the planner starts from that baseline's plan and learns what f_t adds.
+    prior_hidden: width of the "ego_mlp" prior's two hidden layers (the baseline's: 64).
+    prior_fit_steps: full-batch Adam steps of the "ego_mlp" prior's fit (the baseline's: 500).
     policy_noise: the initial noise tau^K of the DETERMINISTIC policy (`TPSDrive.plan` without a
         generator, what every evaluation scores): "zeros" (the centre of N(0, I): the plan is a
         function of the condition alone, so the plans of consecutive keyframes differ only as
@@ -130,6 +136,8 @@ class PlannerConfig:
     grid: tuple[int, int] = (0, 0)
     world_pool: int = 1
     prior: str = "none"
+    prior_hidden: int = 64
+    prior_fit_steps: int = 500
     policy_noise: str = "zeros"
     detach_condition: bool = True
 
@@ -139,7 +147,8 @@ class PlannerConfig:
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"PlannerConfig: {name}={value!r} must be an integer >= 0")
         for name in ("cond_dim", "horizon", "d_model", "n_layers", "n_heads", "ffn_mult",
-                     "num_train_timesteps", "num_inference_steps", "train_noise_samples"):
+                     "num_train_timesteps", "num_inference_steps", "train_noise_samples", "prior_hidden",
+                     "prior_fit_steps"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"PlannerConfig: {name}={value!r} must be an integer >= 1")

@@ -53,7 +53,7 @@ from torch import nn
 from ..pretrained import load_pretrained, save_pretrained
 from .configuration import PlannerConfig
 from .normalizer import TrajectoryNormalizer
-from .prior import cv_yaw_rate_prior, from_residual, to_residual
+from .prior import EgoPriorMLP, cv_yaw_rate_prior, from_residual, to_residual
 
 POSE_DIM = 3  # (x, y, heading) of the output poses
 # Segments of the memory layout (`PlannerConfig.grid`): which part of f_t a row comes from.
@@ -181,6 +181,9 @@ class DiffusionPlanner(nn.Module):
         if self.config.ego_dim:  # standardisation of the ego kinematics (fitted with the trajectories)
             self.register_buffer("ego_mean", torch.zeros(self.config.ego_dim))
             self.register_buffer("ego_std", torch.ones(self.config.ego_dim))
+            if self.config.prior == "ego_mlp":
+                self.prior_mlp = EgoPriorMLP(self.config.ego_dim, self.config.num_commands, self.config.horizon,
+                                             self.config.prior_hidden).requires_grad_(False)
         kwargs = self.config.scheduler_kwargs()
         # add_noise reads only the fixed schedule tables, so `sample(scheduler="ddpm")` may
         # set_timesteps on this same instance.
@@ -188,10 +191,14 @@ class DiffusionPlanner(nn.Module):
         self.inference_scheduler = DDIMScheduler(**kwargs, set_alpha_to_one=True)
 
     # --- normalisation -------------------------------------------------------------------------
-    def fit_normalizer(self, trajectories: torch.Tensor, ego: torch.Tensor | None = None) -> DiffusionPlanner:
-        """Fit the normaliser on training trajectories (N, T, 3) ego-frame poses (and, with ego_dim,
-        the ego standardisation on their kinematics (N, ego_dim)); returns self."""
+    def fit_normalizer(self, trajectories: torch.Tensor, ego: torch.Tensor | None = None,
+                       command: torch.Tensor | None = None, valid: torch.Tensor | None = None) -> DiffusionPlanner:
+        """Fit the normaliser on training trajectories (N, T, 3) ego-frame poses; with ego_dim, first the
+        ego standardisation on their kinematics (N, ego_dim) and, with prior "ego_mlp", the learned prior
+        on (kinematics, command (N,) with num_commands, the poses valid where `valid` (N, T) is True).
+        Returns self."""
         self._check_trajectory(trajectories, "trajectories", batch=None)
+        trajectories = trajectories.float()
         if self.config.ego_dim:
             if ego is None:
                 raise ValueError(f"fit_normalizer: ego_dim={self.config.ego_dim} needs the training kinematics (N, "
@@ -199,19 +206,33 @@ class DiffusionPlanner(nn.Module):
             ego = self._check_ego(ego, trajectories.shape[0])
             self.ego_mean.copy_(ego.mean(0))
             self.ego_std.copy_(ego.std(0, unbiased=False).clamp_min(1e-3))
-        self.normalizer.fit(poses_to_features(self._target_poses(trajectories.float(), ego)))
+            if self.config.prior == "ego_mlp":
+                command = self._check_command(command, trajectories.shape[0])
+                if valid is not None and tuple(valid.shape) != tuple(trajectories.shape[:2]):
+                    raise ValueError(f"valid must be {tuple(trajectories.shape[:2])}, got {tuple(valid.shape)}")
+                self.prior_mlp.fit((ego - self.ego_mean) / self.ego_std, command, trajectories, valid,
+                                   steps=self.config.prior_fit_steps)
+        self.normalizer.fit(poses_to_features(self._target_poses(trajectories, ego, command)))
         return self
 
     # --- the prior ---------------------------------------------------------------------------------
-    def prior(self, ego: torch.Tensor | None, device: torch.device) -> torch.Tensor | None:
-        """(B, T, 3) prior poses of `config.prior` (None for "none", and without the ego status: ego_dim = 0)."""
+    @torch.no_grad()
+    def prior(self, ego: torch.Tensor | None, device: torch.device,
+              command: torch.Tensor | None = None) -> torch.Tensor | None:
+        """(B, T, 3) prior poses of `config.prior` (None for "none", and without the ego status: ego_dim = 0);
+        "ego_mlp" reads the command (B,) too. Never differentiated: the prior is fixed once fitted."""
         if self.config.prior == "none" or not self.config.ego_dim:
             return None
-        return cv_yaw_rate_prior(ego, self.config.horizon).to(device)
+        if self.config.prior == "cv_yaw_rate":
+            return cv_yaw_rate_prior(ego, self.config.horizon).to(device)
+        ego = ego.float().to(device)
+        return self.prior_mlp((ego - self.ego_mean) / self.ego_std,
+                              None if command is None else torch.as_tensor(command).to(device)).float()
 
-    def _target_poses(self, poses: torch.Tensor, ego: torch.Tensor | None) -> torch.Tensor:
+    def _target_poses(self, poses: torch.Tensor, ego: torch.Tensor | None,
+                      command: torch.Tensor | None = None) -> torch.Tensor:
         """What the network denoises: the poses themselves, or their residual to the prior (B, T, 3)."""
-        prior = self.prior(ego, poses.device)
+        prior = self.prior(ego, poses.device, command)
         return poses if prior is None else to_residual(poses, prior)
 
     # --- input checks ----------------------------------------------------------------------------
@@ -322,7 +343,7 @@ class DiffusionPlanner(nn.Module):
         m = cfg.train_noise_samples if noise_samples is None else int(noise_samples)
         if m < 1:
             raise ValueError(f"noise_samples={noise_samples} must be >= 1")
-        denoised = self._target_poses(trajectory.to(device=device, dtype=torch.float32), ego)  # (B, T, 3)
+        denoised = self._target_poses(trajectory.to(device=device, dtype=torch.float32), ego, command)  # (B, T, 3)
         x0 = self.normalizer.normalize(poses_to_features(denoised))  # (B, T, F)
         if m > 1:  # row j B + i = noising j of sample i
             memory, padding, x0 = memory.repeat(m, 1, 1), padding.repeat(m, 1), x0.repeat(m, 1, 1)
@@ -403,7 +424,7 @@ class DiffusionPlanner(nn.Module):
         finally:
             self.denoiser.train(was_training)
         poses = features_to_poses(self.normalizer.unnormalize(x))  # (B, T, 3): the trajectory, or its residual
-        prior = self.prior(ego, device)
+        prior = self.prior(ego, device, command)
         return poses if prior is None else from_residual(poses, prior)
 
     # --- checkpoints -----------------------------------------------------------------------------

@@ -1,8 +1,12 @@
-"""The ego-status prior trajectory a planner with `prior="cv_yaw_rate"` denoises the residual to.
+"""The ego-status prior trajectory a planner with `prior="cv_yaw_rate"` / `"ego_mlp"` denoises the residual to.
 
     prior = cv_yaw_rate_prior(ego, horizon)        ego (B, 5) vx, vy, ax, ay, yaw rate -> (B, T, 3)
     residual = to_residual(poses, prior)            (B, T, 3) -> (B, T, 3)
     poses = from_residual(residual, prior)          the exact inverse (headings wrapped to [-pi, pi))
+
+    mlp = EgoPriorMLP(ego_dim, num_commands, horizon, hidden)            "ego_mlp": a learned prior
+    mlp.fit(ego_normalised, command, poses, valid, steps)                 full-batch Adam, then frozen
+    prior = mlp(ego_normalised, command)                                  (B, T, 3)
 
 Positions are the constant-velocity + yaw-rate baseline's (`eval.baselines.
 constant_velocity_yaw_rate_batch`: the velocity vector keeps its length and turns at the yaw
@@ -14,6 +18,7 @@ frame at t has heading 0). Ego frame at t, metres / radians, poses 0.5 s apart.
 from __future__ import annotations
 
 import torch
+from torch import nn
 
 from ..constants import KEYFRAME_DT_S
 from ..eval.baselines import constant_velocity_yaw_rate_batch, waypoint_times
@@ -45,3 +50,73 @@ def from_residual(residual: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
     """Inverse of `to_residual`: (..., T, 3) prior + residual, heading wrapped to [-pi, pi)."""
     p = prior + residual
     return torch.cat([p[..., :2], _wrap(p[..., 2:])], -1)
+
+
+class EgoPriorMLP(nn.Module):
+    """The learned ego-status prior of `prior="ego_mlp"`: (B, ego_dim) standardised kinematics and the
+    (B,) navigation command -> (B, T, 3) prior poses (ego frame, m / rad).
+
+    It is the ego-status MLP baseline's model (eval/baselines.py `EgoStatusMLP`: the same inputs, a
+    2-layer ReLU MLP, full-batch Adam on the training split; here with the heading as a third output
+    and the padding poses past a scene's end left out), so the planner built on it starts from that
+    baseline's plan and its denoiser learns what the scene adds. It predicts the poses themselves:
+    a correction to the CV + yaw-rate rollout was measured worse on both demo worlds (train-fitted,
+    val L2 1.65 / 0.35 m against 0.89 / 0.30 m on worlds 0 / 1: the rollout's curls at high yaw rate
+    are a heavy-tailed target). `fit` trains it once before the planner (the denoiser's normaliser
+    is fitted on the residuals to it) and freezes it: the planner's losses never move it
+    (`DiffusionPlanner.prior` evaluates it without gradients).
+    """
+
+    def __init__(self, ego_dim: int, num_commands: int, horizon: int, hidden: int, layers: int = 2) -> None:
+        super().__init__()
+        self.num_commands, self.horizon = num_commands, horizon
+        mods: list[nn.Module] = []
+        width = ego_dim + num_commands
+        for _ in range(layers):
+            mods += [nn.Linear(width, hidden), nn.ReLU()]
+            width = hidden
+        mods.append(nn.Linear(width, horizon * 3))
+        self.net = nn.Sequential(*mods)
+        nn.init.zeros_(self.net[-1].weight)  # an unfitted prior plans standing still
+        nn.init.zeros_(self.net[-1].bias)
+
+    def features(self, ego_normalised: torch.Tensor, command: torch.Tensor | None) -> torch.Tensor:
+        """(B, ego_dim) [+ (B,) command ids] -> (B, ego_dim + num_commands) network input."""
+        if not self.num_commands:
+            return ego_normalised
+        one_hot = nn.functional.one_hot(command.long(), self.num_commands).to(ego_normalised.dtype)
+        return torch.cat([ego_normalised, one_hot], -1)
+
+    def forward(self, ego_normalised: torch.Tensor, command: torch.Tensor | None) -> torch.Tensor:
+        """(B, ego_dim), (B,) -> (B, T, 3) prior poses, headings wrapped to [-pi, pi)."""
+        out = self.net(self.features(ego_normalised, command)).view(-1, self.horizon, 3)
+        return torch.cat([out[..., :2], _wrap(out[..., 2:])], -1)
+
+    def fit(self, ego_normalised: torch.Tensor, command: torch.Tensor | None, poses: torch.Tensor,
+            valid: torch.Tensor | None, steps: int, lr: float = 1e-2, seed: int = 0) -> list[float]:
+        """Full-batch Adam on the MSE of (x, y, heading) over the valid poses (N, T) of (N, T, 3) `poses`
+        (the heading error wrapped); re-initialised from `seed` (the caller's RNG is left untouched),
+        then frozen. Returns the loss per step."""
+        target = poses.float()  # (N, T, 3)
+        weight = torch.ones(target.shape[:2]) if valid is None else valid.float()  # (N, T)
+        weight = weight[..., None] / weight.sum().clamp_min(1.0) / 3
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            for layer in self.net:
+                if isinstance(layer, nn.Linear):
+                    layer.reset_parameters()
+        self.requires_grad_(True)
+        x = self.features(ego_normalised.float(), command).detach()
+        opt = torch.optim.Adam(self.parameters(), lr=lr)
+        losses = []
+        with torch.enable_grad():
+            for _ in range(steps):
+                opt.zero_grad()
+                err = to_residual(self.net(x).view_as(target), target)  # heading difference wrapped
+                loss = (err.square() * weight).sum()
+                loss.backward()
+                opt.step()
+                losses.append(float(loss.detach()))
+        self.zero_grad(set_to_none=True)  # a stale .grad would let the planner's optimiser step the prior
+        self.requires_grad_(False)
+        return losses

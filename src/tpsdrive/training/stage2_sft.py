@@ -97,7 +97,9 @@ def build_model(cfg: TPSDriveConfig, samples: SFTSamples) -> TPSDriveModel:
                                 torch.from_numpy(samples.current_residual_codes.reshape(n, levels, -1)).long(),
                                 torch.from_numpy(samples.future_codes[:, 1:].reshape(n, levels, -1)).long())
     return model.fit_planner_normalizer(torch.from_numpy(samples.trajectory),  # (M, 8, 3)
-                                        torch.from_numpy(samples.kinematics))  # (M, 5)
+                                        torch.from_numpy(samples.kinematics),  # (M, 5)
+                                        torch.from_numpy(samples.command),  # (M,)
+                                        torch.from_numpy(samples.trajectory_valid))  # (M, 8)
 
 
 def sft_samples(cfg: TPSDriveConfig, reader, tokenizer_dir: str | Path, cache_dir: str | Path,

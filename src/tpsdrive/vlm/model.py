@@ -405,11 +405,16 @@ class TPSDriveModel(nn.Module):
             cond = cond.detach()
         return cond, cond_mask.bool()
 
-    def fit_planner_normalizer(self, trajectories: torch.Tensor, kinematics: torch.Tensor | None = None) -> TPSDriveModel:
-        """Fit the planner's trajectory normaliser on (M, 8, 3) training trajectories (and its ego
-        standardisation on their (M, 5) kinematics when the planner reads the ego status); returns self."""
-        ego = torch.as_tensor(kinematics).float() if kinematics is not None and self.config.planner.ego_dim else None
-        self.planner.fit_normalizer(torch.as_tensor(trajectories).float(), ego=ego)
+    def fit_planner_normalizer(self, trajectories: torch.Tensor, kinematics: torch.Tensor | None = None,
+                               command: torch.Tensor | None = None, valid: torch.Tensor | None = None) -> TPSDriveModel:
+        """Fit the planner's trajectory normaliser on (M, 8, 3) training trajectories (and, when the
+        planner reads the ego status, its ego standardisation on their (M, 5) kinematics and its
+        learned prior on the kinematics, the (M,) commands and the (M, 8) valid poses); returns self."""
+        pc = self.config.planner
+        ego = torch.as_tensor(kinematics).float() if kinematics is not None and pc.ego_dim else None
+        command = torch.as_tensor(command).long() if command is not None and pc.num_commands else None
+        self.planner.fit_normalizer(torch.as_tensor(trajectories).float(), ego=ego, command=command,
+                                    valid=None if valid is None else torch.as_tensor(valid).bool())
         return self
 
     def fit_persistence_prior(self, current: torch.Tensor, future: torch.Tensor,
