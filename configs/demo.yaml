@@ -99,10 +99,6 @@ stage2:
         num_layers: 4
       vision_encoder: frozen    # nothing feeds the ViT without cameras
       projector: frozen
-      lora:
-        dropout: 0.0            # no dropout on the LoRA inputs: torch's CPU bernoulli took 24 ms per (4, 1509, 256)
-                                # mask, 0.8 s of a 3.3 s demo step and 2.7 s of a 6.5 s learn step (profiled:
-                                # benchmarks/bench_sft_step.py; 2.5 s / 3.8 s without)
     planner:
       cond_dim: 256             # = the backbone's hidden size
       d_model: 128              # a small denoiser: it is fitted for many steps on cached conditions (planner_fit)

@@ -35,6 +35,10 @@ stage2:
     scheduled_sampling: 0.5
     vlm:
       language_model: full    # tiny random backbones only (LoRA adapts a pretrained base; this one is random)
+      lora:
+        dropout: 0.0          # no dropout on the LoRA inputs: torch's CPU bernoulli took 24 ms per (4, 1509, 256)
+                              # mask, 2.7 s of a 6.5 s step here (0.8 s of the demo's 3.3 s; README, "Training
+                              # throughput"); the adapters sit on fully trained layers here anyway
       tiny:
         full_attention_interval: 1   # every layer full attention, so all four can read across the two maps; on a
                                      # CPU transformers' reference Gated DeltaNet kernels cost ~1 s of a 3.8 s step

@@ -1,0 +1,138 @@
+"""Refit only the diffusion planner of a Stage-2 run under other planner settings, and score each on val.
+
+    .venv/bin/python scripts/refit_planner.py runs/demo/stage2_ego runs/demo/data \
+        '[{"prior": "ego_mlp", "steps": 300}, {"prior": "cv_yaw_rate", "steps": 300, "warm": false}]'
+
+The VLM is untouched: the val keyframes are planned once with the run's model (`TPSDrive.plan`),
+the condition every planner call received (f_t, ego, command, segments) is recorded, and each
+variant's planner is sampled on those same conditions. A variant is a JSON object:
+- PlannerConfig fields (e.g. "prior", "world_pool") replace the run's planner config;
+- PlannerFitConfig fields (e.g. "steps", "batch_size", "seed") set the fit; defaults are the
+  demo's (batch 32, lr 1e-3, 50 warm-up steps);
+- "warm": true (default) starts from the run's SFT-phase planner weights (those that match),
+  false from the fresh initialisation.
+The planner's normaliser and prior are fitted on the run's training samples (`sft_cache`) and the
+fit trains on the run's cached decoded conditions (`planner_fit/conditions.safetensors`), as
+`tpsdrive train sft` does. Printed per row (and per baseline): ST-P3 L2 / CR averages and EPDMS
+with its sub-scores, for the plans as made ("raw") and with each pose's heading recomputed from
+the waypoints ("wp_heading", how the baselines get theirs). One JSON line per variant.
+"""
+import dataclasses
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file
+
+from tpsdrive.data.sft_dataset import SFTDataset, SFTSamples
+from tpsdrive.eval.baseline_tables import _read_split, baseline_plans
+from tpsdrive.eval.pdm.evaluate import PDMEvalConfig, references, score_scenes
+from tpsdrive.eval.pdm.export import export_scenes
+from tpsdrive.eval.planning import build_planning_npz, heading_from_waypoints
+from tpsdrive.eval.planning import score as planning_score
+from tpsdrive.eval.tpsdrive_eval import gt_reader
+from tpsdrive.planner import DiffusionPlanner
+from tpsdrive.training.planner_fit import PlannerFitConfig, fit_planner
+from tpsdrive.vlm.inference import TPSDrive, reader_of_run, run_config_of
+
+FIT_DEFAULTS = {"batch_size": 32, "lr": 1e-3, "warmup_steps": 50, "log_every": 1000, "decode_batch_size": 64}
+
+
+def record_conditions(tp: TPSDrive, reader, batch: int = 16) -> tuple[list, list]:
+    """Plan every val keyframe once; -> ([(cond, mask, kwargs) per planner call], [tokens per call])."""
+    calls, tokens = [], []
+    original = tp.model.planner.sample
+
+    def capture(cond, mask, **kw):
+        calls.append((cond.clone(), mask.clone(), {k: v.clone() if torch.is_tensor(v) else v for k, v in kw.items()}))
+        return original(cond, mask, **kw)
+
+    tp.model.planner.sample = capture
+    try:
+        for b in range(0, len(reader), batch):
+            items = [reader[i] for i in range(b, min(len(reader), b + batch))]
+            tp.plan([s for s, _ in items], future_poses=[t.future_ego_pose for _, t in items])
+            tokens.append([s.token for s, _ in items])
+    finally:
+        del tp.model.planner.sample
+    return calls, tokens
+
+
+class Scorer:
+    """ST-P3 L2 / CR and NAVSIM v2 EPDMS of plans {sample token: (8, 3) poses} on one val split."""
+
+    def __init__(self, reader) -> None:
+        gt = gt_reader(reader)
+        self.scenes = list(export_scenes(reader.dataroot, reader.split, version=reader.version, reader=gt))
+        self.refs = references(self.scenes, PDMEvalConfig(), 1)
+        self.inputs = build_planning_npz(gt, None)
+        self.order = list(gt.sample_tokens)
+
+    def one(self, plans: dict) -> dict:
+        r = score_scenes(self.scenes, plans, "v2", refs=self.refs)
+        pred = np.stack([plans[t][:6, :2] for t in self.order])
+        s = planning_score(dataclasses.replace(self.inputs, pred=pred), "stp3")
+        return {"L2": round(float(s["L2"]["avg"]), 4), "CR": round(float(s["CR"]["avg"]), 4),
+                "epdms": round(r["epdms"], 4), "sub": {k: round(v, 3) for k, v in r["subscores"].items()}}
+
+    def __call__(self, plans: dict) -> dict:
+        wp = {k: np.concatenate([v[:, :2], heading_from_waypoints(v[None, :, :2])[0][:, None]], -1)
+              for k, v in plans.items()}
+        return {"raw": self.one(plans), "wp_heading": self.one(wp)}
+
+
+def main() -> None:
+    run, dataroot, variants = Path(sys.argv[1]), sys.argv[2], json.loads(sys.argv[3])
+    tp = TPSDrive.from_pretrained(run / "model")
+    model = tp.model
+    rc = run_config_of(str(run / "model"))
+    val_reader = reader_of_run(rc, dataroot, "synthetic_val")
+    calls, tokens = record_conditions(tp, val_reader)
+    score = Scorer(val_reader)
+
+    def planner_plans(planner) -> dict:
+        return {t: p.numpy() for (cond, mask, kw), toks in zip(calls, tokens)
+                for t, p in zip(toks, planner.sample(cond, mask, **kw))}
+
+    val, train = _read_split(val_reader), _read_split(reader_of_run(rc, dataroot, "synthetic_train"))
+    for name, plans in baseline_plans(train, val).items():
+        print(json.dumps({"row": name, **score({t: plans[i] for i, t in enumerate(val["tokens"])})}), flush=True)
+    print(json.dumps({"row": "as trained", **score(planner_plans(model.planner))}), flush=True)
+    sft = load_file(str(run / "checkpoint-last/model.safetensors"))
+    sft_planner = {k[len("planner."):]: v for k, v in sft.items() if k.startswith("planner.")}
+    samples = SFTSamples.load(next((run / "sft_cache").glob("*.safetensors")))
+    base = model.planner.config
+    for variant in variants:
+        fit_kw = dict(variant)
+        planner_kw = {k: fit_kw.pop(k) for k in list(fit_kw) if k in base.__dataclass_fields__}
+        warm = fit_kw.pop("warm", True)
+        torch.manual_seed(0)
+        model.planner = DiffusionPlanner(dataclasses.replace(base, **planner_kw))
+        if warm:  # the weights whose shapes still match (a new prior's have none in the SFT checkpoint)
+            own = model.planner.state_dict()
+            model.planner.load_state_dict({k: v for k, v in sft_planner.items()
+                                           if k in own and own[k].shape == v.shape}, strict=False)
+        model.fit_planner_normalizer(torch.from_numpy(samples.trajectory), torch.from_numpy(samples.kinematics),
+                                     torch.from_numpy(samples.command), torch.from_numpy(samples.trajectory_valid))
+        cfg = PlannerFitConfig(**{**FIT_DEFAULTS, **fit_kw})
+        t0 = time.time()
+        with tempfile.TemporaryDirectory() as tmp:
+            for name in ("conditions.safetensors", "conditions.json"):
+                shutil.copy(run / "planner_fit" / name, Path(tmp) / name)
+            fit_planner(model, SFTDataset(samples, model.builder, None), cfg, tmp, progress=False, resume=False)
+        model.planner.eval().requires_grad_(False)
+        row = {"row": "refit", **variant, **score(planner_plans(model.planner)), "fit_s": round(time.time() - t0)}
+        if planner_kw.get("prior") == "ego_mlp":
+            prior = {t: p.numpy() for (_, _, kw), toks in zip(calls, tokens)
+                     for t, p in zip(toks, model.planner.prior(kw["ego"], torch.device("cpu"), kw.get("command")))}
+            row["prior_alone"] = score(prior)
+        print(json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
