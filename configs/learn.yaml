@@ -16,6 +16,10 @@
 base: demo.yaml
 data:
   n_scenes: 40
+stage1:
+  rec_cell_focus:         # L_rec weighs each cell of the ego's past footprints (~8 of 10,000 cells) 1 + 300: with
+    "hist*_ego": 300      # the plain cell mean the tokenizer dropped them (decoded empty in 70-90 % of keyframes),
+                          # and with them the no-ego variant's only view of its own motion (README, "Does it learn?")
 stage0:
   steps: 300              # the budgets runs/learn was trained with (the demo's are smaller now)
 head_finetune:
@@ -25,7 +29,7 @@ stage1_primary:
 stage1_residual:
   steps: 200
 stage2:
-  steps: 400              # the 90-minute budget for two variants (the first run's world CE flattened from ~step 450)
+  steps: 300              # the 90-minute budget for two variants (400 steps: ~2 h 10 min in all, README)
   log_every: 20
   save_every: 100
   variants: [tps_drive, tps_drive_ego]   # issue 13's Done-when compares both (TPS-Drive vs CV, TPS-Drive* vs the MLP)
@@ -46,9 +50,11 @@ stage2:
                                      # Qwen3.5's 3:1 hybrid (configs/paper.yaml)
     planner:
       prediction_type: sample
-  planner_fit:             # the demo's planner schedule, longer on 4x the data (61 epochs of 1,248 conditions)
-    steps: 1200
+  planner_fit:             # the demo's planner schedule on 512 decoded conditions (100 epochs)
+    steps: 800
     batch_size: 64
     decode_batch_size: 64
+    max_conditions: 512    # evenly spaced over the 1,248 training keyframes: their decode took 13 of the
+                           # 44 min of a variant (~0.6 s a prompt)
 stage3:
   in_demo: false          # the 90-minute budget; Stage 3 is measured by configs/ablation.yaml

@@ -251,6 +251,16 @@ def test_condition_segments_read_packed_and_decoded_layouts(cfg):
     assert model.condition_segments(decoded).tolist() == [want0, [W] * n + [S] * 4 + [A] * a]
 
 
+def test_condition_subset_spreads_evenly_over_the_split():
+    from tpsdrive.training.planner_fit import PlannerFitConfig, condition_subset
+
+    assert condition_subset(10, 0) == condition_subset(10, 10) == condition_subset(10, 99) == list(range(10))
+    assert condition_subset(10, 4) == [0, 3, 6, 9] and condition_subset(10, 1) == [0]
+    assert condition_subset(1248, 640)[-1] == 1247 and len(condition_subset(1248, 640)) == 640
+    with pytest.raises(ValueError, match="max_conditions=-1"):
+        PlannerFitConfig(max_conditions=-1)
+
+
 def test_planner_fit_on_decoded_conditions(samples, cfg, tok_dir, tmp_path, monkeypatch):
     """After the SFT steps the planner trains on cached decoded f_t: its loss falls, model/ holds the fitted
     planner, and a second call reads the cache and the finished fit instead of recomputing them."""
@@ -277,6 +287,16 @@ def test_planner_fit_on_decoded_conditions(samples, cfg, tok_dir, tmp_path, monk
         assert torch.equal(p, q), name
     cache = pf.load_file(str(tmp_path / "s2" / PLANNER_FIT_DIR / pf.CACHE_NAME))
     assert cache[pf.COND].shape[0] == 16 and cache[pf.COND].shape[1] >= cfg.stage2.model.num_cells
+    # max_conditions: only that many evenly spaced samples are decoded and cached, under their own cache key
+    from tpsdrive.data.sft_dataset import SFTDataset
+
+    sub = dataclasses.replace(fit, steps=2, max_conditions=5)
+    import copy
+
+    pf.fit_planner(copy.deepcopy(model), SFTDataset(data, model.builder), sub, tmp_path / "sub", progress=False)
+    assert pf.load_file(str(tmp_path / "sub" / pf.CACHE_NAME))[pf.COND].shape[0] == 5
+    assert json.loads((tmp_path / "sub" / "conditions.json").read_text())["key"] != json.loads(
+        (tmp_path / "s2" / PLANNER_FIT_DIR / "conditions.json").read_text())["key"]
     monkeypatch.setattr(pf, "condition_cache", lambda *a, **k: pytest.fail("the cached conditions were recomputed"))
     again = train_sft(c, data, tok_dir, tmp_path / "s2", progress=False)
     assert all(torch.equal(p, q) for p, q in zip(again.planner.parameters(), model.planner.parameters()))

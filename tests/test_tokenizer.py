@@ -231,3 +231,62 @@ def test_reconstruction_losses_and_per_cell_split():
     agent, background = split_error(err, mask)
     assert torch.allclose(agent, err[:, :2].mean()) and torch.allclose(background, err[:, 2:].mean())
     assert torch.allclose(reconstruction_loss(rec, tgt, mask.float()), agent)
+
+
+def test_channel_weights_weight_each_channels_error_and_reach_the_models_loss():
+    g = torch.Generator().manual_seed(0)
+    rec, tgt = torch.randn(2, C, 8, 8, generator=g), torch.randn(2, C, 8, 8, generator=g)
+    per_channel = (rec - tgt).pow(2).mean((0, 2, 3))  # (C,)
+    w = torch.tensor([1.0, 1.0, 1.0, 1.0, 1.0, 11.0])  # channel 5 counts 11 times: (sum_0..4 + 11 c5) / 16
+    assert torch.allclose(reconstruction_loss(rec, tgt, channel_weight=w), (per_channel[:5].sum() + 11 * per_channel[5]) / 16)
+    assert torch.allclose(reconstruction_loss(rec, tgt, channel_weight=torch.full((C,), 3.0)), reconstruction_loss(rec, tgt))
+    with pytest.raises(ValueError, match="channel_weight of shape"):
+        reconstruction_loss(rec, tgt, channel_weight=torch.ones(C - 1))
+    # the model's L_rec uses its config's weights: only channel 5 counts -> its error alone
+    torch.manual_seed(0)
+    only5 = AgentCentricTokenizer(tiny_config(channel_weights=(0, 0, 0, 0, 0, 1))).eval()
+    torch.manual_seed(0)
+    plain = AgentCentricTokenizer(tiny_config()).eval()
+    bev = bev_batch(2)
+    out5, out = only5(bev), plain(bev)
+    assert torch.allclose(out5[OUT_RECONSTRUCTION], out[OUT_RECONSTRUCTION])  # same weights, same forward
+    assert torch.allclose(out5["rec_loss"], (out5[OUT_RECONSTRUCTION][:, 5] - bev[:, 5]).pow(2).mean())
+    assert "channel_weight" not in only5.state_dict()  # from the config, so older weights files still load
+    for bad in ((1.0,) * (C - 1), (0.0,) * C, (1, 1, 1, 1, 1, -1)):
+        with pytest.raises(ValueError, match="channel_weights"):
+            tiny_config(channel_weights=bad)
+
+
+def test_stage1_rec_channel_weights_resolve_by_channel_name_into_the_tokenizer():
+    from tpsdrive.config import ConfigError, load_config
+
+    cfg = load_config("configs/demo.yaml", ["stage1.rec_channel_weights={'hist*_ego': 20, 'lane': 2}"])
+    names = cfg.bev.channel_names
+    w = dict(zip(names, cfg.tokenizer.channel_weights))
+    assert len(cfg.tokenizer.channel_weights) == len(names) == cfg.tokenizer.in_channels
+    assert w["hist1_ego"] == w["hist2_ego"] == 20 and w["lane"] == 2
+    assert {v for n, v in w.items() if n not in ("hist1_ego", "hist2_ego", "lane")} == {1.0}
+    assert load_config("configs/demo.yaml", []).tokenizer.channel_weights == ()
+    with pytest.raises(ConfigError, match="match none of the BEV channels"):
+        load_config("configs/demo.yaml", ["stage1.rec_channel_weights={'hist9_*': 5}"])
+    with pytest.raises(ConfigError, match="finite numbers >= 0"):
+        load_config("configs/demo.yaml", ["stage1.rec_channel_weights={'lane': -1}"])
+    focus = load_config("configs/demo.yaml", ["stage1.rec_cell_focus={'hist*_ego': 50}"])
+    assert {n for n, v in zip(names, focus.tokenizer.cell_focus) if v} == {"hist1_ego", "hist2_ego"}
+    assert set(focus.tokenizer.cell_focus) == {0.0, 50.0} and focus.tokenizer.channel_weights == ()
+
+
+def test_cell_focus_weights_the_cells_a_channel_marks():
+    torch.manual_seed(0)
+    focus = AgentCentricTokenizer(tiny_config(cell_focus=(0, 0, 0, 0, 0, 9))).eval()
+    bev = bev_batch(2)
+    bev[:, 5] = 0.0
+    bev[:, 5, 3:5, 7:9] = 1.0  # 4 marked cells per map
+    out = focus(bev)
+    err = (out[OUT_RECONSTRUCTION] - bev).pow(2).mean(1)  # (2, 32, 32)
+    w = torch.ones_like(err)
+    w[:, 3:5, 7:9] = 10.0  # 1 + 9
+    assert torch.allclose(out["rec_loss"], (w * err).sum() / w.sum())
+    assert not torch.allclose(out["rec_loss"], err.mean())
+    with pytest.raises(ValueError, match="cell_focus"):
+        tiny_config(cell_focus=(1.0,) * (C - 1))

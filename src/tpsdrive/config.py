@@ -10,6 +10,7 @@ resolved config (saved next to every output).
 from __future__ import annotations
 
 import dataclasses
+import fnmatch
 import math
 import types
 import typing
@@ -83,10 +84,33 @@ class Stage1Config:
 
     heatmap_weight: float = 1.0
     box_weight: float = 1.0
+    # L_rec's weight of each BEV channel, by name or fnmatch pattern (first match wins, unnamed channels 1);
+    # {} = the plain channel mean. Resolved into tokenizer.channel_weights against bev.channel_names.
+    rec_channel_weights: dict[str, float] = field(default_factory=dict)
+    # L_rec's extra per-cell weight where a channel (name / pattern, unnamed 0) is > 0.5: tokenizer.cell_focus
+    rec_cell_focus: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.heatmap_weight < 0 or self.box_weight < 0:
             raise ValueError(f"{self.heatmap_weight=} and {self.box_weight=} must be >= 0")
+        bad = {k: v for k, v in {**self.rec_channel_weights, **self.rec_cell_focus}.items()
+               if not isinstance(k, str) or isinstance(v, bool) or not isinstance(v, (int, float))
+               or not math.isfinite(v) or v < 0}
+        if bad:
+            raise ValueError(f"rec_channel_weights / rec_cell_focus {bad} must map channel names / patterns to "
+                             f"finite numbers >= 0")
+
+    def channel_weights(self, names: tuple[str, ...], field_name: str = "rec_channel_weights") -> tuple[float, ...]:
+        """Per-channel values of `names` from `field_name`'s rules (() without any rule; unnamed channels get 1
+        for rec_channel_weights, 0 for rec_cell_focus); a rule matching no channel is an error."""
+        rules = getattr(self, field_name)
+        if not rules:
+            return ()
+        unused = [p for p in rules if not any(fnmatch.fnmatchcase(n, p) for n in names)]
+        if unused:
+            raise ValueError(f"stage1.{field_name}: {unused} match none of the BEV channels {list(names)}")
+        default = 1.0 if field_name == "rec_channel_weights" else 0.0
+        return tuple(float(next((w for p, w in rules.items() if fnmatch.fnmatchcase(n, p)), default)) for n in names)
 
 
 STAGE2_VARIANTS = ("tps_drive", "tps_drive_ego")
@@ -245,6 +269,12 @@ class TPSDriveConfig:
                     raise ValueError(f"{name}.in_channels={sub.in_channels} differs from the BEV's {c} channels "
                                      f"(bev.history.enabled={self.bev.history.enabled}); leave it unset")
                 object.__setattr__(self, name, dataclasses.replace(sub, in_channels=c))
+        for rules, resolved in (("rec_channel_weights", "channel_weights"), ("rec_cell_focus", "cell_focus")):
+            values = self.stage1.channel_weights(tuple(self.bev.channel_names), rules)
+            if values and getattr(self.tokenizer, resolved) and values != getattr(self.tokenizer, resolved):
+                raise ValueError(f"tokenizer.{resolved} and stage1.{rules} disagree; set stage1's only")
+            if values:
+                object.__setattr__(self, "tokenizer", dataclasses.replace(self.tokenizer, **{resolved: values}))
 
 
 def _convert(tp, value, key: str):

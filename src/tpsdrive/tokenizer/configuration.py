@@ -51,6 +51,13 @@ class TokenizerConfig:
         distance block; 512 x 8192 fp32 = 16 MiB stays cache-friendly, measured fastest on
         CPU in benchmarks/bench_vq.py; 0 = all rows at once).
     rec_weight: lambda_r of Eq. 2 in the `loss` that `forward` returns.
+    channel_weights: () (L_rec is the plain mean over channels, the paper's) or one weight >= 0 per
+        input channel (C values, not all 0): L_rec averages the channels' squared errors with these
+        weights. `TPSDriveConfig` fills it from `stage1.rec_channel_weights` (by channel name).
+    cell_focus: () or one value >= 0 per input channel: L_rec's per-cell weight is then
+        1 + max_c cell_focus_c * [target_c > 0.5], so the cells a small but important channel marks
+        (the ego's past footprints, ~8 of 10,000 cells) count as much as the rest of the map instead
+        of vanishing in the cell mean. `TPSDriveConfig` fills it from `stage1.rec_cell_focus`.
     """
 
     in_channels: int = 22
@@ -70,9 +77,20 @@ class TokenizerConfig:
     kmeans_iters: int = 10
     search_chunk_rows: int = 512
     rec_weight: float = 1.0
+    channel_weights: tuple[float, ...] = ()
+    cell_focus: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "input_size", tuple(int(s) for s in self.input_size))  # JSON gives lists
+        object.__setattr__(self, "channel_weights", tuple(float(w) for w in self.channel_weights))
+        if self.channel_weights and (len(self.channel_weights) != self.in_channels or min(self.channel_weights) < 0
+                                     or not sum(self.channel_weights) > 0):
+            raise ValueError(f"TokenizerConfig: channel_weights={self.channel_weights} must be {self.in_channels} "
+                             f"weights >= 0 (one per input channel, not all 0), or () for the plain mean")
+        object.__setattr__(self, "cell_focus", tuple(float(w) for w in self.cell_focus))
+        if self.cell_focus and (len(self.cell_focus) != self.in_channels or min(self.cell_focus) < 0):
+            raise ValueError(f"TokenizerConfig: cell_focus={self.cell_focus} must be {self.in_channels} values >= 0 "
+                             f"(one per input channel), or () for no per-cell weights")
         if len(self.input_size) != 2 or min(self.input_size) < 1:
             raise ValueError(f"TokenizerConfig: {self.input_size=} must be (H, W) with H, W >= 1")
         d = self.downsample
@@ -112,4 +130,6 @@ class TokenizerConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["input_size"] = list(self.input_size)
+        d["channel_weights"] = list(self.channel_weights)
+        d["cell_focus"] = list(self.cell_focus)
         return d

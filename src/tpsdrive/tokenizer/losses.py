@@ -11,22 +11,35 @@ import torch
 from ..data.bev import CHANNEL_INDEX, OCCUPANCY_CHANNELS
 
 
-def squared_error_map(reconstruction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Per-cell squared error, averaged over channels: (B, C, H, W) x 2 -> (B, H, W)."""
+def squared_error_map(reconstruction: torch.Tensor, target: torch.Tensor,
+                      channel_weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Per-cell squared error, averaged over channels: (B, C, H, W) x 2 -> (B, H, W).
+
+    channel_weight: optional (C,) weights >= 0; the average is then sum_c w_c err_c / sum_c w_c
+    (None: the plain mean, the same as all-equal weights).
+    """
     if reconstruction.shape != target.shape:
         raise ValueError(f"{reconstruction.shape=} != {target.shape=}")
-    return (reconstruction - target).pow(2).mean(1)
+    sq = (reconstruction - target).pow(2)
+    if channel_weight is None:
+        return sq.mean(1)
+    if channel_weight.shape != (sq.shape[1],):
+        raise ValueError(f"channel_weight of shape {tuple(channel_weight.shape)} for {sq.shape[1]} channels")
+    w = channel_weight.to(sq.dtype)
+    return torch.einsum("bchw,c->bhw", sq, w / w.sum())
 
 
 def reconstruction_loss(reconstruction: torch.Tensor, target: torch.Tensor,
-                        weight: torch.Tensor | None = None) -> torch.Tensor:
+                        weight: torch.Tensor | None = None,
+                        channel_weight: torch.Tensor | None = None) -> torch.Tensor:
     """MSE between (B, C, H, W) maps; scalar.
 
     weight: optional per-cell weights (B, H, W) (or broadcastable to it, e.g. (B, 1, H, W)
     squeezed); the loss is then sum(w * err) / sum(w) over cells, err from `squared_error_map`.
-    Without weights this is the plain mean over every element.
+    channel_weight: optional (C,) per-channel weights of that err (`squared_error_map`).
+    Without either this is the plain mean over every element.
     """
-    err = squared_error_map(reconstruction, target)  # (B, H, W)
+    err = squared_error_map(reconstruction, target, channel_weight)  # (B, H, W)
     if weight is None:
         return err.mean()
     if weight.dim() == 4:

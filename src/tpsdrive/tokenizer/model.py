@@ -90,6 +90,11 @@ class AgentCentricTokenizer(nn.Module):
         self.encoder = Encoder(self.config)
         self.quantizer = ResidualQuantizer(self.config)
         self.decoder = Decoder(self.config)
+        # (C,) weights of L_rec's channel average, or None for the plain mean; from the config, not the weights file
+        self.register_buffer("channel_weight", torch.tensor(self.config.channel_weights) if self.config.channel_weights
+                             else None, persistent=False)
+        self.register_buffer("cell_focus", torch.tensor(self.config.cell_focus).view(1, -1, 1, 1)
+                             if self.config.cell_focus else None, persistent=False)  # (1, C, 1, 1)
         self.phase = "primary"
         self.set_phase("primary")
 
@@ -170,7 +175,10 @@ class AgentCentricTokenizer(nn.Module):
                             straight_through=self.phase == "primary", generator=generator)
         q = qo.quantized.reshape(b, h, w, d).permute(0, 3, 1, 2)  # (B, D', H', W')
         rec = self.decoder(q)  # (B, C, H, W)
-        rec_loss = reconstruction_loss(rec, bev)
+        cell_weight = None
+        if self.cell_focus is not None:  # (B, H, W): 1 + the largest focus of a channel marking the cell
+            cell_weight = 1 + (self.cell_focus * (bev > 0.5)).amax(1)
+        rec_loss = reconstruction_loss(rec, bev, weight=cell_weight, channel_weight=self.channel_weight)
         vq, commit = qo.vq_loss.sum(), qo.commit_loss.sum()
         return {
             OUT_RECONSTRUCTION: rec,

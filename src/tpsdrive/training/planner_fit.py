@@ -51,6 +51,10 @@ class PlannerFitConfig(TrainConfig):
     decode_batch_size: prompts per constrained decode while the cache is built.
     noise_samples: noisings per trajectory per step here (the planner's train_noise_samples is
         for the SFT steps, where the batch is small; here a larger batch does the same job).
+    max_conditions: 0 (every training sample) or at most this many samples, evenly spaced over the
+        split (`condition_subset`), get a cached condition and train the planner: the decoded cache
+        costs one constrained decode per sample (~0.6 s a prompt on 2 CPU cores for the learn preset),
+        the largest part of the fit.
     """
 
     steps: int = 2000
@@ -61,14 +65,25 @@ class PlannerFitConfig(TrainConfig):
     condition: str = "decoded"
     decode_batch_size: int = 16
     noise_samples: int = 1
+    max_conditions: int = 0
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.condition not in CONDITIONS:
             raise ValueError(f"planner_fit.condition={self.condition!r} must be one of {CONDITIONS}")
+        if self.max_conditions < 0:
+            raise ValueError(f"planner_fit.max_conditions={self.max_conditions} must be >= 0 (0 = every sample)")
         for name in ("decode_batch_size", "noise_samples"):
             if getattr(self, name) < 1:
                 raise ValueError(f"planner_fit.{name}={getattr(self, name)} must be >= 1")
+
+
+def condition_subset(n: int, max_conditions: int) -> list[int]:
+    """Indices of the samples that get a cached condition: all n, or `max_conditions` evenly spaced (first and
+    last included; consecutive keyframes of a scene are near-duplicates, so spacing keeps the scenes' spread)."""
+    if not max_conditions or max_conditions >= n:
+        return list(range(n))
+    return sorted({int(round(i * (n - 1) / (max_conditions - 1))) for i in range(max_conditions)}) if max_conditions > 1 else [0]
 
 
 @torch.no_grad()
@@ -154,7 +169,12 @@ def fit_planner(model, dataset, cfg: PlannerFitConfig, out: str | Path, progress
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / CACHE_NAME
-    key = json.dumps({"condition": cfg.condition, "samples": len(dataset)})
+    subset = condition_subset(len(dataset), cfg.max_conditions)
+    key = {"condition": cfg.condition, "samples": len(dataset)}
+    if len(subset) < len(dataset):
+        key["subset"] = len(subset)
+        dataset = type(dataset)(dataset.samples.subset(subset), dataset.builder, dataset.image_reader)
+    key = json.dumps(key)
     state = PartialState(cpu=not torch.cuda.is_available())
     with state.main_process_first():
         cache = None
