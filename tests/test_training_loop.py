@@ -94,5 +94,7 @@ def test_resuming_with_another_config_is_refused(tmp_path):
 
     cfg = TrainConfig(steps=2, batch_size=4)
     train(Toy(), _data(), cfg, tmp_path / "run", {"lr_of_the_stage": 1}, progress=False)
-    with pytest.raises(CheckpointMismatchError, match="trained with another config"):
+    with pytest.raises(CheckpointMismatchError, match=r"trained with another config \(lr_of_the_stage: 1 -> 2\)"):
         train(Toy(), _data(), cfg, tmp_path / "run", {"lr_of_the_stage": 2}, progress=False)
+    with pytest.raises(CheckpointMismatchError, match=r"lr_of_the_stage: 1 -> 2; model: absent -> \{\"new_key\": \[0\]\}"):
+        train(Toy(), _data(), cfg, tmp_path / "run", {"lr_of_the_stage": 2, "model": {"new_key": [0]}}, progress=False)

@@ -409,6 +409,44 @@ def test_persistence_prior_biases_the_world_steps_only_and_matches_a_full_forwar
     torch.testing.assert_close(lp[m], out.logprobs[m], atol=1e-4, rtol=1e-4)
 
 
+def test_shifted_persistence_prior_copies_the_row_ahead_and_matches_a_full_forward(bb):
+    """ShiftedPersistencePrior in the decoder: a huge beta on shift 1 copies the map one row down (row 0, whose
+    source is off the map, gets no bias), and the gated prior's log-probs equal a full forward's."""
+    from tpsdrive.vlm.persistence_prior import ShiftedPersistencePrior, current_codes
+
+    batch = map_prompts(bb, texts=TEXTS)
+    cur = current_codes(batch["input_ids"], bb.vocab, N)  # (B, 16), a 4 x 4 map
+    prior = ShiftedPersistencePrior((4, 4), (1,))
+    with torch.no_grad():
+        prior.beta.fill_(1e4)
+    out = generate(ConstrainedDecoder(bb, N, persistence=prior), batch, greedy=True, max_scene_tokens=120)
+    assert torch.equal(out.world_codes[:, 4:], cur[:, :12])  # cell (r, c) <- (r - 1, c)
+    plain = generate(ConstrainedDecoder(bb, N), batch, greedy=True, max_scene_tokens=120)
+    assert torch.equal(out.world_codes[:, :4], plain.world_codes[:, :4])  # no source: the plain decode's codes
+    gated = ShiftedPersistencePrior((4, 4), (0, 2), hidden_size=bb.hidden_size)
+    with torch.no_grad():
+        gated.beta.copy_(torch.tensor([1.5, 2.5]))
+        gated.gate.weight.normal_(0, 0.3, generator=torch.Generator().manual_seed(0))
+    dec = ConstrainedDecoder(bb, N, persistence=gated)
+    out = generate(dec, batch, greedy=False, temperature=0.7, top_p=0.95, max_scene_tokens=200,
+                   generator=torch.Generator().manual_seed(3))
+    assert len(set(out.scene_lengths.tolist())) > 1  # both decode paths
+    with torch.no_grad():
+        full = bb(input_ids=out.sequences, attention_mask=out.attention_mask, pixel_values=batch["pixel_values"],
+                  image_grid_thw=batch["image_grid_thw"])
+        t, g = out.prompt_length, out.generated.shape[1]
+        logits = full.logits[:, t - 1: t - 1 + g].clone()  # (B, g, V)
+        states = full.hidden_states[:, t - 1: t - 1 + g]
+        src, ok = gated.sources(cur)
+        for i in range(logits.shape[0]):
+            w = torch.arange(int(out.scene_lengths[i]) + 2, int(out.scene_lengths[i]) + 2 + N)
+            logits[i, w] = gated.add(logits[i, w], bb.vocab.bev_start + src[i], ok[i], states[i, w].float())
+    lp = masked_logprobs(logits, dec.allowed_masks(out, full_vocab=True), temperature=0.7)
+    lp = lp.gather(2, out.generated[..., None])[..., 0]
+    m = out.generated_mask
+    torch.testing.assert_close(lp[m], out.logprobs[m], atol=1e-4, rtol=1e-4)
+
+
 def test_current_codes_reads_the_prompt_map_and_names_what_is_missing(bb):
     from tpsdrive.vlm.persistence_prior import current_codes
 

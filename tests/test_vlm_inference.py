@@ -153,6 +153,40 @@ def test_a_finetuned_head_is_used_and_the_frozen_one_reported_beside_it(run_dir,
     assert row["nds"] == pytest.approx(row["nds_frozen_head"])  # the same weights score the same
 
 
+def test_compensated_persistence_moves_the_current_codes_back_by_the_ego_motion(planner, reader, tmp_path, monkeypatch):
+    """persistence_row(compensate=True): B_t's codes shifted back by round(v_x dt / token size) rows (`shift_rows`)."""
+    import tpsdrive.eval.tpsdrive_eval as te
+
+    codes = np.arange(2 * 4 * 3).reshape(2, 4, 3)  # (L, H', W')
+    moved = te.shift_rows(codes, 1)
+    assert (moved[:, 1:] == codes[:, :3]).all() and (moved[:, 0] == codes[:, 0]).all()
+    assert (te.shift_rows(codes, 0) == codes).all() and (te.shift_rows(codes, 9) == codes).all()
+    with pytest.raises(ValueError, match="rows=-1"):
+        te.shift_rows(codes, -1)
+    seen = {}
+
+    def capture(planner_, reader_, codes_by_future, poses, out_dir, prefix=""):
+        seen[prefix] = dict(codes_by_future)
+        return {"nds": 0.0, "map": 0.0, "n_forecast": len(codes_by_future)}
+
+    monkeypatch.setattr(te, "_detection_rows", capture)
+    monkeypatch.setattr(te, "KEYFRAME_DT_S", 8.0)  # the fixture's ego covers < half a token in 0.5 s: stretch dt
+    te.persistence_row(planner, reader, tmp_path / "p", max_samples=4)
+    te.persistence_row(planner, reader, tmp_path / "c", max_samples=4, compensate=True)
+    grid = reader.bev_source.grid
+    shifted = 0
+    for i in range(4):
+        sample, target = reader[i]
+        if target.future_token is None:
+            continue
+        same = seen["persistence_"][target.future_token]
+        rows = round(max(float(sample.kinematics.velocity[0]), 0.0) * reader.delta_keyframes * 8.0
+                     / (grid.resolution_m * grid.shape[0] / same.shape[-2]))
+        assert (seen["persistence_compensated_"][target.future_token] == te.shift_rows(same, rows)).all()
+        shifted += rows > 0
+    assert shifted, "no keyframe of the fixture moved a token: the test checks nothing"
+
+
 def test_oracle_row_scores_the_codes_of_the_true_future_map(planner, reader, tmp_path, monkeypatch):
     """oracle_row's codes for keyframe t's future are the codes of B_{t+dt} itself: what persistence gives t+dt."""
     import tpsdrive.eval.tpsdrive_eval as te

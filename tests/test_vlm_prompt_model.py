@@ -502,6 +502,69 @@ def test_planner_reads_the_command_each_prompt_states():
         model({k: v for k, v in batch.items() if k != COMMAND}, noise=noise, timesteps=steps)
 
 
+def test_shifted_persistence_prior_sources_fit_gate_and_round_trip(base_model, tmp_path):
+    """persistence_shifts / persistence_gate: cell (r, c) copies the current codes of (r - s, c); beta_s starts
+    from each shift's rate; the gate makes the bias depend on the state; shifts (0,) is the same-cell prior;
+    L_world trains beta and the gate; save / load keeps both."""
+    from tpsdrive.vlm.persistence_prior import PersistencePrior, ShiftedPersistencePrior, current_codes
+
+    prior = ShiftedPersistencePrior((4, 4), (0, 1))
+    cur = torch.arange(16)[None]  # (1, 16)
+    src, ok = prior.sources(cur)
+    assert torch.equal(src[0, :, 0], cur[0]) and bool(ok[0, :, 0].all())
+    assert torch.equal(src[0, 4:, 1], cur[0, :12]) and not bool(ok[0, :4, 1].any()) and bool(ok[0, 4:, 1].all())
+    future = torch.cat([torch.full((1, 4), 99), cur[:, :12]], 1).repeat(5, 1)  # the map moved one row down
+    beta = prior.fit(cur.repeat(5, 1), future, K)
+    assert float(beta[1]) == pytest.approx(math.log(0.999 / 0.001) + math.log(K - 1), rel=1e-6)  # p_1 = 1 (clamped)
+    assert float(beta[0]) == pytest.approx(math.log(0.001 / 0.999) + math.log(K - 1), rel=1e-6)  # p_0 = 0
+    same = ShiftedPersistencePrior((4, 4), (0,))
+    logits = torch.randn(2, 16, K, generator=torch.Generator().manual_seed(1))
+    codes = torch.randint(0, K, (2, 16), generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        same.beta.fill_(2.0)
+    base = PersistencePrior(2.0)
+    torch.testing.assert_close(same.add(logits, *same.sources(codes)), base.add(logits, *base.sources(codes)))
+    with pytest.raises(ValueError, match="distinct rows"):
+        ShiftedPersistencePrior((4, 4), (0, 4))
+
+    plain = fit(fresh(base_model))
+    cfg = dataclasses.replace(plain.config, persistence_prior=True, persistence_shifts=(0, 1), persistence_gate=True)
+    model = TPSDriveModel(cfg, backbone=plain.backbone, planner=plain.planner)
+    assert isinstance(model.persistence, ShiftedPersistencePrior) and model.persistence.gate is not None
+    model.residual_heads.load_state_dict(plain.residual_heads.state_dict())
+    batch, _ = make_batch(model, seed=8)
+    h = torch.randn(4, N, SMALL.hidden_size, generator=torch.Generator().manual_seed(0))
+    vocab = model.backbone.vocab
+    cur = current_codes(batch[INPUT_IDS], vocab, N)
+    with torch.no_grad():
+        model.persistence.beta.copy_(torch.tensor([1.0, 2.0]))
+        bias = model.world_code_logits(h, batch[INPUT_IDS]) - plain.world_code_logits(h, batch[INPUT_IDS])
+    want = 1.0 * F.one_hot(cur, K).float()
+    want[:, 4:] = torch.maximum(want[:, 4:], 2.0 * F.one_hot(cur[:, :12], K).float())  # agreeing sources: the max
+    torch.testing.assert_close(bias, want)  # the zero-initialised gate adds nothing yet
+    pair = ShiftedPersistencePrior((2, 1), (0, 1))
+    with torch.no_grad():
+        pair.beta.copy_(torch.tensor([1.0, 3.0]))
+    agree = pair.add(torch.zeros(1, 2, 4), *pair.sources(torch.tensor([[2, 2]])))  # cell 1: both sources hold 2
+    assert agree[0, 1].tolist() == [0.0, 0.0, 3.0, 0.0] and agree[0, 0].tolist() == [0.0, 0.0, 1.0, 0.0]
+    with torch.no_grad():
+        model.persistence.gate.weight.normal_(0, 0.1, generator=torch.Generator().manual_seed(3))
+        gated = model.world_code_logits(h, batch[INPUT_IDS]) - plain.world_code_logits(h, batch[INPUT_IDS])
+    assert not torch.allclose(gated, want)
+    model.train()
+    batch["current_residual_codes"] = torch.zeros(4, LEVELS, N, dtype=torch.long)
+    model(batch, noise=torch.zeros(4, HORIZON, 4), timesteps=torch.full((4,), 3))[OUT_L_WORLD].backward()
+    assert float(model.persistence.beta.grad.abs().min()) > 0 and float(model.persistence.gate.weight.grad.abs().max()) > 0
+    model.save_pretrained(tmp_path / "m")
+    again = TPSDriveModel.from_pretrained(tmp_path / "m")
+    assert torch.equal(again.persistence.beta, model.persistence.beta.detach())
+    assert torch.equal(again.persistence.gate.weight, model.persistence.gate.weight.detach())
+    for bad, match in (({"persistence_shifts": (0, 1)}, "need persistence_prior"),
+                       ({"persistence_prior": True, "persistence_shifts": (0, 0)}, "distinct rows")):
+        with pytest.raises(ValueError, match=match):
+            dataclasses.replace(plain.config, **bad)
+
+
 @pytest.mark.parametrize("primary_logits", ["spatial", "full"])
 def test_persistence_prior_adds_beta_at_the_current_codes_trains_and_round_trips(base_model, primary_logits, tmp_path):
     """persistence_prior: the world logits equal the plain model's plus beta at each cell's current code

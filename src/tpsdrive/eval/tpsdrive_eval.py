@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..constants import NUSCENES_FUTURE_STEPS
+from ..constants import KEYFRAME_DT_S, NUSCENES_FUTURE_STEPS
 from .detection import evaluate_tokens
 from .pdm.evaluate import SCORE_NAME, PDMEvalConfig, references, score_scenes
 from .pdm.export import export_scenes, missing_world_states
@@ -210,12 +210,30 @@ def evaluate_tpsdrive(planner, reader, out_dir: str | Path, max_samples: int | N
     return row
 
 
+def shift_rows(codes: np.ndarray, rows: int) -> np.ndarray:
+    """(..., H', W') token codes of B_t -> the same map moved `rows` rows back (towards the bottom edge): cell
+    (r, c) gets the code of (r - rows, c), what a static world looks like after the ego drove `rows` tokens
+    forward (row 0 is the front edge). The first `rows` rows, whose source is off the map, keep their own codes."""
+    rows = int(rows)
+    if rows < 0:
+        raise ValueError(f"shift_rows: rows={rows} must be >= 0 (the ego drives forward)")
+    out = codes.copy()
+    if 0 < rows < codes.shape[-2]:
+        out[..., rows:, :] = codes[..., :-rows, :]
+    return out
+
+
 def persistence_row(planner, reader, out_dir: str | Path, max_samples: int | None = None,
-                    batch_size: int = 16, oracle: bool = False) -> dict:
+                    batch_size: int = 16, oracle: bool = False, compensate: bool = False) -> dict:
     """The forecasting persistence baseline: the codes of B_t stand in for B_{t+dt}; decoded and detected alike.
 
     oracle: use the codes of the true B_{t+dt} instead (`oracle_row`).
+    compensate: ego-motion-compensated persistence: B_t's codes moved back by the rows the ego covers in dt
+    at its current forward speed (`shift_rows`, round(max(v_x, 0) * dt / token size); constant velocity from
+    the kinematics at t, so a baseline WITH ego status).
     """
+    if oracle and compensate:
+        raise ValueError("persistence_row: oracle and compensate exclude each other")
     t0 = time.perf_counter()
     index = {tok: i for i, tok in enumerate(reader.sample_tokens)}
     out_dir = Path(out_dir)
@@ -230,9 +248,15 @@ def persistence_row(planner, reader, out_dir: str | Path, max_samples: int | Non
         bevs = [reader[index[t.future_token]][0].bev for _, t in keep] if oracle else [s.bev for s, _ in keep]
         codes = planner.encode(bevs).numpy()  # (b, L, H', W')
         for (s, t), c in zip(keep, codes):
+            if compensate:
+                grid = reader.bev_source.grid
+                token_m = grid.resolution_m * grid.shape[0] / c.shape[-2]
+                dt = reader.delta_keyframes * KEYFRAME_DT_S
+                c = shift_rows(c, round(max(float(s.kinematics.velocity[0]), 0.0) * dt / token_m))
             codes_by_future[t.future_token] = c
             poses[t.future_token] = t.future_ego_pose
-    row = _detection_rows(planner, reader, codes_by_future, poses, out_dir, prefix="oracle_" if oracle else "persistence_")
+    prefix = "oracle_" if oracle else "persistence_compensated_" if compensate else "persistence_"
+    row = _detection_rows(planner, reader, codes_by_future, poses, out_dir, prefix=prefix)
     row["head"] = planner.head_kind
     row["runtime_s"] = time.perf_counter() - t0
     return row

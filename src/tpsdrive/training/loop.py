@@ -141,6 +141,22 @@ def _lr_factor(step: int, cfg: TrainConfig) -> float:
     return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * progress))
 
 
+_ABSENT = object()
+
+
+def config_diff(saved, now, prefix: str = "") -> list[str]:
+    """Dotted keys where two JSON configs differ, each as 'key: saved -> now' ('absent' for a missing key)."""
+    if isinstance(saved, dict) and isinstance(now, dict):
+        out = []
+        for k in sorted(set(saved) | set(now), key=str):
+            out += config_diff(saved.get(k, _ABSENT), now.get(k, _ABSENT), f"{prefix}.{k}" if prefix else str(k))
+        return out
+    if saved == now:
+        return []
+    show = lambda v: "absent" if v is _ABSENT else json.dumps(v)[:60]  # noqa: E731
+    return [f"{prefix or '<root>'}: {show(saved)} -> {show(now)}"]
+
+
 def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run_config: dict,
           collate: Callable | None = None, resume: bool = True, progress: bool = True,
           on_save: Callable[[Path], None] | None = None, stop_at: int | None = None,
@@ -172,9 +188,12 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
     start, logs = 0, []
     if resume and last.is_dir():
         model_state, opt_state, state, saved_config = load_checkpoint(last)
-        if saved_config != json.loads(json.dumps(run_config)):
-            raise CheckpointMismatchError(f"{last} was trained with another config; use a new output "
-                                          "directory or restart (--restart) to train from scratch")
+        now = json.loads(json.dumps(run_config))
+        if saved_config != now:
+            diff = config_diff(saved_config, now)
+            more = f" (+{len(diff) - 4} more)" if len(diff) > 4 else ""
+            raise CheckpointMismatchError(f"{last} was trained with another config ({'; '.join(diff[:4])}{more}); use a "
+                                          "new output directory or restart (--restart) to train from scratch")
         module.load_state_dict(model_state)
         if opt_state is not None:
             optimizer.load_state_dict(opt_state)

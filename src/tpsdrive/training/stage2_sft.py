@@ -72,6 +72,9 @@ def check_code_sizes(model_cfg: WorldModelConfig, tokenizer: AgentCentricTokeniz
         fix = " ".join(f"stage2.model.{k}={v}" for k, v in bad.items())
         raise ConfigError(f"stage2.model disagrees with the tokenizer ({h} x {w} cells, K_1={t.codebook_size}, "
                           f"L={levels}): set {fix}")
+    if h != w and (model_cfg.persistence_shifts != (0,) or model_cfg.persistence_gate):
+        raise ConfigError(f"stage2.model.persistence_shifts / persistence_gate read the map as a square grid; the "
+                          f"tokenizer's is {h} x {w}: set persistence_shifts=[0] and persistence_gate=false")
 
 
 def freeze_unfed_parts(model: TPSDriveModel) -> list[str]:

@@ -100,9 +100,15 @@ class PromptDataset(torch.utils.data.Dataset):
 
 
 def frozen_in_stage3(model: TPSDriveModel) -> list[str]:
-    """Freeze what Stage 3 does not train (the residual heads); returns their names."""
-    names = [f"residual_heads.{n}" for n, p in model.residual_heads.named_parameters() if p.requires_grad]
-    model.residual_heads.requires_grad_(False)
+    """Freeze what Stage 3 does not train (the residual heads, and the persistence priors: they shape the
+    forecast's distribution, but pi_ref -- `SnapshotReference` -- snapshots the backbone only, so a prior
+    trained here would move pi and pi_ref together and escape the KL term); returns their names."""
+    parts = {"residual_heads": model.residual_heads, "persistence": model.persistence,
+             "residual_persistence": model.residual_persistence}
+    names = [f"{k}.{n}" for k, m in parts.items() if m is not None for n, p in m.named_parameters() if p.requires_grad]
+    for m in parts.values():
+        if m is not None:
+            m.requires_grad_(False)
     return names
 
 

@@ -738,13 +738,16 @@ class ConstrainedDecoder:
             bev_rows = head_rows[tb.bev_col0: tb.bev_col0 + self.vocab.num_codes]  # (K, D)
             prior = self.persistence
             # the persistence prior: the current code of each cell, read from the prompt
-            cur = None if prior is None else current_codes(ids, self.vocab, n)  # (B, N)
+            # (B, N, S) the current code(s) each cell's prior copies, (B, N, S) whether on the map
+            src, src_ok = (None, None) if prior is None else prior.sources(current_codes(ids, self.vocab, n))
 
             def current_code(step: int) -> tuple[torch.Tensor, torch.Tensor]:
-                """(B,) current code of the cell each row decodes at `step`, (B,) bool inside <world>."""
+                """(B, S) source codes of the cell each row decodes at `step`, (B, S) bool: on the map and the
+                row inside <world>."""
                 j = step - close_step - 2  # z_1 is chosen two steps after </scene>
                 inside = (close_step >= 0) & (j >= 0) & (j < n)
-                return cur.gather(1, j.clamp(0, n - 1)[:, None])[:, 0], inside
+                at = j.clamp(0, n - 1)[:, None, None].expand(-1, 1, src.shape[-1])
+                return src.gather(1, at)[:, 0], src_ok.gather(1, at)[:, 0] & inside[:, None]
 
             s = 0
             while s < end:
@@ -757,7 +760,7 @@ class ConstrainedDecoder:
                     # fast path: all rows decode world codes, the mask is the <bev_*> range itself
                     logits = h.float() @ bev_rows.T  # (B, K)
                     if prior is not None:
-                        logits = prior(logits, current_code(s)[0])
+                        logits = prior.add(logits, *current_code(s), hidden=h.float())
                     logp = torch.log_softmax(logits / temperature, -1)  # (B, K)
                     tok = (logp.argmax(-1) if cfg.greedy else _sample(logp, cfg.top_p, generator))
                     logprobs[:, s] = logp.gather(1, tok[:, None])[:, 0]
@@ -772,8 +775,8 @@ class ConstrainedDecoder:
                                           scene_allowed)
                     logits = h.float() @ head_rows.T  # (B, |U|)
                     if prior is not None:
-                        code, inside = current_code(s)
-                        logits = prior(logits, code + tb.bev_col0, inside)
+                        code, ok = current_code(s)
+                        logits = prior.add(logits, code + tb.bev_col0, ok, hidden=h.float())
                     logp = masked_logprobs(logits, allowed, temperature)  # (B, |U|)
                     tok = logp.argmax(-1) if cfg.greedy else _sample(logp, cfg.top_p, generator)
                     logprobs[:, s] = logp.gather(1, tok[:, None])[:, 0]

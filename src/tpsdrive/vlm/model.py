@@ -82,7 +82,7 @@ from ..planner import OUT_LOSS as PLANNER_LOSS
 from ..planner import SEGMENT_ACTION, SEGMENT_SCENE, SEGMENT_WORLD, DiffusionPlanner, PlannerConfig
 from .backbone import Backbone, _effective_weight, build_backbone
 from .configuration import VLMConfig
-from .persistence_prior import PersistencePrior, current_codes
+from .persistence_prior import PersistencePrior, ShiftedPersistencePrior, current_codes
 from .prompt import (
     ATTENTION_MASK,
     COMMAND,
@@ -168,6 +168,11 @@ class WorldModelConfig:
         the decoder and Stage 3 alike; the residual heads get one beta_l per level at each
         cell's current level-l code (batch CURRENT_RESIDUAL_CODES). Saved as
         persistence_prior.safetensors.
+    persistence_shifts: the row shifts whose current codes the primary level's prior copies
+        (ShiftedPersistencePrior: ego-motion compensation without the ego speed; a square map).
+        (0,) = the same cell only (PersistencePrior).
+    persistence_gate: each shift's weight also depends on the state predicting the code (a linear
+        map, zero-initialised), so the model picks the shift per sample.
     scheduled_sampling: p in [0, 1), the probability that a world input token is the model's
         own teacher-forced argmax instead of the true code during training (module docstring);
         0 = plain teacher forcing.
@@ -194,6 +199,8 @@ class WorldModelConfig:
     planner_command: bool = True
     planner_memory_layout: bool = True
     persistence_prior: bool = False
+    persistence_shifts: tuple[int, ...] = (0,)
+    persistence_gate: bool = False
     scheduled_sampling: float = 0.0
     seed: int = 0
 
@@ -208,6 +215,17 @@ class WorldModelConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"WorldModelConfig: {name}={v} must be a finite number >= 0")
+        object.__setattr__(self, "persistence_shifts", tuple(int(x) for x in self.persistence_shifts))
+        if (self.persistence_shifts != (0,) or self.persistence_gate) and not self.persistence_prior:
+            raise ValueError(f"WorldModelConfig: persistence_shifts={self.persistence_shifts} / persistence_gate="
+                             f"{self.persistence_gate} need persistence_prior: true")
+        side = math.isqrt(self.num_cells)
+        if (self.persistence_shifts != (0,) or self.persistence_gate) and side * side != self.num_cells:
+            raise ValueError(f"WorldModelConfig: persistence_shifts need a square map, num_cells={self.num_cells}")
+        if not self.persistence_shifts or len(set(self.persistence_shifts)) != len(self.persistence_shifts) or (
+                min(self.persistence_shifts) < 0 or max(self.persistence_shifts) >= max(side, 1)):
+            raise ValueError(f"WorldModelConfig: persistence_shifts={self.persistence_shifts} must be distinct rows "
+                             f"in [0, {side})")
         if not (0.0 <= self.scheduled_sampling < 1.0):
             raise ValueError(f"WorldModelConfig: scheduled_sampling={self.scheduled_sampling} must be in [0, 1)")
         if self.primary_logits not in PRIMARY_LOGITS:
@@ -304,7 +322,11 @@ class TPSDriveModel(nn.Module):
         if planner.config != cfg.planner:
             raise ValueError(f"TPSDriveModel: planner config {planner.config} != config.planner {cfg.planner}")
         self.planner = planner
-        self.persistence = PersistencePrior() if cfg.persistence_prior else None
+        self.persistence = None
+        if cfg.persistence_prior:  # (the gate is zero-initialised: no draw from the global RNG)
+            self.persistence = PersistencePrior() if cfg.persistence_shifts == (0,) and not cfg.persistence_gate else (
+                ShiftedPersistencePrior((math.isqrt(cfg.num_cells),) * 2, cfg.persistence_shifts,
+                                        d if cfg.persistence_gate else 0))
         self.residual_persistence = (PersistencePrior(levels=cfg.num_residual_levels)
                                      if cfg.persistence_prior and cfg.num_residual_levels else None)
         self.builder = SequenceBuilder.from_backbone(self.backbone, cfg.prompt, cfg.num_cells)
@@ -454,8 +476,8 @@ class TPSDriveModel(nn.Module):
         logits = h_pred @ (head if full_vocab else head[vocab.bev_start:vocab.bev_end]).to(h_pred.dtype).t()
         if self.persistence is None:
             return logits
-        cur = current_codes(input_ids, vocab, h_pred.shape[1])  # (B, N)
-        return self.persistence(logits, cur + vocab.bev_start if full_vocab else cur)
+        src, ok = self.persistence.sources(current_codes(input_ids, vocab, h_pred.shape[1]))  # (B, N, S) x 2
+        return self.persistence.add(logits, src + vocab.bev_start if full_vocab else src, ok, hidden=h_pred)
 
     @torch.no_grad()
     def feed_own_predictions(self, batch: dict[str, torch.Tensor], prob: float,
@@ -581,7 +603,8 @@ class TPSDriveModel(nn.Module):
                   str(tmp / HEADS_NAME))
         self.planner.save_pretrained(tmp / "planner")
         if self.persistence is not None:
-            tensors = {"beta": self.persistence.beta.detach().cpu().reshape(1)}
+            tensors = {f"primary_{k}" if k != "beta" else k: v.detach().cpu().reshape(-1 if k == "beta" else v.shape)
+                       .contiguous() for k, v in self.persistence.state_dict().items()}
             if self.residual_persistence is not None:
                 tensors["residual_beta"] = self.residual_persistence.beta.detach().cpu().contiguous()
             save_file(tensors, str(tmp / PRIOR_NAME))
@@ -616,7 +639,9 @@ class TPSDriveModel(nn.Module):
                 raise FileNotFoundError(f"{directory}: config.persistence_prior={cfg.persistence_prior} but no {PRIOR_NAME}")
             saved = load_file(str(directory / PRIOR_NAME))
             with torch.no_grad():
-                model.persistence.beta.copy_(saved["beta"].reshape(()))
+                model.persistence.beta.copy_(saved["beta"].reshape(model.persistence.beta.shape))
+                if getattr(model.persistence, "gate", None) is not None:
+                    model.persistence.gate.load_state_dict({k: saved[f"primary_gate.{k}"] for k in ("weight", "bias")})
                 if model.residual_persistence is not None:
                     model.residual_persistence.beta.copy_(saved["residual_beta"])
         if trainable:
