@@ -38,3 +38,9 @@ def test_quick_demo_writes_the_report_and_every_metrics_row(tmp_path):
     assert set(json.loads((out / "metrics.json").read_text())["runtime_s"]) >= {
         "stage2_sft_tps_drive", "stage3_grpo_tps_drive", "evaluation_tps_drive_stage3"}
     assert rows["expert"]["stp3"]["L2"]["avg"] == 0.0
+
+
+def test_report_cells_show_a_dash_for_a_metric_the_run_could_not_give():
+    from tpsdrive.demo import _num
+
+    assert _num(None) == "—" and _num(0.123456) == "0.1235" and _num(2.0, "{:.2f}") == "2.00"

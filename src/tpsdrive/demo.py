@@ -139,6 +139,11 @@ def _stages(cfg: TPSDriveConfig, dataroot: Path, out: Path) -> list[str]:
     return lines
 
 
+def _num(value, fmt: str = "{:.4f}") -> str:
+    """A report cell: the number, or '—' for a metric the run could not give (None)."""
+    return "—" if value is None else fmt.format(value)
+
+
 HEAD_DIR = "stage1_head"  # the head fine-tuned on decoded features
 STAGE2_DIRS = {"tps_drive": "stage2", "tps_drive_ego": "stage2_ego"}
 STAGE3_DIRS = {"tps_drive": "stage3", "tps_drive_ego": "stage3_ego"}
@@ -226,11 +231,11 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
                ("EPDMS", "epdms", "{:.3f}"), ("future NDS", "nds", "{:.4f}")]
 
     def value(r: dict, key) -> float:
-        return r[key[0]][key[1]]["avg"] if isinstance(key, tuple) else r[key]
+        return r[key[0]][key[1]]["avg"] if isinstance(key, tuple) else r.get(key)
 
     stage3_lines = [f"Stage 2 vs Stage 3 ({names[k2]}):", "",
                     "| metric | Stage 2 | Stage 3 |", "|---|---|---|",
-                    *[f"| {label} | {fmt.format(value(results[k2], key))} | {fmt.format(value(results[k3], key))} |"
+                    *[f"| {label} | {_num(value(results[k2], key), fmt)} | {_num(value(results[k3], key), fmt)} |"
                       for label, key, fmt in compare], ""] if k3 in results else []
 
     return ["## Stage 2, Stage 3 and the evaluation", "",
@@ -245,8 +250,8 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
             "Future-frame detection (t+Δt, devkit; head fine-tuned on decoded features, the frozen Stage-0 head "
             "beside it):", "",
             "| forecast | NDS | mAP | NDS (frozen head) | mAP (frozen head) |", "|---|---|---|---|---|",
-            *[f"| {n} | {r['nds']:.4f} | {r['map']:.4f} | {r.get('nds_frozen_head', r['nds']):.4f} | "
-              f"{r.get('map_frozen_head', r['map']):.4f} |" for n, r in forecasts],
+            *[f"| {n} | {_num(r.get('nds'))} | {_num(r.get('map'))} | {_num(r.get('nds_frozen_head', r.get('nds')))} | "
+              f"{_num(r.get('map_frozen_head', r.get('map')))} |" for n, r in forecasts],
             "",
             "NAVSIM v1:", "", pdm_table([{"name": n, "result": v1} for n, v1, _ in pdm_rows], "v1"),
             "NAVSIM v2:", "", pdm_table([{"name": n, "result": v2} for n, _, v2 in pdm_rows], "v2"),
