@@ -3,23 +3,22 @@
 # The demo scaled up until TPS-Drive learns on a CPU (issue 13: does the method beat its baselines on
 # its own world?): four times the world (40 scenes: ~1,250 training keyframes, 8 val scenes), both
 # variants (TPS-Drive, compared with constant velocity; TPS-Drive*, compared with the ego-status MLP),
-# 400 SFT steps each, no Stage 3 (Table 4 measures it: configs/ablation.yaml). It inherits the demo's
+# 300 SFT steps each, no Stage 3 (Table 4 measures it: configs/ablation.yaml). It inherits the demo's
 # temporal BEV, present-only s_t and planner (cell-aware memory with a 5 x 5 world patchify, the
-# command token, clean-trajectory target, TPS-Drive*'s learned ego-status prior, the planner fitted on
-# cached decoded conditions; here 1,200 steps of 64) and adds, against what the first runs of this
+# command token, clean-trajectory target, TPS-Drive*'s CV + yaw-rate prior, the planner fitted on
+# cached decoded conditions; here 800 steps of 64 on 512 of them) and adds, against what the first runs of this
 # preset diagnosed (README, "Does it learn?"): the persistence prior on every code level, scheduled
 # sampling at p = 0.5 (half the world inputs are the model's own teacher-forced argmax: its
 # free-running greedy decode had collapsed onto ~40 frequent codes), the decoder layers trained in
 # full (language_model: full; with LoRA on the random frozen base the model forecast from the previous
 # forecast cells and hardly from the current map), and full attention in all four layers (below).
-# Budget: at most 90 minutes on 2 cores from an empty run directory (README, measured).
+# Budget: at most 90 minutes on 2 cores from an empty run directory (README: 89.5 min measured with the world
+# and Stage 0 reused and a job beside it; ~85 min estimated fresh).
 base: demo.yaml
 data:
   n_scenes: 40
-stage1:
-  rec_cell_focus:         # L_rec weighs each cell of the ego's past footprints (~8 of 10,000 cells) 1 + 300: with
-    "hist*_ego": 300      # the plain cell mean the tokenizer dropped them (decoded empty in 70-90 % of keyframes),
-                          # and with them the no-ego variant's only view of its own motion (README, "Does it learn?")
+# (stage1.rec_cell_focus: {"hist*_ego": 300}, weighting the ego's past footprints in L_rec, was measured and dropped:
+#  it did not bring the no-ego variant near constant velocity and cost the tokenizer's detection quality, README)
 stage0:
   steps: 300              # the budgets runs/learn was trained with (the demo's are smaller now)
 head_finetune:
