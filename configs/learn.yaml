@@ -17,6 +17,15 @@
 base: demo.yaml
 data:
   n_scenes: 40
+bev:
+  history:
+    ego_motion: true        # + per offset the ego's mean (vx, vy, yaw rate) over [t - h, t] from the poses as constant
+                            # planes: the CAN-bus signal BEVFormer adds to every BEV query, how a planner "without ego
+                            # status" knows its speed (a probe of the primary codes: speed RMSE 1.87 -> 0.88 m/s with
+                            # the planes and their L_rec weight below; README, "Does it learn?")
+stage1:
+  rec_channel_weights: {"hist*_ego_v?": 5, "hist*_ego_yaw_rate": 5}   # the planes carry one scalar per map: unweighted
+                            # (1 of 50 channels each) the codes kept less of it (probe 1.14 m/s; weight 20: 0.99)
 # (stage1.rec_cell_focus: {"hist*_ego": 300}, weighting the ego's past footprints in L_rec, was measured and dropped:
 #  it did not bring the no-ego variant near constant velocity and cost the tokenizer's detection quality, README)
 stage0:
@@ -35,6 +44,10 @@ stage2:
   model:
     persistence_prior: true   # the forecast copies the present by default (issue 13's forecast lever; the demo
                               # measured NDS 0 -> 0.138, above persistence's 0.134, and a weaker planner: README)
+    persistence_shifts: [0, 1, 2]   # ... from the same cell or 1 / 2 rows ahead (ego-motion compensation: one token is
+    persistence_gate: true          # 4.1 m, the ego drives 0-1.8 tokens in 0.5 s), each copy's weight gated on the state:
+                              # on world seed 0 B_t's codes shifted by the ego's CV motion score NDS 0.193 against
+                              # persistence's 0.137 (ceiling 0.240; measured on synthetic_val, README)
     scheduled_sampling: 0.5
     vlm:
       language_model: full    # tiny random backbones only (LoRA adapts a pretrained base; this one is random)

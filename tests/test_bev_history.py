@@ -25,6 +25,7 @@ from tpsdrive.data.bev import (
     RasterBEVSource,
     TemporalBEVSource,
     ego_footprint_raster,
+    ego_motion_planes,
     warp_to_current,
 )
 from tpsdrive.data.datasets import make_bev_source
@@ -102,6 +103,23 @@ def test_ego_footprint_at_the_present_pose():
     assert cells(ego_footprint_raster(Pose.from_xy_yaw(0.0, 0.0, 0.0), GRID)) == {(r, c) for r in range(7, 12) for c in (9, 10)}
 
 
+def test_ego_motion_planes_by_hand():
+    # the ego drove 4 m forward, 0.5 m left and turned +0.1 rad in one keyframe (0.5 s): its past origin sits
+    # at (-4, -0.5) rotated into the current frame, its past heading at -0.1 rad
+    now = Pose.from_xy_yaw(4.0, 0.5, 0.1)
+    rel = now.inverse()  # ego(t - h) -> ego(t), the past pose being the origin
+    planes = ego_motion_planes(rel, 1, GRID)
+    assert planes.shape == (3, *GRID.shape) and planes.dtype == np.float32
+    c, s = math.cos(0.1), math.sin(0.1)
+    vx, vy = (c * 4.0 + s * 0.5) / 0.5 / 10, (-s * 4.0 + c * 0.5) / 0.5 / 10  # R(-0.1) @ (4, 0.5), / 0.5 s / 10
+    np.testing.assert_allclose(planes[:, 3, 7], [vx, vy, 0.1 / 0.5], rtol=1e-5)
+    assert (planes == planes[:, :1, :1]).all()  # constant planes
+    np.testing.assert_allclose(ego_motion_planes(rel, 2, GRID)[:, 0, 0], [vx / 2, vy / 2, 0.1], rtol=1e-5)
+    nan = Pose(np.eye(3), np.array([np.nan, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="non-finite ego motion"):
+        ego_motion_planes(nan, 1, GRID)
+
+
 # --- config ---
 
 def test_history_config_errors_are_one_line():
@@ -126,11 +144,13 @@ def test_every_preset_has_history_and_derives_the_channel_count(preset):
     assert cfg.bev.history.enabled
     names = make_bev_source(cfg.bev).channel_names
     assert names == cfg.bev.channel_names and names[:22] == CHANNELS
-    assert cfg.detector.in_channels == cfg.tokenizer.in_channels == len(names) == 22 + 2 * (N_OCC + 1)
+    planes = 3 if preset == "learn" else 0  # learn.yaml adds the ego-motion planes
+    assert cfg.detector.in_channels == cfg.tokenizer.in_channels == len(names) == 22 + 2 * (N_OCC + 1 + planes)
     assert "hist1_occ_car" in names and "hist2_ego" in names
-    off = load_config(f"configs/{preset}.yaml", ["bev.history.enabled=false"])
+    # (learn.yaml's L_rec weights name history channels: off, they would match nothing, a config error)
+    off = load_config(f"configs/{preset}.yaml", ["bev.history.enabled=false", "stage1.rec_channel_weights={}"])
     assert off.detector.in_channels == off.tokenizer.in_channels == 22
-    with pytest.raises(ConfigError, match="tokenizer.in_channels=30 differs from the BEV's 44 channels"):
+    with pytest.raises(ConfigError, match=f"tokenizer.in_channels=30 differs from the BEV's {len(names)} channels"):
         load_config(f"configs/{preset}.yaml", ["tokenizer.in_channels=30"])
 
 
@@ -234,6 +254,24 @@ def test_history_uses_nothing_after_t(tmp_path):
     moved = bev()
     np.testing.assert_array_equal(moved[:22], base[:22])
     assert not np.array_equal(moved[22:], base[22:])
+
+
+def test_reader_ego_motion_planes_follow_the_fixture_poses(root):
+    src = temporal(ego_motion=True)
+    names = src.channel_names
+    assert names[-3:] == ("hist2_ego_vx", "hist2_ego_vy", "hist2_ego_yaw_rate")
+    assert len(names) == 22 + 2 * (N_OCC + 1 + 3)
+    r = NuScenesReader(root, W.VERSION, bev_source=src, seed=3)
+    poses = r._scenes[0].ego_poses
+    k = 6
+    bev = r[k][0].bev
+    for h in (1, 2):
+        moved = poses[k - h].inverse().compose(poses[k]).translation  # ego(t) in the frame of ego(t - h)
+        got = bev[names.index(f"hist{h}_ego_vx")]
+        assert got.min() == got.max() == pytest.approx(moved[0] / (0.5 * h) / 10, rel=1e-4)
+        assert 0.3 < got.max() < 0.7  # the fixture's ego drives ~5 m/s on the straight
+    start = r[0][0].bev  # scene start: no keyframe t - h, the planes read 0 (no motion)
+    assert not start[[names.index(f"hist{h}_ego_{q}") for h in (1, 2) for q in ("vx", "vy", "yaw_rate")]].any()
 
 
 @pytest.mark.parametrize("missing", ["zeros", "current"])

@@ -97,7 +97,9 @@ def test_a_preset_can_start_from_another(tmp_path):
         load_config(tmp_path / "d.yaml")
     learn, demo = load_config("configs/learn.yaml"), load_config("configs/demo.yaml")
     assert learn.stage2.variants == ("tps_drive", "tps_drive_ego") and demo.stage2.variants == ("tps_drive_ego",)
-    assert learn.bev == demo.bev and learn.stage2.model.planner.prior == demo.stage2.model.planner.prior  # inherited
+    assert learn.bev.grid == demo.bev.grid and learn.bev.history.offsets_keyframes == demo.bev.history.offsets_keyframes
+    assert learn.bev.history.ego_motion and not demo.bev.history.ego_motion  # learn.yaml's one BEV change
+    assert learn.stage2.model.planner.prior == demo.stage2.model.planner.prior  # inherited
     assert learn.stage2.planner_fit.steps == 800 and learn.stage2.planner_fit.condition == demo.stage2.planner_fit.condition
     assert learn.stage2.planner_fit.max_conditions == 512 and demo.stage2.planner_fit.max_conditions == 0
     assert learn.stage3.in_demo is False and demo.stage3.in_demo is True  # the learn preset skips Stage 3

@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from PIL import Image, ImageDraw
 
-from ..constants import DETECTION_CLASSES, VISIBILITY_LEVELS
+from ..constants import DETECTION_CLASSES, KEYFRAME_DT_S, VISIBILITY_LEVELS
 from ..frames import Pose, box_corners_2d, ego_footprint, wrap_angle
 from ..types import Boxes, MapElement, VectorMap
 
@@ -78,6 +78,9 @@ HISTORY_GROUPS = {"map": MAP_CHANNELS, "occupancy": OCCUPANCY_CHANNELS}
 # vx / vy / heading would still be in the PAST ego frame. Not allowed in history (height is a scalar: allowed).
 FRAME_DEPENDENT_CHANNELS = ("vx", "vy", "heading_sin", "heading_cos")
 HISTORY_EGO_CHANNEL = "ego"  # name suffix of the ego-footprint channel of an offset: hist{h}_ego
+# Name suffixes of the ego-motion planes of an offset (`BEVHistoryConfig.ego_motion`): hist{h}_ego_vx, ...
+HISTORY_EGO_MOTION_CHANNELS = ("ego_vx", "ego_vy", "ego_yaw_rate")
+YAW_RATE_SCALE_RPS = 1.0  # the ego_yaw_rate plane holds yaw rate / 1 (rad/s)
 # Where the keyframe t - h does not exist (the first h keyframes of a scene):
 #   "zeros":   every history channel of that offset is 0 (ego footprint included, so "no past" is unambiguous:
 #              a present footprint always covers cells);
@@ -169,6 +172,15 @@ class BEVHistoryConfig:
     ego_footprint: add one channel per offset, the ego box at t - h in the current ego frame (from the ego
         poses only): it tells a model without ego status its own motion, as BEVFormer's CAN-bus aligned
         history does (ego speed ~ the footprint's displacement / (h * 0.5 s)).
+    ego_motion: add three constant planes per offset (`HISTORY_EGO_MOTION_CHANNELS`), the ego's mean
+        motion over [t - h, t] from the poses: hist{h}_ego_vx / _vy = the displacement (current ego frame,
+        m) / (h * 0.5 s) / `VELOCITY_SCALE_MPS`, hist{h}_ego_yaw_rate = the yaw change / (h * 0.5 s) /
+        `YAW_RATE_SCALE_RPS`. This is the CAN-bus signal BEVFormer adds to every BEV query (its `can_bus`
+        MLP: the ego's translation / rotation since the previous frame, speed, acceleration, yaw rate), the
+        way a BEVFormer-based planner "without ego status" knows its own speed (Li et al., "Is Ego Status
+        All You Need for Open-Loop End-to-End Autonomous Driving?", CVPR 2024): a 1 m footprint cannot
+        show the speed to better than ~1 m/s at h = 0.5 s. Where t - h does not exist the planes are 0
+        ("zeros") or 0 motion ("current"), the same values.
     missing: what an offset reads where keyframe t - h does not exist (scene start): "zeros" or "current"
         (`HISTORY_MISSING`).
     """
@@ -177,6 +189,7 @@ class BEVHistoryConfig:
     offsets_keyframes: tuple[int, ...] = (1, 2)
     channels: tuple[str, ...] = ("occupancy",)
     ego_footprint: bool = True
+    ego_motion: bool = False
     missing: str = "zeros"
 
     def __post_init__(self) -> None:
@@ -207,13 +220,15 @@ class BEVHistoryConfig:
 
 def history_channel_names(base_names: tuple[str, ...], history: BEVHistoryConfig) -> tuple[str, ...]:
     """All channel names of a BEV with ``history``: ``base_names``, then per offset h ``hist{h}_<name>`` for
-    `history.base_channels` (+ ``hist{h}_ego``). Without history (``enabled`` False): ``base_names``."""
+    `history.base_channels` (+ ``hist{h}_ego``, + ``hist{h}_ego_vx`` / ``_ego_vy`` / ``_ego_yaw_rate``).
+    Without history (``enabled`` False): ``base_names``."""
     if not history.enabled:
         return tuple(base_names)
     missing = [c for c in history.base_channels if c not in base_names]
     if missing:
         raise ValueError(f"BEVHistoryConfig: channels {missing} are not channels of the BEV source")
-    per_offset = history.base_channels + ((HISTORY_EGO_CHANNEL,) if history.ego_footprint else ())
+    per_offset = (history.base_channels + ((HISTORY_EGO_CHANNEL,) if history.ego_footprint else ())
+                  + (HISTORY_EGO_MOTION_CHANNELS if history.ego_motion else ()))
     return tuple(base_names) + tuple(f"hist{h}_{n}" for h in history.offsets_keyframes for n in per_offset)
 
 
@@ -493,6 +508,21 @@ def warp_to_current(past: np.ndarray, past_to_current: Pose, grid: BEVGridConfig
     return out
 
 
+def ego_motion_planes(past_to_current: Pose, offset_keyframes: int, grid: BEVGridConfig) -> np.ndarray:
+    """(3, H, W) float32 constant planes: the ego's mean (vx, vy, yaw rate) over the last ``offset_keyframes``
+    keyframes (`BEVHistoryConfig.ego_motion`), from the pose ego(t - h) -> ego(t).
+
+    The past ego origin sits at ``past_to_current.translation[:2]`` in the current frame, so the ego moved by
+    minus that: v = -translation / (h * 0.5 s) (current ego frame), yaw rate = -yaw / (h * 0.5 s)."""
+    dt = offset_keyframes * KEYFRAME_DT_S
+    values = (-past_to_current.translation[0] / dt / VELOCITY_SCALE_MPS,
+              -past_to_current.translation[1] / dt / VELOCITY_SCALE_MPS,
+              -wrap_angle(past_to_current.yaw) / dt / YAW_RATE_SCALE_RPS)
+    if not np.all(np.isfinite(values)):
+        raise ValueError(f"ego_motion_planes: non-finite ego motion {values} (pose ego(t - h) -> ego(t) has NaN)")
+    return np.broadcast_to(np.asarray(values, dtype=np.float32)[:, None, None], (3, *grid.shape)).copy()
+
+
 def ego_footprint_raster(past_to_current: Pose, grid: BEVGridConfig) -> np.ndarray:
     """(H, W) float32 in {0, 1}: the ego box (`frames.ego_footprint`) at a past pose, drawn in the current ego frame.
 
@@ -555,12 +585,12 @@ class TemporalBEVSource(BEVSource):
         past: one entry per `offsets_keyframes` (same order): (base render at t - h, (C_base, H, W) in the
             ego frame at t - h; pose ego(t - h) -> ego(t)), or None where keyframe t - h does not exist.
         Returns (C, H, W) float32, C = len(channel_names): ``current``, then per offset the warped
-        `history.base_channels` (+ the ego footprint).
+        `history.base_channels` (+ the ego footprint, + the ego-motion planes).
         """
         if len(past) != len(self.offsets_keyframes):
             raise ValueError(f"TemporalBEVSource.stack: {len(past)} past frames for offsets {self.offsets_keyframes}")
         blocks = [np.asarray(current, dtype=np.float32)]  # (C_base, H, W)
-        for entry in past:
+        for h, entry in zip(self.offsets_keyframes, past):
             if entry is None and self.history.missing == "zeros":
                 blocks.append(np.zeros((self._per_offset(), *self.grid.shape), dtype=np.float32))
                 continue
@@ -572,10 +602,13 @@ class TemporalBEVSource(BEVSource):
             blocks.append(chans)
             if self.history.ego_footprint:
                 blocks.append(ego_footprint_raster(to_current, self.grid)[None])
+            if self.history.ego_motion:
+                blocks.append(ego_motion_planes(to_current, h, self.grid))
         return np.concatenate(blocks, axis=0)
 
     def _per_offset(self) -> int:
-        return len(self._subset) + int(self.history.ego_footprint)
+        return (len(self._subset) + int(self.history.ego_footprint)
+                + len(HISTORY_EGO_MOTION_CHANNELS) * int(self.history.ego_motion))
 
 
 def _runs(keep: np.ndarray) -> list[tuple[int, int]]:
@@ -597,8 +630,10 @@ def occupancy_fraction(bev: np.ndarray, threshold: float = 0.5) -> tuple[float, 
 
 __all__ = [
     "ATTRIBUTE_CHANNELS", "BEVGridConfig", "BEVHistoryConfig", "BEVSource", "CHANNELS", "CHANNEL_INDEX",
-    "FALSE_POSITIVE_SIZES", "FRAME_DEPENDENT_CHANNELS", "HEIGHT_SCALE_M", "HISTORY_EGO_CHANNEL", "HISTORY_GROUPS",
+    "FALSE_POSITIVE_SIZES", "FRAME_DEPENDENT_CHANNELS", "HEIGHT_SCALE_M", "HISTORY_EGO_CHANNEL",
+    "HISTORY_EGO_MOTION_CHANNELS", "HISTORY_GROUPS",
     "HISTORY_MISSING", "MAP_CHANNELS", "OCCUPANCY_CHANNELS", "PerceptionNoiseConfig", "RasterBEVSource",
-    "TemporalBEVSource", "VELOCITY_SCALE_MPS", "cell_to_xy", "ego_footprint_raster", "history_channel_names",
+    "TemporalBEVSource", "VELOCITY_SCALE_MPS", "YAW_RATE_SCALE_RPS", "cell_to_xy",
+    "ego_footprint_raster", "ego_motion_planes", "history_channel_names",
     "occupancy_fraction", "simulate_detections", "warp_to_current", "xy_to_cell",
 ]
