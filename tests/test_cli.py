@@ -49,6 +49,28 @@ def test_errors_are_one_line(tiny_root, tmp_path, capsys):
     assert str(tmp_path / "missing") in err and "\n" not in err
 
 
+@pytest.mark.parametrize("argv, fragment", [
+    (["generate", "--out", "G", "--scenes", "0"], "--scenes: 0 must be >= 1"),
+    (["generate", "--out", "G", "--workers", "0"], "--workers: 0 must be >= 1"),
+    (["generate", "--out", "G", "--workers", "two"], "--workers: 'two' is not an integer"),
+    (["eval", "pdm", "--scenes", "S", "--trajectories", "T", "--out", "O", "--workers", "-1"], "-1 must be >= 1"),
+    (["train", "detector", "--out", "O", "--set", "stage0.log_every=0"], "log_every=0 must be >= 1"),
+    (["train", "detector", "--out", "O", "--set", "stage0.save_every=-1"], "save_every=-1 must be >= 0"),
+    (["train", "detector", "--out", "O", "--set", "stage0.lr=nan"], "stage0.lr: expected a finite number"),
+    (["train", "detector", "--out", "O", "--set", "stage0.weight_decay=-1"], "weight_decay=-1"),
+])
+def test_bad_arguments_and_numbers_are_one_line_before_any_work(tmp_path, capsys, monkeypatch, argv, fragment):
+    monkeypatch.chdir(tmp_path)
+    try:
+        code = main(argv)
+    except SystemExit as e:  # argparse's own usage errors exit
+        code = e.code
+    assert code == 2
+    err = capsys.readouterr().err.strip()
+    assert fragment in err and "\n" not in err and "Traceback" not in err
+    assert not any(tmp_path.iterdir())  # nothing written (no world generated, no run directory made)
+
+
 def test_generate_refuses_to_overwrite_and_overwrite_replaces(tiny_root, tmp_path, capsys):
     assert main(["generate", "--out", tiny_root, "--scenes", "1", *TINY]) == 2
     err = capsys.readouterr().err.strip()
@@ -75,3 +97,56 @@ def test_generate_takes_scene_count_and_seed_from_the_config(tmp_path):
     root = str(tmp_path / "c")
     assert main(["generate", "--out", root, "--workers", "1", "--set", "data.n_scenes=1", "--set", "data.seed=5", *TINY]) == 0
     assert len(json.load(open(os.path.join(root, "v1.0-synthetic", "scene.json")))) == 1
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in os.listdir("/proc"):
+        if stat.isdigit():
+            try:
+                fields = open(f"/proc/{stat}/stat").read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(stat))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads /proc")
+def test_sigkill_of_generate_leaves_no_worker_and_a_rerun_completes(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "world"
+    argv = ["generate", "--out", str(out), "--scenes", "3", "--seed", "5", "--workers", "2", *TINY]
+    proc = subprocess.Popen([sys.executable, "-m", "tpsdrive.cli", *argv], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not list(out.glob("samples/*/*")) and time.time() < deadline:  # the workers are writing
+        time.sleep(0.05)
+    workers = _children(proc.pid)
+    assert workers and (out / "GENERATING.json").is_file()
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    deadline = time.time() + 20
+    while any(_alive(w) for w in workers) and time.time() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(w) for w in workers), "pool workers outlived the killed generate"
+    assert main(argv) == 0  # the interrupted run's files are removed, the world generated again
+    assert not (out / "GENERATING.json").exists()
+    fresh = tmp_path / "fresh"
+    assert main([*argv[:2], str(fresh), *argv[3:]]) == 0
+    files = lambda root: sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())  # noqa: E731
+    assert files(out) == files(fresh)
+    for table in ("scene", "sample_data", "ego_pose", "sample_annotation"):
+        assert (out / "v1.0-synthetic" / f"{table}.json").read_bytes() == \
+            (fresh / "v1.0-synthetic" / f"{table}.json").read_bytes()

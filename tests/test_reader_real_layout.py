@@ -71,6 +71,23 @@ def test_all_samples_in_time_order(reader):
         reader.index_of("nope")
 
 
+def test_fingerprint_is_the_data_not_its_path(root, reader, tmp_path):
+    """`fingerprint`: what a training run records of its data. A copy elsewhere keeps it; one moved ego pose or
+    another split changes it."""
+    fp = reader.fingerprint
+    assert len(fp) == 64 and reader.dataset_id == {"version": W.VERSION, "split": None,
+                                                   "keyframes": W.N_KEYFRAMES, "sha256": fp}
+    copy = shutil.copytree(root, tmp_path / "copy")
+    assert NuScenesReader(copy, W.VERSION).fingerprint == fp
+    W.edit_table(copy, "ego_pose", lambda recs: W.record(recs, "ep-LIDAR_TOP-03")["translation"].__setitem__(1, 0.5))
+    moved = NuScenesReader(copy, W.VERSION).fingerprint
+    assert moved != fp
+    with open(os.path.join(copy, W.VERSION, "splits.json"), "w") as f:
+        json.dump({"mine": [W.SCENE_NAME]}, f)
+    split = NuScenesReader(copy, W.VERSION, split="mine")
+    assert split.dataset_id["split"] == "mine" and split.fingerprint not in (fp, moved)
+
+
 def test_custom_split(fresh_root):
     with open(os.path.join(fresh_root, W.VERSION, "splits.json"), "w") as f:
         json.dump({"my_split": [W.SCENE_NAME], "other": []}, f)
@@ -418,9 +435,13 @@ def test_light_states_from_sidecar(fresh_root):
     assert states == [["unknown"], ["unknown"], ["red"], ["red"], ["green"], ["green"]]
 
 
-def test_missing_map_gives_empty_map_and_one_warning(fresh_root):
-    os.remove(os.path.join(fresh_root, "maps", "expansion", f"{W.LOCATION}.json"))
-    r = NuScenesReader(fresh_root, W.VERSION)
+def test_missing_map_is_an_error_unless_the_data_has_none(fresh_root):
+    path = os.path.join(fresh_root, "maps", "expansion", f"{W.LOCATION}.json")
+    os.remove(path)
+    with pytest.raises(DatasetError, match="map-expansion file not found.*data.require_maps=false") as e:
+        NuScenesReader(fresh_root, W.VERSION)  # when the reader is made, before any BEV is rendered
+    assert path in str(e.value) and "\n" not in str(e.value)
+    r = NuScenesReader(fresh_root, W.VERSION, require_maps=False)
     with pytest.warns(UserWarning, match="map-expansion file not found") as rec:
         vm = r[0][1].vector_map
         r[1]

@@ -84,3 +84,65 @@ def test_resume_reproduces_the_losses(frames, tmp_path):
         run(stage, tmp_path / f"{stage[:3]}_resumed", stop_at=2)
         resumed = run(stage, tmp_path / f"{stage[:3]}_resumed")
         assert resumed == full and len(full) == 4, stage
+
+
+def test_resuming_on_other_data_is_refused_naming_both_datasets(root, tmp_path, capsys):
+    """A run records what its data is (the reader's fingerprint), not only the config: resuming Stage 0 on another
+    world is one line naming both dataroots; the same world moved elsewhere resumes."""
+    import shutil
+    from pathlib import Path
+
+    same, other = tmp_path / "same_world_moved", tmp_path / "other_world"
+    shutil.copytree(root, same)
+    shutil.copytree(root, other)
+    poses = next(Path(other).glob("*/ego_pose.json"))
+    records = json.loads(poses.read_text())
+    for r in records:
+        r["translation"][0] += 1.0  # the ego 1 m off everywhere: another world with the same token names
+    poses.write_text(json.dumps(records))
+    s0 = tmp_path / "s0"
+    common = [*TINY, *STEPS, "--out", str(s0)]
+    assert main(["train", "detector", "--dataroot", root, *common]) == 0
+    capsys.readouterr()
+    before = (s0 / "detector" / "model.safetensors").read_bytes()
+    assert main(["train", "detector", "--dataroot", str(other), *common]) == 2
+    err = capsys.readouterr().err
+    line = err.strip().splitlines()[-1]  # (above it: the BEV frames' progress bar)
+    assert "Traceback" not in err and "trained with other data" in line and "dataset.sha256" in line
+    assert str(Path(root).resolve()) in line and str(other.resolve()) in line
+    assert (s0 / "detector" / "model.safetensors").read_bytes() == before  # nothing trained on the other world
+    assert main(["train", "detector", "--dataroot", str(same), *common]) == 0  # the same data, moved: accepted
+    assert (s0 / "detector" / "model.safetensors").read_bytes() == before
+
+
+@pytest.mark.parametrize("damaged", ["detector/model.safetensors", "detector/config.json",
+                                     "checkpoint-last/trainer_state.json", "checkpoint-last/model.safetensors"])
+def test_a_truncated_file_of_a_run_is_one_line_naming_it(root, tmp_path, capsys, damaged):
+    """A consumer of a damaged export (train tokenizer --detector) and a resume from a damaged checkpoint exit 2 with
+    one line naming the file, no traceback."""
+    s0 = tmp_path / "s0"
+    common = ["--dataroot", root, *TINY, *STEPS]
+    assert main(["train", "detector", "--out", str(s0), *common, "--set", "stage0.save_every=1"]) == 0
+    path = s0 / damaged
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    capsys.readouterr()
+    if damaged.startswith("detector/"):
+        argv = ["train", "tokenizer", "--phase", "primary", "--detector", str(s0), "--out", str(tmp_path / "s1"), *common]
+    else:
+        argv = ["train", "detector", "--out", str(s0), *common]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    line = err.strip().splitlines()[-1]
+    assert "Traceback" not in err and line.startswith("tpsdrive: error: ") and str(path) in line
+
+
+def test_ctrl_c_exits_130_with_one_line(monkeypatch, capsys):
+    import tpsdrive.cli as cli
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "_cmd_train", interrupted)  # the handler `train ...` dispatches to (parser built in main)
+    assert main(["train", "detector", "--out", "x"]) == 130
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "interrupted" in err and "Traceback" not in err

@@ -98,3 +98,24 @@ def test_resuming_with_another_config_is_refused(tmp_path):
         train(Toy(), _data(), cfg, tmp_path / "run", {"lr_of_the_stage": 2}, progress=False)
     with pytest.raises(CheckpointMismatchError, match=r"lr_of_the_stage: 1 -> 2; model: absent -> \{\"new_key\": \[0\]\}"):
         train(Toy(), _data(), cfg, tmp_path / "run", {"lr_of_the_stage": 2, "model": {"new_key": [0]}}, progress=False)
+
+
+def test_raising_steps_extends_a_finished_run(tmp_path):
+    """`steps` (and log / save intervals) are the budget, not the run's identity: a finished run trained again with
+    more steps continues from its last step (the first steps' logs unchanged), with fewer it is left as it is."""
+    import dataclasses
+
+    cfg = TrainConfig(steps=2, batch_size=4)
+    rc = lambda c: {"train": dataclasses.asdict(c), "other": 1}  # noqa: E731  (as the stages record it)
+    first = train(Toy(), _data(), cfg, tmp_path / "run", rc(cfg), progress=False)
+    longer = dataclasses.replace(cfg, steps=4, log_every=1)
+    logs = train(Toy(), _data(), longer, tmp_path / "run", rc(longer), progress=False)
+    assert [r["step"] for r in logs] == [0, 1, 2, 3] and logs[:2] == first
+    assert train(Toy(), _data(), cfg, tmp_path / "run", rc(cfg), progress=False) == logs  # already past 2 steps
+    import pytest
+
+    from tpsdrive.training.loop import CheckpointMismatchError
+
+    with pytest.raises(CheckpointMismatchError, match="train.lr"):  # anything else still refuses
+        train(Toy(), _data(), dataclasses.replace(longer, lr=0.5), tmp_path / "run",
+              rc(dataclasses.replace(longer, lr=0.5)), progress=False)

@@ -6,6 +6,7 @@ Every command fails on bad input with one line naming the bad value (exit code 2
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -239,8 +240,26 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its usage errors on one line (``tpsdrive train: error: ...``), exit code 2 as argparse's."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
+
+
+def _positive_int(text: str) -> int:
+    """argparse type: an int >= 1 (--workers, --scenes, --max-samples)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 1")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="tpsdrive", description="TPS-Drive: Think in Purified Space")
+    p = _Parser(prog="tpsdrive", description="TPS-Drive: Think in Purified Space")
     sub = p.add_subparsers(dest="command", required=True)
 
     def common(q):
@@ -249,9 +268,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     g = sub.add_parser("generate", help="write the synthetic world as a nuScenes-format dataroot")
     g.add_argument("--out", required=True)
-    g.add_argument("--scenes", type=int, default=None, help="default: data.n_scenes of the config (10)")
+    g.add_argument("--scenes", type=_positive_int, default=None, help="default: data.n_scenes of the config (10)")
     g.add_argument("--seed", type=int, default=None, help="default: data.seed of the config (0)")
-    g.add_argument("--workers", type=int, default=None, help="default: data.workers of the config (2)")
+    g.add_argument("--workers", type=_positive_int, default=None, help="default: data.workers of the config (2)")
     g.add_argument("--overwrite", action="store_true", help="replace a synthetic dataset already in --out")
     common(g)
     g.set_defaults(func=_cmd_generate)
@@ -326,7 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
     pd.add_argument("--trajectories", required=True, help="tpsdrive.pdm_trajectories/1 JSON: token -> 8 x [x, y, heading]")
     pd.add_argument("--version", choices=("v1", "v2"), default="v2")
     pd.add_argument("--out", default=None, help="result JSON path")
-    pd.add_argument("--workers", type=int, default=1, help="processes scoring scenes in parallel")
+    pd.add_argument("--workers", type=_positive_int, default=1, help="processes scoring scenes in parallel")
     pd.add_argument("--no-cache", action="store_true", help="recompute the PDM-Closed reference (else <scenes>.pdm_cache.json)")
     pd.set_defaults(func=_cmd_eval_pdm)
 
@@ -342,7 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--split", default=None, help="scored split (default: data.val_split)")
     bl.add_argument("--train-split", default=None, help="the MLP's training split (default: data.train_split)")
     bl.add_argument("--out", required=True)
-    bl.add_argument("--workers", type=int, default=1)
+    bl.add_argument("--workers", type=_positive_int, default=1)
     common(bl)
     bl.set_defaults(func=_cmd_eval_baselines)
 
@@ -354,8 +373,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="dataset version folder (default: the checkpoint's run_config data.version, else v1.0-synthetic)")
     mo.add_argument("--split", required=True, help="split name (devkit split, or one of the dataroot's splits.json)")
     mo.add_argument("--out", required=True, help="result JSON path (written atomically)")
-    mo.add_argument("--max-samples", type=int, default=None, help="score only the first N keyframes (quick runs)")
-    mo.add_argument("--workers", type=int, default=1, help="processes scoring PDM scenes in parallel")
+    mo.add_argument("--max-samples", type=_positive_int, default=None, help="score only the first N keyframes (quick runs)")
+    mo.add_argument("--workers", type=_positive_int, default=1, help="processes scoring PDM scenes in parallel")
     mo.add_argument("--tokenizer", default=None, help="default: the tokenizer the checkpoint's run_config names")
     mo.add_argument("--detector", default=None, help="Stage-0 detector dir (default: run_config, else ../stage0)")
     mo.add_argument("--head", default=None, help="head fine-tuned on decoded features (default: run_config's head_dir)")
@@ -381,16 +400,33 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    from .data.nuscenes import DatasetError
-    from .eval.pdm.scene import SceneFormatError
-    from .training.loop import CheckpointMismatchError
+DEBUG_ENV = "TPSDRIVE_DEBUG"  # set to 1: errors keep their traceback (for bug reports)
 
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line. Exit codes: 0 done, 2 bad input (one line on stderr: the file, key or value and what was
+    expected), 130 interrupted (Ctrl-C; a training run resumes from its last checkpoint)."""
+    import zipfile
+
+    args = build_parser().parse_args(argv)
+    # Bad input surfaces as these types (the project's own errors subclass ValueError / OSError); each message
+    # names the file or key. ValueError also covers a bug's error: TPSDRIVE_DEBUG=1 shows its traceback.
+    bad_input = (ValueError, OSError, KeyError, zipfile.BadZipFile, EOFError)
     try:
         return args.func(args)
-    except (ConfigError, DatasetError, SceneFormatError, CheckpointMismatchError, FileNotFoundError, FileExistsError) as e:
-        print(f"tpsdrive: error: {e}", file=sys.stderr)
+    except KeyboardInterrupt:
+        if os.environ.get(DEBUG_ENV):
+            raise
+        print("tpsdrive: interrupted (a training run resumes from its last checkpoint when run again)",
+              file=sys.stderr)
+        return 130
+    except bad_input as e:
+        if os.environ.get(DEBUG_ENV):
+            raise
+        text = " ".join(str(e).split()) or type(e).__name__
+        if isinstance(e, KeyError):
+            text = f"missing key {text}"
+        print(f"tpsdrive: error: {text}", file=sys.stderr)
         return 2
 
 

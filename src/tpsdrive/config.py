@@ -46,6 +46,7 @@ class DataConfig:
     workers: int = 2  # generator processes
     delta_keyframes: int = 1  # Δt of the world model, in keyframes (0.5 s each)
     map_radius_m: float = 75.0  # vector-map crop around the ego (covers the ±51.2 m BEV at any heading)
+    require_maps: bool = True  # a scene without its maps/expansion/<location>.json is an error; false = no maps
 
     def __post_init__(self) -> None:
         if self.n_scenes < 1:

@@ -13,8 +13,10 @@ import os
 import shutil
 from pathlib import Path
 
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
+
+from .fileio import read_json, read_safetensors
 
 
 def save_pretrained(module: nn.Module, config, directory: str | Path) -> Path:
@@ -41,9 +43,9 @@ def load_pretrained(module_cls, config_cls, directory: str | Path):
     meta_path = directory / "config.json"
     if not meta_path.is_file() or not (directory / "model.safetensors").is_file():
         raise FileNotFoundError(f"{directory}: not a save_pretrained directory (expected config.json and model.safetensors)")
-    meta = json.loads(meta_path.read_text())
+    meta = read_json(meta_path)
     if meta.get("class") != module_cls.__name__:
         raise ValueError(f"{meta_path}: holds a {meta.get('class')!r}, expected a {module_cls.__name__!r}")
     module = module_cls(build(config_cls, meta["config"]))
-    module.load_state_dict(load_file(str(directory / "model.safetensors")))
+    module.load_state_dict(read_safetensors(directory / "model.safetensors"))
     return module

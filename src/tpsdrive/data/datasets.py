@@ -8,6 +8,8 @@ detector) and Stage 1 (the tokenizer) train and evaluate on. It is built once in
 
 from __future__ import annotations
 
+import os
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +36,9 @@ class BEVFrames(torch.utils.data.Dataset):
     """Keyframes of one split as (BEV, GT boxes). `reader` must have a BEV source attached."""
 
     def __init__(self, reader, progress: bool = False) -> None:
+        # what the frames are and where they were read (training runs record both: `training.loop.train`)
+        self.dataset_id: dict | None = getattr(reader, "dataset_id", None)
+        self.source: str | None = os.path.realpath(reader.dataroot) if hasattr(reader, "dataroot") else None
         self.frames: list[BEVFrame] = []
         items = range(len(reader))
         if progress:
@@ -76,7 +81,7 @@ def make_reader(cfg, dataroot: str, split: str | None):
 
     return NuScenesReader(str(dataroot), cfg.data.version, split=split, bev_source=make_bev_source(cfg.bev),
                           delta_keyframes=cfg.data.delta_keyframes, map_radius_m=cfg.data.map_radius_m,
-                          seed=cfg.data.seed)
+                          seed=cfg.data.seed, require_maps=cfg.data.require_maps)
 
 
 def collate_bev(items: list[dict]) -> dict:

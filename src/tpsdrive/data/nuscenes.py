@@ -85,6 +85,7 @@ from __future__ import annotations
 
 import bisect
 import collections
+import hashlib
 import json
 import os
 import re
@@ -280,6 +281,9 @@ class NuScenesReader:
     delta_keyframes: Δt of the world model, in keyframes.
     map_radius_m: half-side of the map crop square (m).
     seed: base seed of the per-sample BEV rng.
+    require_maps: every scene's ``maps/expansion/<location>.json`` must exist (checked when the reader is made:
+        a BEV without map layers would otherwise train silently); False = the data has no maps (empty vector
+        maps, one warning per location).
     """
 
     def __init__(
@@ -291,6 +295,7 @@ class NuScenesReader:
         delta_keyframes: int = 1,
         map_radius_m: float = 75.0,
         seed: int = 0,
+        require_maps: bool = True,
     ) -> None:
         if delta_keyframes < 1:
             raise ValueError(f"{delta_keyframes=}, expected >= 1")
@@ -301,6 +306,7 @@ class NuScenesReader:
         self.delta_keyframes = int(delta_keyframes)
         self.map_radius_m = float(map_radius_m)
         self.seed = int(seed)
+        self.require_maps = bool(require_maps)
 
         tables = check_tables(self.dataroot, version)
         self.nusc = _make_nuscenes(self.dataroot, version, tables)
@@ -331,6 +337,14 @@ class NuScenesReader:
             self._can_blacklist = frozenset(NuScenesCanBus(dataroot=self.dataroot).can_blacklist)
         self._can_cache: dict[str, dict | None] = {}
         self._maps: dict[str, ExpansionMap | None] = {}
+        if self.require_maps:
+            for scene in self._scenes:
+                path = self._map_path(scene.location)
+                if not os.path.isfile(path):
+                    raise DatasetError(f"{path}: map-expansion file not found (location {scene.location!r} of scene "
+                                       f"{scene.name}); the BEV's map layers and the vector map are read from it: put "
+                                       "the nuScenes map expansion there, or set data.require_maps=false if this data "
+                                       "has no maps")
         self._bev_cache: collections.OrderedDict = collections.OrderedDict()  # (source id, token) -> base render
 
     def _table_path(self, name: str) -> str:
@@ -434,6 +448,29 @@ class NuScenesReader:
                     raise DatasetError(f"{path}: light {light} of {scene_name} has state {bad[0]!r}, expected red/yellow/green")
                 out[scene_name][light] = ([t for t, _ in changes], [s for _, s in changes])
         return out
+
+    # --- identity ---
+    @property
+    def fingerprint(self) -> str:
+        """SHA-256 of what this reader's keyframes are, independent of where the dataset lies: per keyframe of the
+        split (reader order) its token, timestamp, LIDAR_TOP ego pose (mm / 1e-6) and annotation tokens. Two
+        worlds generated with other seeds share token names but not poses, so they differ; a moved or copied
+        dataset keeps it. Training runs record it so that resuming on other data is refused (`training.loop`)."""
+        if getattr(self, "_fingerprint", None) is None:
+            digest = hashlib.sha256(f"{self.version}|{self.split}".encode())
+            for scene in self._scenes:
+                for tok, ts, pose in zip(scene.sample_tokens, scene.timestamps, scene.ego_poses):
+                    t = np.round(np.asarray(pose.translation, dtype=np.float64) * 1e3).astype(np.int64)
+                    r = np.round(np.asarray(pose.rotation, dtype=np.float64) * 1e6).astype(np.int64)
+                    anns = ",".join(self.nusc.get("sample", tok)["anns"])
+                    digest.update(f"{tok}|{int(ts)}|{t.tolist()}|{r.tolist()}|{anns};".encode())
+            self._fingerprint = digest.hexdigest()
+        return self._fingerprint
+
+    @property
+    def dataset_id(self) -> dict:
+        """What a training run records about its data: {"version", "split", "keyframes", "sha256"} (`fingerprint`)."""
+        return {"version": self.version, "split": self.split, "keyframes": len(self), "sha256": self.fingerprint}
 
     # --- indexing ---
     def __len__(self) -> int:
@@ -659,9 +696,12 @@ class NuScenesReader:
                     states[tok] = values[idx - 1]
         return emap.crop(center, self.map_radius_m, states).transformed(ego.inverse())
 
+    def _map_path(self, location: str) -> str:
+        return os.path.join(self.dataroot, "maps", "expansion", f"{location}.json")
+
     def _map(self, location: str) -> ExpansionMap | None:
         if location not in self._maps:
-            path = os.path.join(self.dataroot, "maps", "expansion", f"{location}.json")
+            path = self._map_path(location)
             if not os.path.isfile(path):
                 warnings.warn(f"{path}: map-expansion file not found; vector maps for location {location!r} are empty", stacklevel=3)
                 self._maps[location] = None

@@ -37,8 +37,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.numpy import load_file, save_file
+from safetensors.numpy import save_file
 
+from ..fileio import read_safetensors, safetensors_metadata
 from ..types import EgoKinematics
 from .datasets import INDEX
 
@@ -114,15 +115,12 @@ class SFTSamples:
     @classmethod
     def load(cls, path: str | Path, key: str | None = None) -> SFTSamples:
         """Read a cache file; ValueError if it is not one, or was made for another key."""
-        from safetensors import safe_open
-
-        with safe_open(str(path), framework="numpy") as f:
-            meta = f.metadata() or {}
+        meta = safetensors_metadata(path)
         if meta.get("format") != FORMAT:
             raise ValueError(f"{path}: format {meta.get('format')!r}, expected {FORMAT!r}")
         if key is not None and meta.get("key") != key:
             raise ValueError(f"{path}: made for cache key {meta.get('key')!r}, expected {key!r}")
-        arrays = load_file(str(path))
+        arrays = read_safetensors(path, framework="numpy")
         return cls(**{k: arrays[k] for k in _ARRAYS}, **{k: json.loads(meta[k]) for k in _STRINGS})
 
 

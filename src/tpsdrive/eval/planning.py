@@ -64,6 +64,7 @@ from ..constants import (
     NUSCENES_FUTURE_STEPS,
     VEHICLE_CLASSES,
 )
+from ..fileio import FileFormatError, read_npz
 
 PROTOCOLS = ("stp3", "uniad", "heading")
 HORIZONS = ("1s", "2s", "3s")  # step 2N (1-based) for horizon N s
@@ -130,15 +131,13 @@ class PlanningInputs:
     def load(path: str | Path) -> "PlanningInputs":
         """Read and check an .npz of the file contract (PlanningInputError naming the key on bad input)."""
         try:
-            data = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as e:
+            arrays = read_npz(path)  # every member read here: a truncated member fails now, naming the file
+        except (OSError, FileFormatError) as e:
             raise PlanningInputError(f"{path}: cannot read as .npz ({' '.join(str(e).split())})") from None
-        with data:
-            required = ("pred", "gt", "boxes", "box_valid", "box_class", "box_visible")
-            missing = [k for k in required if k not in data.files]
-            if missing:
-                raise PlanningInputError(f"{path}: missing key {missing[0]!r} (expected keys {', '.join(required)}, optional valid)")
-            arrays = {k: data[k] for k in data.files}
+        required = ("pred", "gt", "boxes", "box_valid", "box_class", "box_visible")
+        missing = [k for k in required if k not in arrays]
+        if missing:
+            raise PlanningInputError(f"{path}: missing key {missing[0]!r} (expected keys {', '.join(required)}, optional valid)")
         extra = {k: v for k, v in arrays.items() if k not in required + ("valid",)}
         try:
             return PlanningInputs(*(arrays[k] for k in required), valid=arrays.get("valid"), extra=extra)

@@ -17,9 +17,10 @@ import json
 import os
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
+from ..fileio import read_json, read_safetensors
 from .configuration import TokenizerConfig
 from .losses import reconstruction_loss
 from .quantizer import ResidualQuantizer
@@ -213,11 +214,10 @@ class AgentCentricTokenizer(nn.Module):
     @classmethod
     def from_pretrained(cls, directory: str, map_location: str | torch.device = "cpu") -> "AgentCentricTokenizer":
         """Inverse of `save_pretrained`; the model comes back in eval mode in its saved phase."""
-        with open(os.path.join(directory, CONFIG_NAME)) as f:
-            meta = json.load(f)
+        meta = read_json(os.path.join(directory, CONFIG_NAME))
         if meta.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{directory}: format {meta.get('format')!r} is not {CHECKPOINT_FORMAT!r}")
         model = cls(TokenizerConfig(**meta["config"]))
-        model.load_state_dict(load_file(os.path.join(directory, WEIGHTS_NAME), device=str(map_location)))
+        model.load_state_dict(read_safetensors(os.path.join(directory, WEIGHTS_NAME), device=str(map_location)))
         model.set_phase(meta["phase"])
         return model.to(map_location).eval()

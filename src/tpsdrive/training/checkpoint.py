@@ -14,14 +14,16 @@ interrupted save never leaves a half-written checkpoint where a resume would fin
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
 from pathlib import Path
 
 import torch
-from safetensors import safe_open
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
+
+from ..fileio import read_json, read_safetensors, safetensors_metadata
 
 
 def _dedupe(state: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
@@ -65,6 +67,16 @@ def _optimizer_from_flat(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
     return {"state": state, "param_groups": meta["param_groups"]}
 
 
+def state_sha256(state: dict[str, torch.Tensor]) -> str:
+    """SHA-256 of a state_dict's names and tensor bytes (any dtype): which exact weights a run started from or
+    read, so that a resume or a cache is refused when they changed."""
+    h = hashlib.sha256()
+    for k in sorted(state):
+        h.update(k.encode())
+        h.update(state[k].detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
 def save_checkpoint(path: str | Path, model_state: dict[str, torch.Tensor], optimizer_state: dict | None,
                     trainer_state: dict, config: dict) -> Path:
     """Write a checkpoint directory atomically; returns its path."""
@@ -98,14 +110,13 @@ def load_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict | N
     path = Path(path)
     if not (path / "model.safetensors").is_file():
         raise FileNotFoundError(f"{path}: not a checkpoint (no model.safetensors)")
-    model_state = load_file(str(path / "model.safetensors"))
-    with safe_open(str(path / "model.safetensors"), framework="pt") as f:
-        aliases = json.loads((f.metadata() or {}).get("aliases", "{}"))
+    model_state = read_safetensors(path / "model.safetensors")
+    aliases = json.loads(safetensors_metadata(path / "model.safetensors").get("aliases", "{}"))
     model_state.update({alias: model_state[name] for alias, name in aliases.items()})
     optimizer_state = None
     if (path / "optimizer.safetensors").is_file():
-        optimizer_state = _optimizer_from_flat(load_file(str(path / "optimizer.safetensors")),
-                                               json.loads((path / "optimizer.json").read_text()))
-    trainer_state = json.loads((path / "trainer_state.json").read_text())
-    config = json.loads((path / "config.json").read_text())
+        optimizer_state = _optimizer_from_flat(read_safetensors(path / "optimizer.safetensors"),
+                                               read_json(path / "optimizer.json"))
+    trainer_state = read_json(path / "trainer_state.json")
+    config = read_json(path / "config.json")
     return model_state, optimizer_state, trainer_state, config

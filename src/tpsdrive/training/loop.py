@@ -71,6 +71,12 @@ class TrainConfig:
             raise ValueError(f"{self.lr=} must be > 0")
         if self.warmup_steps < 0 or self.warmup_steps > self.steps:
             raise ValueError(f"{self.warmup_steps=} must lie in [0, steps={self.steps}]")
+        if self.log_every < 1:
+            raise ValueError(f"{self.log_every=} must be >= 1")
+        if self.save_every < 0:
+            raise ValueError(f"{self.save_every=} must be >= 0 (0 = only at the end)")
+        if self.weight_decay < 0 or self.grad_clip < 0:
+            raise ValueError(f"{self.weight_decay=} and {self.grad_clip=} must be >= 0")
 
 
 class StepBatchSampler(torch.utils.data.Sampler):
@@ -144,6 +150,30 @@ def _lr_factor(step: int, cfg: TrainConfig) -> float:
 _ABSENT = object()
 
 
+# Budget keys of a run config (top level or one level down, e.g. train.steps, stage2.steps, fit.save_every): not
+# part of the resume check, so raising `steps` extends a finished run. The cosine schedule is a function of the
+# total, so an extended run's lr re-stretches over the new total from the resumed step on (it is not a fresh run
+# of that length).
+BUDGET_KEYS = ("steps", "log_every", "save_every")
+
+
+def _resume_key(config: dict) -> dict:
+    """``config`` without its budget keys (`BUDGET_KEYS`), the part a resume must match."""
+    out = {}
+    for k, v in config.items():
+        if k in BUDGET_KEYS:
+            continue
+        out[k] = {kk: vv for kk, vv in v.items() if kk not in BUDGET_KEYS} if isinstance(v, dict) else v
+    return out
+
+
+def dataset_record(data) -> dict:
+    """``{"dataset": data.dataset_id}`` for a run config when the data knows what it is (`BEVFrames`,
+    `NuScenesReader`), else ``{}``: the part of a run config that refuses a resume on other data."""
+    dataset_id = getattr(data, "dataset_id", None)
+    return {"dataset": dataset_id} if dataset_id is not None else {}
+
+
 def config_diff(saved, now, prefix: str = "") -> list[str]:
     """Dotted keys where two JSON configs differ, each as 'key: saved -> now' ('absent' for a missing key)."""
     if isinstance(saved, dict) and isinstance(now, dict):
@@ -160,7 +190,8 @@ def config_diff(saved, now, prefix: str = "") -> list[str]:
 def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run_config: dict,
           collate: Callable | None = None, resume: bool = True, progress: bool = True,
           on_save: Callable[[Path], None] | None = None, stop_at: int | None = None,
-          on_log: Callable[[dict], None] | None = None, repeat: int = 1) -> list[dict]:
+          on_log: Callable[[dict], None] | None = None, repeat: int = 1,
+          data_source: str | None = None) -> list[dict]:
     """Train `module` for cfg.steps steps (continuing from `out_dir/checkpoint-last` if present).
 
     Returns the per-step logs of the whole run (resumed part included). Only parameters with
@@ -169,7 +200,9 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
     checkpoint) at that step, as an interruption would; calling again resumes. `on_log(record)`
     (main process only) receives the step's record every `log_every` steps and at the last one
     (e.g. TensorBoard scalars). `repeat` = m hands every global batch to m consecutive steps
-    (Stage 3: m inner epochs over one batch of rollouts).
+    (Stage 3: m inner epochs over one batch of rollouts). `data_source` (e.g. the dataroot read) is kept
+    in the checkpoint and named when a resume is refused because ``run_config["dataset"]`` (what the
+    data is, e.g. `NuScenesReader.dataset_id`) differs; it is not compared itself, so a moved dataset resumes.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -189,10 +222,14 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
     if resume and last.is_dir():
         model_state, opt_state, state, saved_config = load_checkpoint(last)
         now = json.loads(json.dumps(run_config))
-        if saved_config != now:
-            diff = config_diff(saved_config, now)
+        if _resume_key(saved_config) != _resume_key(now):
+            diff = config_diff(_resume_key(saved_config), _resume_key(now))
             more = f" (+{len(diff) - 4} more)" if len(diff) > 4 else ""
-            raise CheckpointMismatchError(f"{last} was trained with another config ({'; '.join(diff[:4])}{more}); use a "
+            what = "another config"
+            if saved_config.get("dataset") != now.get("dataset"):
+                what = (f"other data ({state.get('data_source') or 'unrecorded'} -> {data_source or 'unrecorded'}; "
+                        "resuming would mix the two datasets)")
+            raise CheckpointMismatchError(f"{last} was trained with {what} ({'; '.join(diff[:4])}{more}); use a "
                                           "new output directory or restart (--restart) to train from scratch")
         module.load_state_dict(model_state)
         if opt_state is not None:
@@ -217,7 +254,8 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
         if accelerator.is_main_process:
             unwrapped = accelerator.unwrap_model(module)
             ckpt = save_checkpoint(out_dir / LAST, unwrapped.state_dict(), optimizer.state_dict(),
-                                   {"step": step, "seed": cfg.seed, "logs": logs}, run_config)
+                                   {"step": step, "seed": cfg.seed, "logs": logs, "data_source": data_source},
+                                   run_config)
             if on_save is not None:
                 on_save(ckpt)
         accelerator.wait_for_everyone()

@@ -29,12 +29,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
+from ..fileio import FileFormatError, read_json, read_safetensors
 from ..planner import OUT_LOSS
 from ..vlm.decoding import DecodingConfig
 from ..vlm.prompt import ATTENTION_MASK, COND_MASK, COND_POSITIONS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
+from .checkpoint import state_sha256
 from .loop import TrainConfig, train
 
 CONDITIONS = ("decoded", "teacher_forced")
@@ -170,7 +172,10 @@ def fit_planner(model, dataset, cfg: PlannerFitConfig, out: str | Path, progress
     out.mkdir(parents=True, exist_ok=True)
     path = out / CACHE_NAME
     subset = condition_subset(len(dataset), cfg.max_conditions)
-    key = {"condition": cfg.condition, "samples": len(dataset)}
+    # the conditions are the VLM's: its weights (everything but the planner) are part of the key, so an SFT run
+    # extended or retrained in place is decoded again
+    vlm = {k: v for k, v in model.state_dict().items() if not k.startswith("planner.")}
+    key = {"condition": cfg.condition, "samples": len(dataset), "vlm_sha256": state_sha256(vlm)}
     if len(subset) < len(dataset):
         key["subset"] = len(subset)
         dataset = type(dataset)(dataset.samples.subset(subset), dataset.builder, dataset.image_reader)
@@ -179,9 +184,12 @@ def fit_planner(model, dataset, cfg: PlannerFitConfig, out: str | Path, progress
     with state.main_process_first():
         cache = None
         if path.is_file():
-            loaded = load_file(str(path))
-            meta = json.loads((out / "conditions.json").read_text()) if (out / "conditions.json").is_file() else {}
-            if meta.get("key") == key:
+            try:  # a cache: a truncated or foreign file is recomputed
+                loaded = read_safetensors(path)
+                meta = read_json(out / "conditions.json") if (out / "conditions.json").is_file() else {}
+            except FileFormatError:
+                loaded, meta = {}, {}
+            if meta.get("key") == key and COND in loaded and MASK in loaded:
                 cache = {COND: loaded[COND], MASK: loaded[MASK].bool()}
         if cache is None:
             cache = condition_cache(model, dataset, cfg, progress=progress and state.is_main_process)
@@ -194,6 +202,6 @@ def fit_planner(model, dataset, cfg: PlannerFitConfig, out: str | Path, progress
     planner.requires_grad_(True)
     segments = model.condition_segments(cache[MASK])  # (M, S)
     run_config = {"stage": "planner_fit", "fit": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
-                  "planner": planner.config.to_dict(), "samples": len(dataset)}
+                  "planner": planner.config.to_dict(), "samples": len(dataset), "vlm_sha256": json.loads(key)["vlm_sha256"]}
     return train(PlannerOnConditions(planner, cfg.noise_samples), ConditionDataset(cache, dataset.samples, segments), cfg, out,
                  json.loads(json.dumps(run_config)), resume=resume, progress=progress, on_save=on_save)

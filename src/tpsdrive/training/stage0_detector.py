@@ -16,7 +16,7 @@ from ..config import TPSDriveConfig, to_dict
 from ..data.datasets import BEV, BOXES, BEVFrames, collate_bev
 from ..perception.centerpoint import CenterPointConfig, CenterPointHead
 from ..pretrained import load_pretrained, save_pretrained
-from .loop import train
+from .loop import dataset_record, train
 
 DETECTOR_DIR = "detector"
 
@@ -53,7 +53,8 @@ def train_detector(cfg: TPSDriveConfig, frames: BEVFrames, out: str | Path, head
     module = DetectorTraining(head)
     train_cfg = train_cfg or cfg.stage0
     run_config = {"data": to_dict(cfg.data), "bev": to_dict(cfg.bev), "detector": to_dict(head.config),
-                  "train": to_dict(train_cfg)}
+                  "train": to_dict(train_cfg), **dataset_record(frames)}
     train(module, frames, train_cfg, out, run_config, collate=collate_bev, resume=resume, progress=progress,
-          stop_at=stop_at, on_save=lambda ckpt: save_pretrained(head, head.config, out / DETECTOR_DIR))
+          stop_at=stop_at, on_save=lambda ckpt: save_pretrained(head, head.config, out / DETECTOR_DIR),
+          data_source=getattr(frames, "source", None))
     return head

@@ -17,7 +17,6 @@ measured better choice; see tokenizer/quantizer.py).
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import torch
@@ -27,7 +26,8 @@ from ..config import Stage1Config, TPSDriveConfig, to_dict
 from ..data.datasets import BEV, BOXES, BEVFrames, collate_bev
 from ..perception.centerpoint import LOSS_BOX, LOSS_HEATMAP, CenterPointHead
 from ..tokenizer.model import OUT_LOSS, OUT_PERPLEXITY, OUT_REC_LOSS, OUT_RECONSTRUCTION, AgentCentricTokenizer
-from .loop import train
+from .checkpoint import state_sha256
+from .loop import dataset_record, train
 from .stage0_detector import load_detector
 
 TOKENIZER_DIR = "tokenizer"
@@ -101,16 +101,12 @@ def train_tokenizer(cfg: TPSDriveConfig, frames: BEVFrames, out: str | Path, pha
         raise ValueError(f"{phase=}, expected 'primary' or 'residual'")
     module = TokenizerTraining(tokenizer, head, guidance)
     run_config = {"phase": phase, "upstream_sha256": upstream, "data": to_dict(cfg.data), "bev": to_dict(cfg.bev),
-                  "tokenizer": to_dict(cfg.tokenizer), "guidance": to_dict(guidance), "train": to_dict(train_cfg)}
+                  "tokenizer": to_dict(cfg.tokenizer), "guidance": to_dict(guidance), "train": to_dict(train_cfg),
+                  **dataset_record(frames)}
     train(module, frames, train_cfg, out, run_config, collate=collate_bev, resume=resume,
-          progress=progress, stop_at=stop_at, on_save=lambda ckpt: tokenizer.save_pretrained(str(out / TOKENIZER_DIR)))
+          progress=progress, stop_at=stop_at, on_save=lambda ckpt: tokenizer.save_pretrained(str(out / TOKENIZER_DIR)),
+          data_source=getattr(frames, "source", None))
     return tokenizer
 
 
-def _state_hash(state: dict[str, torch.Tensor]) -> str:
-    """SHA-256 of a state_dict's tensors: a resumed run must continue from the same upstream model."""
-    h = hashlib.sha256()
-    for k in sorted(state):
-        h.update(k.encode())
-        h.update(state[k].detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()
+_state_hash = state_sha256  # a resumed run must continue from the same upstream model

@@ -37,7 +37,7 @@ from ..data.sft_dataset import SFTDataset, SFTSamples, load_or_encode
 from ..tokenizer.model import AgentCentricTokenizer
 from ..vlm.backbone import VISUAL
 from ..vlm.model import TPSDriveModel, WorldModelConfig
-from .loop import train
+from .loop import dataset_record, train
 from .planner_fit import fit_planner
 from .scalars import ScalarLog
 from .stage1_tokenizer import TOKENIZER_DIR, _state_hash
@@ -116,7 +116,9 @@ def sft_samples(cfg: TPSDriveConfig, reader, tokenizer_dir: str | Path, cache_di
     from ..data.scene_labels import RULES_VERSION, RuleLabeler
 
     labeler = RuleLabeler()
-    key = {"tokenizer_sha256": tok_hash, "dataroot": str(Path(reader.dataroot).resolve()), "version": reader.version,
+    # the data by content (`NuScenesReader.fingerprint`), not by path: a moved dataset keeps its cache, another world
+    # generated into the same directory does not
+    key = {"tokenizer_sha256": tok_hash, "dataset_sha256": reader.fingerprint, "version": reader.version,
            "delta_keyframes": reader.delta_keyframes, "bev": to_dict(cfg.bev), "data_seed": cfg.data.seed,
            "map_radius_m": cfg.data.map_radius_m, "labeler": to_dict(labeler.config), "labeler_rules": RULES_VERSION}
     state = PartialState(cpu=not torch.cuda.is_available())
@@ -158,7 +160,7 @@ def train_sft(cfg: TPSDriveConfig, data, tokenizer_dir: str | Path, out: str | P
     # the planner's own schedule is not part of the SFT resume check (it runs after the SFT steps)
     stage2 = {k: v for k, v in to_dict(s2).items() if k != "planner_fit"}
     run_config = {"stage": "sft", "upstream_sha256": tok_hash, "samples": len(samples), "data": to_dict(cfg.data),
-                  "bev": to_dict(cfg.bev), "stage2": stage2}
+                  "bev": to_dict(cfg.bev), "stage2": stage2, **dataset_record(data)}
     for key, d in (("detector_dir", detector_dir), ("head_dir", head_dir)):
         if d is not None:
             if not Path(d).is_dir():
@@ -171,7 +173,7 @@ def train_sft(cfg: TPSDriveConfig, data, tokenizer_dir: str | Path, out: str | P
     save = lambda ckpt: model.save_pretrained(out / MODEL_DIR)  # noqa: E731
     try:
         logs = train(model, dataset, s2, out, run_config, collate=dataset.collate, resume=resume, progress=progress,
-                     stop_at=stop_at, on_log=log, on_save=save)
+                     stop_at=stop_at, on_log=log, on_save=save, data_source=read)
     finally:
         log.close()
     if s2.planner_fit is not None and logs and logs[-1]["step"] + 1 >= s2.steps:

@@ -51,6 +51,7 @@ from torch import nn
 from ..config import ConfigError, TPSDriveConfig, to_dict
 from ..data.datasets import INDEX
 from ..data.sft_dataset import SFTSamples
+from ..fileio import read_json
 from ..planner import OUT_LOSS as PLANNER_LOSS
 from ..rl.objective import clipped_ratio_loss, group_advantages, k3_kl, reward_weights
 from ..rl.reference import SnapshotReference
@@ -198,7 +199,7 @@ def _stage2_run_config(sft_dir: Path) -> dict:
     path = sft_dir / RUN_CONFIG
     if not path.is_file():
         raise FileNotFoundError(f"{sft_dir}: no {RUN_CONFIG}; --sft must be a `tpsdrive train sft` output dir")
-    return json.loads(path.read_text())
+    return read_json(path)
 
 
 def train_grpo(cfg: TPSDriveConfig, data, sft_dir: str | Path, out: str | Path, resume: bool = True,

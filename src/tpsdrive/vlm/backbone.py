@@ -45,6 +45,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from ..fileio import read_json
 from .configuration import VLMConfig
 from .positions import grid_position_ids
 from .processor import VLMProcessor, load_processor, tiny_image_processor
@@ -285,7 +286,7 @@ class Backbone(nn.Module):
         meta_path = directory / "backbone.json"
         if not meta_path.is_file():
             raise FileNotFoundError(f"{directory}: not a saved backbone (no backbone.json)")
-        meta = json.loads(meta_path.read_text())
+        meta = read_json(meta_path)
         if meta.get("format") != FORMAT_VERSION:
             raise ValueError(f"{meta_path}: format {meta.get('format')!r}, expected {FORMAT_VERSION}")
         cfg = build(VLMConfig, meta["config"])
@@ -392,7 +393,7 @@ def _from_pretrained(cfg: VLMConfig, path: Path):
         what = "no such directory" if not path.is_dir() else "no config.json in it"
         raise FileNotFoundError(f"VLM checkpoint {str(path)!r}: {what} (weights load from local disk only, "
                                 "nothing is downloaded)")
-    model_type = json.loads(config_file.read_text()).get("model_type")
+    model_type = read_json(config_file).get("model_type")
     if model_type != FAMILIES[cfg.family].model_type:
         raise ValueError(f"VLM checkpoint {str(path)!r} is a {model_type!r} model, but VLMConfig.family="
                          f"{cfg.family!r} expects {FAMILIES[cfg.family].model_type!r}")

@@ -35,7 +35,6 @@ demo layout (`<out>/../stage0/detector`).
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 import zlib
 from collections.abc import Sequence
@@ -47,6 +46,7 @@ import numpy as np
 import torch
 
 from ..data.scene_labels import SceneStruct
+from ..fileio import read_json
 from ..frames import Pose
 from ..perception.centerpoint import CenterPointHead
 from ..tokenizer.model import AgentCentricTokenizer
@@ -100,7 +100,7 @@ def _resolve_model_dir(directory: str | Path) -> tuple[Path, dict]:
     else:
         raise FileNotFoundError(f"{d}: no saved TPS-Drive model (expected {d / MODEL_DIR / META_NAME} or {d / META_NAME})")
     rc_path = run_dir / RUN_CONFIG
-    return model_dir, (json.loads(rc_path.read_text()) if rc_path.is_file() else {})
+    return model_dir, (read_json(rc_path) if rc_path.is_file() else {})
 
 
 def run_config_of(directory: str | Path) -> dict:
@@ -114,9 +114,13 @@ def reader_of_run(run_config: dict, dataroot: str | Path, split: str | None, ver
     version: the dataset version folder (e.g. v1.0-mini); default the run config's data.version
     (DataConfig's default, v1.0-synthetic, when the run config names none).
     """
-    from ..config import BEVConfig, DataConfig, build
+    from ..config import BEVConfig, ConfigError, DataConfig, build
     from ..data.datasets import make_reader
 
+    if "bev" not in run_config:  # a default BEV would be another input than the one the model was trained on
+        raise ConfigError(f"the checkpoint's run config has no BEV settings (run_config.json missing or from another "
+                          f"stage; keys: {sorted(run_config) or 'none'}): pass the `train sft` / `train grpo` output "
+                          "directory, which holds its run_config.json")
     data = build(DataConfig, run_config.get("data", {}))
     if version is not None:
         data = dataclasses.replace(data, version=version)

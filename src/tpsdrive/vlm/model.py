@@ -74,10 +74,11 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
 from ..constants import COMMANDS
+from ..fileio import read_json, read_safetensors
 from ..planner import OUT_LOSS as PLANNER_LOSS
 from ..planner import SEGMENT_ACTION, SEGMENT_SCENE, SEGMENT_WORLD, DiffusionPlanner, PlannerConfig
 from .backbone import Backbone, _effective_weight, build_backbone
@@ -624,7 +625,7 @@ class TPSDriveModel(nn.Module):
         meta_path = directory / META_NAME
         if not meta_path.is_file():
             raise FileNotFoundError(f"{directory}: not a saved TPSDriveModel (no {META_NAME})")
-        meta = json.loads(meta_path.read_text())
+        meta = read_json(meta_path)
         if meta.get("format") != FORMAT:
             raise ValueError(f"{meta_path}: format {meta.get('format')!r}, expected {FORMAT!r}")
         cfg = build(WorldModelConfig, meta["config"])
@@ -633,11 +634,11 @@ class TPSDriveModel(nn.Module):
         backbone = Backbone.from_pretrained(directory / "backbone", trainable=trainable, pretrained_path=pretrained_path)
         planner = DiffusionPlanner.from_pretrained(directory / "planner")
         model = cls(cfg, backbone=backbone, planner=planner)
-        model.residual_heads.load_state_dict(load_file(str(directory / HEADS_NAME)))
+        model.residual_heads.load_state_dict(read_safetensors(directory / HEADS_NAME))
         if model.persistence is not None:
             if not (directory / PRIOR_NAME).is_file():
                 raise FileNotFoundError(f"{directory}: config.persistence_prior={cfg.persistence_prior} but no {PRIOR_NAME}")
-            saved = load_file(str(directory / PRIOR_NAME))
+            saved = read_safetensors(directory / PRIOR_NAME)
             with torch.no_grad():
                 model.persistence.beta.copy_(saved["beta"].reshape(model.persistence.beta.shape))
                 if getattr(model.persistence, "gate", None) is not None:

@@ -10,14 +10,23 @@ unless `overwrite=True`, which first removes exactly the files of the previous s
 dataset (its scenes' images, lidar files, maps and CAN files, listed by its own tables);
 a CAN-bus file this run would write but that is not from a previous synthetic dataset
 (e.g. real nuScenes CAN data) is always refused.
+
+Interrupted runs: `<dataroot>/GENERATING.json` (the scene names this run writes) is written before the
+first file and removed after the last. A run that finds it knows the previous one was stopped (Ctrl-C,
+SIGKILL, a full disk) and removes exactly that run's files before generating again — the world is
+deterministic, so this is a resume. Pool workers die with the generating process (Linux:
+PR_SET_PDEATHSIG), so a killed run leaves no process writing behind it.
 """
 
 from __future__ import annotations
 
+import ctypes
 import glob
 import json
 import os
 import shutil
+import signal
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -27,7 +36,8 @@ from .capture import CaptureConfig, KeyframeCapture, capture_keyframe, ground_ra
 from .layout import LayoutConfig
 from .scenario import Scenario, ScenarioConfig, build_scenario
 from .sensors import camera_rig
-from .writer import TABLES, VERSION, light_state_changes, scene_start_us, scene_tables, static_tables, write_dataset_files
+from .writer import (TABLES, VERSION, light_state_changes, scene_start_us, scene_tables, static_tables, token,
+                     write_dataset_files)
 
 
 class DatarootExistsError(FileExistsError):
@@ -86,6 +96,21 @@ def _worker(args) -> SceneResult:
     return generate_scene(*args)
 
 
+MARKER = "GENERATING.json"  # <dataroot>/GENERATING.json: a generate run in progress (or interrupted), its scenes
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Pool-worker initializer: SIGKILL this worker when the generating process dies (a killed parent would
+    otherwise leave workers writing images, then blocking for good on their result pipe). Linux only."""
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:  # the parent died before prctl took effect
+        os._exit(1)
+
+
 def generate(dataroot: str, n_scenes: int, seed: int = 0, cfg: WorldConfig | None = None, workers: int | None = None,
              progress: bool = False, overwrite: bool = False) -> list[SceneResult]:
     """Generate a dataset; returns the per-scene results (simulations and ground truth kept in memory)."""
@@ -96,10 +121,16 @@ def generate(dataroot: str, n_scenes: int, seed: int = 0, cfg: WorldConfig | Non
     cfg = cfg or WorldConfig()
     workers = workers or min(n_scenes, os.cpu_count() or 1, 4)
     os.makedirs(dataroot, exist_ok=True)
-    _clear_previous(dataroot, [scene_name(i) for i in range(n_scenes)], overwrite)
+    names = [scene_name(i) for i in range(n_scenes)]
+    _clear_interrupted(dataroot)
+    _clear_previous(dataroot, names, overwrite)
+    marker = os.path.join(dataroot, MARKER)
+    with open(marker + ".tmp", "w") as f:
+        json.dump({"version": VERSION, "scenes": names, "seed": seed}, f)
+    os.replace(marker + ".tmp", marker)
     jobs = [(dataroot, i, seed, cfg) for i in range(n_scenes)]
     if workers > 1:
-        with ProcessPoolExecutor(workers) as pool:
+        with ProcessPoolExecutor(workers, initializer=_die_with_parent, initargs=(os.getpid(),)) as pool:
             results = []
             for res in pool.map(_worker, jobs):
                 results.append(res)
@@ -122,7 +153,38 @@ def generate(dataroot: str, n_scenes: int, seed: int = 0, cfg: WorldConfig | Non
     splits = {"synthetic_train": [n for n in names if n not in val], "synthetic_val": val, "synthetic_all": names}
     lights = {res.scenario.name: light_state_changes(res.scenario, scene_start_us(res.index)) for res in results}
     write_dataset_files(dataroot, tables, splits, lights)
+    os.remove(marker)  # last: the dataset is complete
     return results
+
+
+def _scene_files(dataroot: str, name: str) -> list[str]:
+    """Every file `scene_tables` writes for scene ``name`` (and their .tmp partials)."""
+    patterns = (f"samples/*/{name}__*", f"maps/expansion/synthetic-{name}.json*", f"can_bus/{name}_pose.json*",
+                f"maps/{token(name, 'map')}.png*", f"{VERSION}/world_states/{name}.npz*")
+    return [p for pattern in patterns for p in glob.glob(os.path.join(dataroot, pattern))]
+
+
+def _clear_interrupted(dataroot: str) -> None:
+    """If a previous generate run into ``dataroot`` was interrupted (its marker is still there), remove exactly the
+    files it wrote (its scenes' files and its version folder, which it alone created), then the marker."""
+    marker = os.path.join(dataroot, MARKER)
+    if not os.path.isfile(marker):
+        return
+    try:
+        with open(marker) as f:
+            names = list(json.load(f)["scenes"])
+    except (OSError, ValueError, KeyError, TypeError):
+        raise DatarootExistsError(f"{marker} is unreadable: cannot tell which files the interrupted run wrote; "
+                                  "remove the partial dataset by hand") from None
+    print(f"{dataroot}: a previous generate run was interrupted ({len(names)} scenes); removing its files and "
+          "generating again", flush=True)
+    for name in names:
+        for path in _scene_files(dataroot, name):
+            os.remove(path)
+    vdir = os.path.join(dataroot, VERSION)
+    if os.path.isdir(vdir):
+        shutil.rmtree(vdir)
+    os.remove(marker)
 
 
 def _clear_previous(dataroot: str, new_scenes: list[str], overwrite: bool) -> None:

@@ -155,7 +155,7 @@ def load_world_states(path: str) -> WorldStates:
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in _WORLD_ARRAYS if k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile) as e:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         raise DatasetError(" ".join(f"{path}: cannot read the world-state sidecar ({e}); expected an .npz file".split())) from None
     missing = [k for k in _WORLD_ARRAYS if k not in arrays]
     if missing:

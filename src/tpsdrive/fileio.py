@@ -1,0 +1,89 @@
+"""Reading the project's files with errors that name the file: JSON, safetensors, npz.
+
+Every loader of a saved artifact (checkpoints, `save_pretrained` directories, run configs, caches, plan
+files) reads through these, so a truncated or foreign file is one line — ``<path>: not valid JSON
+(Expecting value at line 1)`` — instead of a library traceback that does not say which file it was
+(safetensors' "Error while deserializing header" names none). This module imports no project layer.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+class FileFormatError(ValueError):
+    """A file exists but cannot be read as what it should be; the message names it (one line)."""
+
+
+def _check_file(path: Path, what: str) -> None:
+    if path.is_dir():
+        raise FileFormatError(f"{path}: is a directory, expected a {what} file")
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file (a {what} file was expected)")
+
+
+def read_json(path: str | Path) -> Any:
+    """The parsed JSON of ``path``; FileNotFoundError / FileFormatError naming it otherwise."""
+    path = Path(path)
+    _check_file(path, "JSON")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise FileFormatError(f"{path}: not valid JSON ({e.msg} at line {e.lineno}, column {e.colno}; "
+                              "truncated by an interrupted write?)") from None
+    except UnicodeDecodeError as e:
+        raise FileFormatError(f"{path}: not valid JSON (not UTF-8 text: {e.reason} at byte {e.start})") from None
+
+
+def read_safetensors(path: str | Path, device: str = "cpu", framework: str = "pt") -> dict:
+    """All tensors of a safetensors file ({name: tensor}, numpy arrays with ``framework="numpy"``)."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    _check_file(path, "safetensors")
+    try:
+        with safe_open(str(path), framework=framework, device=device) as f:
+            return {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as e:  # SafetensorError (a Rust exception type) and the header's own errors
+        if isinstance(e, (OSError, MemoryError)):
+            raise
+        raise FileFormatError(f"{path}: not a readable safetensors file ({_one_line(e)})") from None
+
+
+def safetensors_metadata(path: str | Path) -> dict[str, str]:
+    """The string metadata of a safetensors header ({} when it has none)."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    _check_file(path, "safetensors")
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            return dict(f.metadata() or {})
+    except Exception as e:
+        if isinstance(e, (OSError, MemoryError)):
+            raise
+        raise FileFormatError(f"{path}: not a readable safetensors file ({_one_line(e)})") from None
+
+
+def read_npz(path: str | Path) -> dict[str, np.ndarray]:
+    """All arrays of an ``.npz`` file, loaded (no pickles)."""
+    path = Path(path)
+    _check_file(path, "npz")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, EOFError, ValueError) as e:
+        raise FileFormatError(f"{path}: not a readable .npz file ({_one_line(e)})") from None
+
+
+def _one_line(error: BaseException) -> str:
+    text = " ".join(str(error).split())
+    return text[:200] or type(error).__name__
+
+
+__all__ = ["FileFormatError", "read_json", "read_npz", "read_safetensors", "safetensors_metadata"]

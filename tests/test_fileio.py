@@ -1,0 +1,52 @@
+"""tpsdrive.fileio: every loader's bad file is one line naming it (truncated, foreign, a directory, missing)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from tpsdrive.fileio import FileFormatError, read_json, read_npz, read_safetensors, safetensors_metadata
+
+
+@pytest.fixture()
+def files(tmp_path):
+    save_file({"w": torch.arange(6.0).reshape(2, 3)}, str(tmp_path / "m.safetensors"), metadata={"k": "v"})
+    (tmp_path / "c.json").write_text(json.dumps({"a": [1, 2]}))
+    np.savez_compressed(tmp_path / "p.npz", pred=np.ones((4, 6, 2)), gt=np.zeros(3))
+    return tmp_path
+
+
+def test_good_files_read_back(files):
+    assert torch.equal(read_safetensors(files / "m.safetensors")["w"], torch.arange(6.0).reshape(2, 3))
+    assert read_safetensors(files / "m.safetensors", framework="numpy")["w"].shape == (2, 3)
+    assert safetensors_metadata(files / "m.safetensors") == {"k": "v"}
+    assert read_json(files / "c.json") == {"a": [1, 2]}
+    z = read_npz(files / "p.npz")
+    assert set(z) == {"pred", "gt"} and z["pred"].shape == (4, 6, 2)
+
+
+READERS = {"m.safetensors": read_safetensors, "c.json": read_json, "p.npz": read_npz}
+
+
+@pytest.mark.parametrize("name", sorted(READERS))
+@pytest.mark.parametrize("damage", ["truncated", "garbage", "empty"])
+def test_a_damaged_file_is_one_line_naming_it(files, name, damage):
+    path = files / name
+    data = path.read_bytes()
+    path.write_bytes({"truncated": data[: len(data) // 2], "garbage": b"\x00\xffnot it" * 10, "empty": b""}[damage])
+    with pytest.raises(FileFormatError) as e:
+        READERS[name](path)
+    assert str(path) in str(e.value) and "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("name", sorted(READERS))
+def test_missing_and_directory(files, name):
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        READERS[name](files / "absent" / name)
+    (files / "dir").mkdir()
+    with pytest.raises(FileFormatError, match="is a directory"):
+        READERS[name](files / "dir")
