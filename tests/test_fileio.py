@@ -50,3 +50,24 @@ def test_missing_and_directory(files, name):
     (files / "dir").mkdir()
     with pytest.raises(FileFormatError, match="is a directory"):
         READERS[name](files / "dir")
+
+
+def test_written_weights_and_directories_get_the_umask_modes(tmp_path):
+    """safetensors (and mkstemp) write 0600; the project's writers leave what a plain open would (0666 - umask)."""
+    import os
+
+    from tpsdrive.fileio import default_modes, write_safetensors
+
+    mask = os.umask(0o022)
+    try:
+        path = write_safetensors({"w": torch.ones(2)}, tmp_path / "w.safetensors")
+        assert path.stat().st_mode & 0o777 == 0o644
+        write_safetensors({"a": np.ones(3)}, tmp_path / "a.safetensors")
+        assert (tmp_path / "a.safetensors").stat().st_mode & 0o777 == 0o644
+        (tmp_path / "d").mkdir(mode=0o700)
+        (tmp_path / "d" / "f").write_text("x")
+        os.chmod(tmp_path / "d" / "f", 0o600)
+        default_modes(tmp_path / "d")
+        assert (tmp_path / "d").stat().st_mode & 0o777 == 0o755 and (tmp_path / "d" / "f").stat().st_mode & 0o777 == 0o644
+    finally:
+        os.umask(mask)

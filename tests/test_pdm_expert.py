@@ -7,6 +7,7 @@ NAVSIM's human agent scores PDMS 0.948; the issue's bar for our expert is a mean
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -58,6 +59,40 @@ def test_cli_writes_result_and_reuses_the_cache(val_scenes, tmp_path, capsys):
     second = json.loads((tmp_path / "r.json").read_text())
     assert first["per_scene"] == second["per_scene"] and first["n_scenes"] == 12
     assert "EPDMS" in capsys.readouterr().out
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only directories")
+def test_a_read_only_scenes_directory_scores_without_the_cache(val_scenes, tmp_path):
+    scenes = val_scenes[:4]
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    save_scenes(scenes, str(ro / "scenes.json"))
+    save_trajectories({s.token: s.human for s in scenes}, str(ro / "traj.json"))
+    os.chmod(ro, 0o555)
+    try:
+        with pytest.warns(UserWarning, match="reference cache was not written"):
+            assert main(["eval", "pdm", "--scenes", str(ro / "scenes.json"), "--trajectories", str(ro / "traj.json"),
+                         "--version", "v1", "--out", str(tmp_path / "r.json")]) == 0
+        assert json.loads((tmp_path / "r.json").read_text())["n_scenes"] == 4
+    finally:
+        os.chmod(ro, 0o755)
+
+
+def test_a_cache_that_cannot_be_written_is_a_warning(val_scenes, tmp_path, monkeypatch):
+    """(as root, where a read-only directory is still writable: the write itself fails)"""
+    import builtins
+
+    real_open = builtins.open
+
+    def no_cache(path, mode="r", *a, **k):
+        if str(path).endswith(".pdm_cache.json.tmp") and "w" in mode:
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_open(path, mode, *a, **k)
+
+    monkeypatch.setattr(builtins, "open", no_cache)
+    with pytest.warns(UserWarning, match="reference cache was not written"):
+        refs = references(val_scenes[:3], cache_path=str(tmp_path / "s.json.pdm_cache.json"), scenes_sha="x")
+    assert len(refs) == 3 and not (tmp_path / "s.json.pdm_cache.json").exists()
 
 
 def test_cli_one_line_errors(tmp_path, capsys):

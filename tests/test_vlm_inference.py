@@ -234,3 +234,31 @@ def test_a_dominant_persistence_prior_forecasts_the_current_codes_at_every_level
     outs = planner.plan([s for s, _ in items], future_poses=[t.future_ego_pose for _, t in items])
     for o in outs:
         np.testing.assert_array_equal(o.world_codes, o.current_codes)
+
+
+def test_a_moved_run_loads_and_a_replaced_tokenizer_is_refused(run_dir, cfg, tmp_path):
+    """run_config.json records the tokenizer's SHA-256 and each upstream dir relative to the run: a run moved together
+    with its upstream dirs loads; a tokenizer retrained in place is refused in one line naming both hashes."""
+    import json
+    import shutil
+
+    from tpsdrive.tokenizer.model import AgentCentricTokenizer
+    from tpsdrive.training.checkpoint import state_sha256
+    from tpsdrive.vlm.inference import TPSDrive, relative_dirs
+
+    root = Path(shutil.copytree(run_dir, tmp_path / "run"))
+    rc_path = root / "stage2" / "run_config.json"
+    rc = json.loads(rc_path.read_text())
+    tok_dir = root / "stage1" / "tokenizer"
+    rc.update(stage="sft", tokenizer_dir=str(tok_dir.resolve()),
+              upstream_sha256=state_sha256(AgentCentricTokenizer.from_pretrained(str(tok_dir)).state_dict()))
+    rc.update(relative_dirs(rc, root / "stage2"))
+    rc_path.write_text(json.dumps(rc))
+    TPSDrive.from_pretrained(root / "stage2")
+    moved = Path(shutil.move(str(root), str(tmp_path / "elsewhere")))  # the recorded absolute path is gone
+    assert TPSDrive.from_pretrained(moved / "stage2").tokenizer is not None
+    torch.manual_seed(123)  # "retrained in place": other weights under the same path
+    AgentCentricTokenizer(cfg.tokenizer).set_phase("residual").save_pretrained(str(moved / "stage1" / "tokenizer"))
+    with pytest.raises(ValueError, match="is not the one .* was trained with") as e:
+        TPSDrive.from_pretrained(moved / "stage2")
+    assert "\n" not in str(e.value) and rc["upstream_sha256"][:12] in str(e.value)

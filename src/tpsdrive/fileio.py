@@ -9,6 +9,7 @@ files) reads through these, so a truncated or foreign file is one line — ``<pa
 from __future__ import annotations
 
 import json
+import os
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -81,9 +82,34 @@ def read_npz(path: str | Path) -> dict[str, np.ndarray]:
         raise FileFormatError(f"{path}: not a readable .npz file ({_one_line(e)})") from None
 
 
+def default_modes(path: str | Path) -> Path:
+    """Give ``path`` (a file, or a directory and everything in it) the modes a plain ``open`` would: 0666 / 0777
+    minus the umask. safetensors and ``tempfile.mkstemp`` write 0600, which hides a shared run's weights and
+    pictures from the rest of a lab's group."""
+    path = Path(path)
+    mask = os.umask(0)
+    os.umask(mask)
+    for p in [path, *path.rglob("*")] if path.is_dir() else [path]:
+        os.chmod(p, (0o777 if p.is_dir() else 0o666) & ~mask)
+    return path
+
+
+def write_safetensors(tensors: dict, path: str | Path, metadata: dict[str, str] | None = None) -> Path:
+    """safetensors' ``save_file`` (torch tensors, or numpy arrays when the first value is one) with `default_modes`."""
+    path = Path(path)
+    first = next(iter(tensors.values()), None)
+    if isinstance(first, np.ndarray):
+        from safetensors.numpy import save_file
+    else:
+        from safetensors.torch import save_file
+    save_file(tensors, str(path), metadata=metadata)
+    return default_modes(path)
+
+
 def _one_line(error: BaseException) -> str:
     text = " ".join(str(error).split())
     return text[:200] or type(error).__name__
 
 
-__all__ = ["FileFormatError", "read_json", "read_npz", "read_safetensors", "safetensors_metadata"]
+__all__ = ["FileFormatError", "default_modes", "read_json", "read_npz", "read_safetensors", "safetensors_metadata",
+           "write_safetensors"]

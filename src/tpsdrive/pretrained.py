@@ -13,10 +13,9 @@ import os
 import shutil
 from pathlib import Path
 
-from safetensors.torch import save_file
 from torch import nn
 
-from .fileio import read_json, read_safetensors
+from .fileio import read_json, read_safetensors, write_safetensors
 
 
 def save_pretrained(module: nn.Module, config, directory: str | Path) -> Path:
@@ -27,7 +26,7 @@ def save_pretrained(module: nn.Module, config, directory: str | Path) -> Path:
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    save_file({k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}, str(tmp / "model.safetensors"))
+    write_safetensors({k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}, str(tmp / "model.safetensors"))
     (tmp / "config.json").write_text(json.dumps({"class": type(module).__name__, "config": to_dict(config)}, indent=1))
     if directory.exists():
         shutil.rmtree(directory)

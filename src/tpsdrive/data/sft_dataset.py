@@ -37,9 +37,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.numpy import save_file
 
-from ..fileio import read_safetensors, safetensors_metadata
+from ..fileio import read_safetensors, safetensors_metadata, write_safetensors
 from ..types import EgoKinematics
 from .datasets import INDEX
 
@@ -108,7 +107,7 @@ class SFTSamples:
         path.parent.mkdir(parents=True, exist_ok=True)
         meta = {"format": FORMAT, "key": key, **{k: json.dumps(getattr(self, k)) for k in _STRINGS}}
         tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
-        save_file({k: np.ascontiguousarray(getattr(self, k)) for k in _ARRAYS}, str(tmp), metadata=meta)
+        write_safetensors({k: np.ascontiguousarray(getattr(self, k)) for k in _ARRAYS}, str(tmp), metadata=meta)
         os.replace(tmp, path)
         return path
 

@@ -17,10 +17,9 @@ import json
 import os
 
 import torch
-from safetensors.torch import save_file
 from torch import nn
 
-from ..fileio import read_json, read_safetensors
+from ..fileio import read_json, read_safetensors, write_safetensors
 from .configuration import TokenizerConfig
 from .losses import reconstruction_loss
 from .quantizer import ResidualQuantizer
@@ -203,7 +202,7 @@ class AgentCentricTokenizer(nn.Module):
         os.makedirs(directory, exist_ok=True)
         state = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
         wpath = os.path.join(directory, WEIGHTS_NAME)
-        save_file(state, wpath + ".tmp", metadata={"format": CHECKPOINT_FORMAT})
+        write_safetensors(state, wpath + ".tmp", metadata={"format": CHECKPOINT_FORMAT})
         os.replace(wpath + ".tmp", wpath)
         cpath = os.path.join(directory, CONFIG_NAME)
         with open(cpath + ".tmp", "w") as f:

@@ -21,9 +21,8 @@ import shutil
 from pathlib import Path
 
 import torch
-from safetensors.torch import save_file
 
-from ..fileio import read_json, read_safetensors, safetensors_metadata
+from ..fileio import read_json, read_safetensors, safetensors_metadata, write_safetensors
 
 
 def _dedupe(state: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
@@ -86,10 +85,10 @@ def save_checkpoint(path: str | Path, model_state: dict[str, torch.Tensor], opti
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     tensors, aliases = _dedupe(model_state)
-    save_file(tensors, str(tmp / "model.safetensors"), metadata={"aliases": json.dumps(aliases)} if aliases else None)
+    write_safetensors(tensors, str(tmp / "model.safetensors"), metadata={"aliases": json.dumps(aliases)} if aliases else None)
     if optimizer_state is not None:
         tensors, meta = _optimizer_to_flat(optimizer_state)
-        save_file({k: v.cpu() for k, v in tensors.items()}, str(tmp / "optimizer.safetensors"))
+        write_safetensors({k: v.cpu() for k, v in tensors.items()}, str(tmp / "optimizer.safetensors"))
         (tmp / "optimizer.json").write_text(json.dumps(meta))
     (tmp / "trainer_state.json").write_text(json.dumps(trainer_state))
     (tmp / "config.json").write_text(json.dumps(config, indent=1))

@@ -29,10 +29,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from safetensors.torch import save_file
 from torch import nn
 
-from ..fileio import FileFormatError, read_json, read_safetensors
+from ..fileio import FileFormatError, read_json, read_safetensors, write_safetensors
 from ..planner import OUT_LOSS
 from ..vlm.decoding import DecodingConfig
 from ..vlm.prompt import ATTENTION_MASK, COND_MASK, COND_POSITIONS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
@@ -195,7 +194,7 @@ def fit_planner(model, dataset, cfg: PlannerFitConfig, out: str | Path, progress
             cache = condition_cache(model, dataset, cfg, progress=progress and state.is_main_process)
             if state.is_main_process:
                 tmp = path.with_suffix(".tmp")
-                save_file({COND: cache[COND].contiguous(), MASK: cache[MASK].to(torch.uint8)}, str(tmp))
+                write_safetensors({COND: cache[COND].contiguous(), MASK: cache[MASK].to(torch.uint8)}, str(tmp))
                 tmp.replace(path)
                 (out / "conditions.json").write_text(json.dumps({"key": key}))
     planner = model.planner

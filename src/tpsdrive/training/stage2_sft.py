@@ -36,6 +36,7 @@ from ..config import ConfigError, TPSDriveConfig, to_dict
 from ..data.sft_dataset import SFTDataset, SFTSamples, load_or_encode
 from ..tokenizer.model import AgentCentricTokenizer
 from ..vlm.backbone import VISUAL
+from ..vlm.inference import relative_dirs
 from ..vlm.model import TPSDriveModel, WorldModelConfig
 from .loop import dataset_record, train
 from .planner_fit import fit_planner
@@ -194,6 +195,7 @@ def _write_run_config(out: Path, run_config: dict, tokenizer_dir: Path, dataroot
     if PartialState().is_main_process:
         out.mkdir(parents=True, exist_ok=True)
         doc = {"tokenizer_dir": str(tokenizer_dir.resolve()), **run_config}
+        doc.update(relative_dirs(doc, out))
         if dataroot_read is not None:
             doc[DATAROOT_READ] = dataroot_read
         if planner_fit is not None:

@@ -58,7 +58,7 @@ from ..rl.reference import SnapshotReference
 from ..rl.scene_rewards import SceneRewards, full_reward
 from ..rl.rollouts import generate_rollouts, world_logprobs
 from ..vlm.decoding import DecodingConfig
-from ..vlm.inference import default_detector_dir
+from ..vlm.inference import RECORDED_DIRS, default_detector_dir, recorded_dir, relative_dirs
 from ..vlm.model import TPSDriveModel
 from ..vlm.prompt import TRAJECTORY, TRAJECTORY_VALID
 from .loop import train
@@ -235,11 +235,14 @@ def train_grpo(cfg: TPSDriveConfig, data, sft_dir: str | Path, out: str | Path, 
     dataset = PromptDataset(samples, policy.builder, image_reader if policy.config.prompt.cameras else None)
     run_config = {"stage": "grpo", "sft_dir": str(sft_dir.resolve()), "samples": len(samples),
                   "stage3": to_dict(s3), "data": rc2.get("data"), "bev": rc2.get("bev")}
-    doc = {k: rc2[k] for k in ("tokenizer_dir", "detector_dir", "head_dir") if k in rc2}
+    doc = {k: recorded_dir(rc2, k, sft_dir) for k in RECORDED_DIRS if k in rc2}
     detector = default_detector_dir(sft_dir, rc2)  # the one the Stage-2 model loads, so the refined model
     if detector is not None:                        # loads the same wherever `out` lies
         doc["detector_dir"] = str(Path(detector).resolve())
+    if rc2.get("upstream_sha256"):
+        doc["tokenizer_sha256"] = rc2["upstream_sha256"]  # what the Stage-2 model was trained on
     out.mkdir(parents=True, exist_ok=True)
+    doc.update(relative_dirs(doc, out))
     (out / RUN_CONFIG).write_text(json.dumps({**doc, **run_config}, indent=1))
     log = ScalarLog(out)
     try:

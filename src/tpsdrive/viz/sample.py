@@ -17,6 +17,7 @@ from matplotlib.patches import Polygon as MplPolygon
 
 from ..constants import DETECTION_CLASSES
 from ..data.bev import CHANNELS, BEVGridConfig
+from ..fileio import default_modes
 from ..frames import box_corners_2d, ego_footprint, ego_to_sensor, project_to_image
 from ..types import Boxes, Sample, Targets, VectorMap
 
@@ -229,6 +230,7 @@ def save_figure(fig, out_png: Path, dpi: int) -> Path:
     try:
         with os.fdopen(fd, "wb") as f:
             fig.savefig(f, format="png", dpi=dpi)
+        default_modes(tmp)  # mkstemp made it 0600
         os.replace(tmp, out_png)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -45,7 +45,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..fileio import read_json
+from ..fileio import default_modes, read_json
 from .configuration import VLMConfig
 from .positions import grid_position_ids
 from .processor import VLMProcessor, load_processor, tiny_image_processor
@@ -269,6 +269,7 @@ class Backbone(nn.Module):
         if self.cfg.is_tiny:
             base = copy.deepcopy(self.model).unload() if self.is_peft else self.model
             base.save_pretrained(str(tmp / "base"))
+        default_modes(tmp)  # (transformers / peft write their safetensors 0600)
         if directory.exists():
             shutil.rmtree(directory)
         os.replace(tmp, directory)

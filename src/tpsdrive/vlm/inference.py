@@ -132,6 +132,32 @@ def _tokenizer_dir(d: Path) -> Path:
     return d / "tokenizer" if (d / "tokenizer" / "config.json").is_file() else d
 
 
+RECORDED_DIRS = ("tokenizer_dir", "detector_dir", "head_dir")  # upstream directories a run config records
+RELATIVE = "_relative"  # run_config.json also records each as "<key>_relative" to the run directory
+
+
+def relative_dirs(run_config: dict, run_dir: Path) -> dict:
+    """``{"<key>_relative": path relative to run_dir}`` for the `RECORDED_DIRS` a run config holds, so a run
+    directory moved together with its upstream directories still finds them (`recorded_dir`)."""
+    import os
+
+    return {k + RELATIVE: os.path.relpath(run_config[k], Path(run_dir).resolve())
+            for k in RECORDED_DIRS if run_config.get(k)}
+
+
+def recorded_dir(run_config: dict, key: str, run_dir: Path) -> str:
+    """The directory a run config records under ``key``: the absolute path if it exists, else the same
+    location relative to ``run_dir`` (the runs moved together); FileNotFoundError naming both otherwise."""
+    recorded = run_config[key]
+    if recorded is None or Path(recorded).exists():
+        return recorded
+    relative = run_config.get(key + RELATIVE)
+    if relative is not None and (Path(run_dir) / relative).exists():
+        return str((Path(run_dir) / relative).resolve())
+    tried = f" or {Path(run_dir) / relative}" if relative is not None else ""
+    raise FileNotFoundError(f"{Path(run_dir) / RUN_CONFIG}: {key} {recorded}{tried} does not exist (moved or removed?)")
+
+
 def default_detector_dir(run_dir: Path, run_config: dict) -> str | Path | None:
     """The Stage-0 detector a run loads by default: run_config's "detector_dir", else `<run_dir>/../stage0`."""
     guess = Path(run_dir).parent / "stage0"
@@ -191,6 +217,7 @@ class TPSDrive:
         a head fine-tuned on decoded features; default run_config["head_dir"] if present, else none.
         """
         mdir, rc = _resolve_model_dir(model_dir)
+        rc = {**rc, **{k: recorded_dir(rc, k, mdir.parent) for k in RECORDED_DIRS if k in rc}}
         if tokenizer_dir is None:
             if "tokenizer_dir" not in rc:
                 raise FileNotFoundError(f"{mdir}: no {RUN_CONFIG} naming the tokenizer; pass tokenizer_dir")
@@ -203,6 +230,15 @@ class TPSDrive:
         head_dir = head_dir if head_dir is not None else rc.get("head_dir")
         model = TPSDriveModel.from_pretrained(mdir)
         tokenizer = AgentCentricTokenizer.from_pretrained(str(_tokenizer_dir(Path(tokenizer_dir))))
+        trained_with = rc.get("tokenizer_sha256") or (rc.get("upstream_sha256") if rc.get("stage") == "sft" else None)
+        if trained_with:  # the codes the model reads must be the ones it was trained on
+            from ..training.checkpoint import state_sha256
+
+            now = state_sha256(tokenizer.state_dict())
+            if now != trained_with:
+                raise ValueError(f"{_tokenizer_dir(Path(tokenizer_dir))}: tokenizer sha256 {now[:12]}… is not the one "
+                                 f"{mdir} was trained with ({trained_with[:12]}…, its {RUN_CONFIG}): it was retrained "
+                                 "or replaced; pass the original (--tokenizer) or train Stage 2 again")
         frozen = _load_head(Path(detector_dir))
         head = _load_head(Path(head_dir)) if head_dir is not None else None
         return cls(model, tokenizer, frozen, head, rc, decoding)

@@ -74,11 +74,10 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from safetensors.torch import save_file
 from torch import nn
 
 from ..constants import COMMANDS
-from ..fileio import read_json, read_safetensors
+from ..fileio import read_json, read_safetensors, write_safetensors
 from ..planner import OUT_LOSS as PLANNER_LOSS
 from ..planner import SEGMENT_ACTION, SEGMENT_SCENE, SEGMENT_WORLD, DiffusionPlanner, PlannerConfig
 from .backbone import Backbone, _effective_weight, build_backbone
@@ -600,7 +599,7 @@ class TPSDriveModel(nn.Module):
         tmp.mkdir(parents=True)
         (tmp / META_NAME).write_text(json.dumps({"format": FORMAT, "config": to_dict(self.config)}, indent=1))
         self.backbone.save_pretrained(tmp / "backbone")
-        save_file({k: v.detach().cpu().contiguous() for k, v in self.residual_heads.state_dict().items()},
+        write_safetensors({k: v.detach().cpu().contiguous() for k, v in self.residual_heads.state_dict().items()},
                   str(tmp / HEADS_NAME))
         self.planner.save_pretrained(tmp / "planner")
         if self.persistence is not None:
@@ -608,7 +607,7 @@ class TPSDriveModel(nn.Module):
                        .contiguous() for k, v in self.persistence.state_dict().items()}
             if self.residual_persistence is not None:
                 tensors["residual_beta"] = self.residual_persistence.beta.detach().cpu().contiguous()
-            save_file(tensors, str(tmp / PRIOR_NAME))
+            write_safetensors(tensors, str(tmp / PRIOR_NAME))
         if directory.exists():
             shutil.rmtree(directory)
         os.replace(tmp, directory)

@@ -28,11 +28,13 @@ sub-scores) is computed once per scene and cached: in memory per call, and on di
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import multiprocessing as mp
 import os
 import time
+import warnings
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -233,9 +235,15 @@ def references(scenes: list[PDMScene], cfg: PDMEvalConfig = PDMEvalConfig(), wor
     refs = _map(_reference_job, len(scenes), workers)
     if cache_path and key:
         tmp = cache_path + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump({"key": key, "scenes": refs}, f)
-        os.replace(tmp, cache_path)
+        try:
+            with open(tmp, "w") as f:
+                json.dump({"key": key, "scenes": refs}, f)
+            os.replace(tmp, cache_path)
+        except OSError as e:  # a cache: a read-only or full directory costs the next run time, not this result
+            warnings.warn(f"{cache_path}: the reference cache was not written ({e.strerror or e}); the next run "
+                          "recomputes the references", stacklevel=2)
+            with contextlib.suppress(OSError):
+                os.remove(tmp)
     return refs
 
 
