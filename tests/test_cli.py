@@ -71,6 +71,16 @@ def test_bad_arguments_and_numbers_are_one_line_before_any_work(tmp_path, capsys
     assert not any(tmp_path.iterdir())  # nothing written (no world generated, no run directory made)
 
 
+def test_a_bad_out_is_one_line_before_the_data_is_read(tmp_path, capsys):
+    (tmp_path / "file").write_text("x")
+    for out, fragment in ((tmp_path / "file", "exists and is not a directory"),
+                          (tmp_path / "file" / "sub", "cannot create it")):
+        # the dataroot does not exist either: the --out check comes first
+        assert main(["train", "detector", "--dataroot", str(tmp_path / "no_data"), "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert fragment in err and str(out) in err and "\n" not in err
+
+
 def test_generate_refuses_to_overwrite_and_overwrite_replaces(tiny_root, tmp_path, capsys):
     assert main(["generate", "--out", tiny_root, "--scenes", "1", *TINY]) == 2
     err = capsys.readouterr().err.strip()
@@ -150,3 +160,16 @@ def test_sigkill_of_generate_leaves_no_worker_and_a_rerun_completes(tmp_path):
     for table in ("scene", "sample_data", "ego_pose", "sample_annotation"):
         assert (out / "v1.0-synthetic" / f"{table}.json").read_bytes() == \
             (fresh / "v1.0-synthetic" / f"{table}.json").read_bytes()
+
+
+def test_help_does_not_import_the_models():
+    """`tpsdrive --help` / `generate --help` stay fast: the CLI module imports no torch, no model, no config."""
+    import subprocess
+    import sys
+
+    code = ("import sys, tpsdrive.cli; heavy = [m for m in ('torch', 'transformers', 'diffusers', 'tpsdrive.config') "
+            "if m in sys.modules]; print(heavy)")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "[]"
+    for argv in (["--help"], ["generate", "--help"], ["train", "sft", "--help"]):
+        done = subprocess.run([sys.executable, "-m", "tpsdrive.cli", *argv], capture_output=True, text=True)
+        assert done.returncode == 0 and "usage: tpsdrive" in done.stdout

@@ -146,3 +146,27 @@ def test_ctrl_c_exits_130_with_one_line(monkeypatch, capsys):
     assert main(["train", "detector", "--out", "x"]) == 130
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "interrupted" in err and "Traceback" not in err
+
+
+def test_an_export_is_complete_or_absent_and_a_lost_one_is_rewritten(frames, tmp_path, capsys, root):
+    """A stopped run (stop_at: what a kill leaves) has a checkpoint but no detector/ export; its consumer says the run
+    is unfinished in one line; finishing writes it; a finished run called again rewrites a lost export."""
+    import shutil
+
+    from tpsdrive.training.stage0_detector import train_detector
+
+    cfg, data = frames
+    cfg = load_config(None, [s for s in TINY + STEPS if s != "--set"] + ["stage0.save_every=1"])
+    s0 = tmp_path / "s0"
+    train_detector(cfg, data, s0, progress=False, stop_at=1)
+    assert (s0 / "checkpoint-last").is_dir() and not (s0 / "detector").exists()
+    argv = ["train", "tokenizer", "--phase", "primary", "--detector", str(s0), "--out", str(tmp_path / "s1"),
+            "--dataroot", root, *TINY, *STEPS]
+    assert main(argv) == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "unfinished" in line and "step 1" in line
+    train_detector(cfg, data, s0, progress=False)  # resumed to the end: the export now exists
+    exported = (s0 / "detector" / "model.safetensors").read_bytes()
+    shutil.rmtree(s0 / "detector")
+    train_detector(cfg, data, s0, progress=False)  # finished already: only the export is written again
+    assert (s0 / "detector" / "model.safetensors").read_bytes() == exported

@@ -10,7 +10,15 @@ import os
 import sys
 from pathlib import Path
 
-from .config import ConfigError, load_config
+from .errors import ConfigError
+
+
+def load_config(path, overrides):
+    """`tpsdrive.config.load_config`, imported when a command runs: the config's dataclasses import the model
+    modules (~5 s), which `tpsdrive --help` should not pay."""
+    from .config import load_config as load
+
+    return load(path, overrides)
 
 
 def _cmd_generate(args) -> int:
@@ -50,10 +58,25 @@ def _frames(cfg, dataroot: str, split: str):
     return BEVFrames(make_reader(cfg, dataroot, split), progress=True)
 
 
+def writable_dir(path: str | Path) -> Path:
+    """Create ``path`` (and its parents) and check that files can be written in it, before any work: a bad ``--out``
+    (a file, a read-only parent) is one line now, not after the BEV frames are built."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise NotADirectoryError(f"--out {path}: exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OSError(f"--out {path}: cannot create it ({e.strerror or e})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise PermissionError(f"--out {path}: not writable")
+    return path
+
+
 def _cmd_train(args) -> int:
     cfg = load_config(args.config, args.set)
     dataroot = args.dataroot or cfg.data.dataroot
-    out = Path(args.out)
+    out = writable_dir(args.out)
     if args.stage == "detector":
         from .training.stage0_detector import train_detector
 

@@ -21,16 +21,13 @@ import yaml
 
 from .data.bev import CHANNELS, BEVGridConfig, BEVHistoryConfig, PerceptionNoiseConfig, history_channel_names
 from .data.world.generate import WorldConfig
+from .errors import ConfigError  # re-exported: the one definition is in errors.py (imported by the CLI alone)
 from .perception.centerpoint import CenterPointConfig
 from .rl.rewards import RewardConfig
 from .tokenizer.configuration import TokenizerConfig
 from .training.loop import TrainConfig
 from .training.planner_fit import PlannerFitConfig
 from .vlm.model import WorldModelConfig
-
-
-class ConfigError(ValueError):
-    """A bad config file, key or value (the message is one line)."""
 
 
 @dataclass(frozen=True)

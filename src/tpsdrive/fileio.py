@@ -106,10 +106,25 @@ def write_safetensors(tensors: dict, path: str | Path, metadata: dict[str, str] 
     return default_modes(path)
 
 
+def unfinished_hint(export_dir: str | Path) -> str:
+    """" (the run in <run dir> is unfinished: ...)" when the run directory holding ``export_dir`` has a
+    checkpoint but no export yet (exports are written only when a run finishes, `training.loop.train`), else ""."""
+    run_dir = Path(export_dir).parent
+    state = run_dir / "checkpoint-last" / "trainer_state.json"
+    if not state.is_file():
+        return ""
+    try:
+        step = json.loads(state.read_text()).get("step", "?")
+    except (OSError, ValueError, AttributeError):
+        step = "?"
+    return (f" (the run in {run_dir} is unfinished: its checkpoint-last is at step {step}; run the same command again "
+            "to finish it)")
+
+
 def _one_line(error: BaseException) -> str:
     text = " ".join(str(error).split())
     return text[:200] or type(error).__name__
 
 
-__all__ = ["FileFormatError", "default_modes", "read_json", "read_npz", "read_safetensors", "safetensors_metadata",
+__all__ = ["FileFormatError", "default_modes", "unfinished_hint", "read_json", "read_npz", "read_safetensors", "safetensors_metadata",
            "write_safetensors"]

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from torch import nn
 
-from .fileio import read_json, read_safetensors, write_safetensors
+from .fileio import read_json, read_safetensors, unfinished_hint, write_safetensors
 
 
 def save_pretrained(module: nn.Module, config, directory: str | Path) -> Path:
@@ -41,7 +41,8 @@ def load_pretrained(module_cls, config_cls, directory: str | Path):
     directory = Path(directory)
     meta_path = directory / "config.json"
     if not meta_path.is_file() or not (directory / "model.safetensors").is_file():
-        raise FileNotFoundError(f"{directory}: not a save_pretrained directory (expected config.json and model.safetensors)")
+        raise FileNotFoundError(f"{directory}: not a save_pretrained directory (expected config.json and "
+                                f"model.safetensors){unfinished_hint(directory)}")
     meta = read_json(meta_path)
     if meta.get("class") != module_cls.__name__:
         raise ValueError(f"{meta_path}: holds a {meta.get('class')!r}, expected a {module_cls.__name__!r}")

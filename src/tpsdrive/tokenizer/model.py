@@ -19,7 +19,7 @@ import os
 import torch
 from torch import nn
 
-from ..fileio import read_json, read_safetensors, write_safetensors
+from ..fileio import read_json, read_safetensors, unfinished_hint, write_safetensors
 from .configuration import TokenizerConfig
 from .losses import reconstruction_loss
 from .quantizer import ResidualQuantizer
@@ -213,6 +213,8 @@ class AgentCentricTokenizer(nn.Module):
     @classmethod
     def from_pretrained(cls, directory: str, map_location: str | torch.device = "cpu") -> "AgentCentricTokenizer":
         """Inverse of `save_pretrained`; the model comes back in eval mode in its saved phase."""
+        if not os.path.isfile(os.path.join(directory, CONFIG_NAME)):
+            raise FileNotFoundError(f"{directory}: not a saved tokenizer (no {CONFIG_NAME}){unfinished_hint(directory)}")
         meta = read_json(os.path.join(directory, CONFIG_NAME))
         if meta.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{directory}: format {meta.get('format')!r} is not {CHECKPOINT_FORMAT!r}")

@@ -195,8 +195,10 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
     """Train `module` for cfg.steps steps (continuing from `out_dir/checkpoint-last` if present).
 
     Returns the per-step logs of the whole run (resumed part included). Only parameters with
-    requires_grad are optimised. `on_save(checkpoint_dir)` lets a stage add its own export
-    (e.g. `save_pretrained`) next to the checkpoint. `stop_at` ends this call early (after a
+    requires_grad are optimised. `on_save(checkpoint_dir)` lets a stage write its export (e.g.
+    `save_pretrained`) once the run is finished — at its last save, and again whenever a finished run is
+    called (so a lost export is rewritten) — never at an intermediate checkpoint: an export is complete or
+    absent, and a consumer of a killed run's export finds none (`fileio.unfinished_hint` says why). `stop_at` ends this call early (after a
     checkpoint) at that step, as an interruption would; calling again resumes. `on_log(record)`
     (main process only) receives the step's record every `log_every` steps and at the last one
     (e.g. TensorBoard scalars). `repeat` = m hands every global batch to m consecutive steps
@@ -236,6 +238,9 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
             optimizer.load_state_dict(opt_state)
         start, logs = int(state["step"]), list(state["logs"])
         if start >= cfg.steps:
+            if on_save is not None and accelerator.is_main_process:
+                on_save(last)  # the export of a finished run, written again (it may have been lost)
+            accelerator.wait_for_everyone()
             return logs
     rank, world, micro = accelerator.process_index, accelerator.num_processes, cfg.grad_accum_steps
     sampler = StepBatchSampler(len(dataset), cfg.batch_size, cfg.steps, cfg.seed, start,
@@ -256,7 +261,7 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
             ckpt = save_checkpoint(out_dir / LAST, unwrapped.state_dict(), optimizer.state_dict(),
                                    {"step": step, "seed": cfg.seed, "logs": logs, "data_source": data_source},
                                    run_config)
-            if on_save is not None:
+            if on_save is not None and step >= cfg.steps:  # exports only of a finished run
                 on_save(ckpt)
         accelerator.wait_for_everyone()
 

@@ -46,7 +46,7 @@ import numpy as np
 import torch
 
 from ..data.scene_labels import SceneStruct
-from ..fileio import read_json
+from ..fileio import read_json, unfinished_hint
 from ..frames import Pose
 from ..perception.centerpoint import CenterPointHead
 from ..tokenizer.model import AgentCentricTokenizer
@@ -98,7 +98,8 @@ def _resolve_model_dir(directory: str | Path) -> tuple[Path, dict]:
     elif (d / META_NAME).is_file():
         model_dir, run_dir = d, d.parent
     else:
-        raise FileNotFoundError(f"{d}: no saved TPS-Drive model (expected {d / MODEL_DIR / META_NAME} or {d / META_NAME})")
+        raise FileNotFoundError(f"{d}: no saved TPS-Drive model (expected {d / MODEL_DIR / META_NAME} or "
+                                f"{d / META_NAME}){unfinished_hint(d / MODEL_DIR)}")
     rc_path = run_dir / RUN_CONFIG
     return model_dir, (read_json(rc_path) if rc_path.is_file() else {})
 

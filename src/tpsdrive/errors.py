@@ -1,0 +1,14 @@
+"""The project's error types that every layer may raise (this module imports nothing of the project).
+
+`ConfigError` lives here, not in `config.py`, so that the command line can name it without importing the
+config's dataclasses — which import the model modules (`tpsdrive --help` stays fast).
+"""
+
+from __future__ import annotations
+
+
+class ConfigError(ValueError):
+    """A bad config file, key or value (the message is one line)."""
+
+
+__all__ = ["ConfigError"]
