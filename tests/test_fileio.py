@@ -71,3 +71,24 @@ def test_written_weights_and_directories_get_the_umask_modes(tmp_path):
         assert (tmp_path / "d").stat().st_mode & 0o777 == 0o755 and (tmp_path / "d" / "f").stat().st_mode & 0o777 == 0o644
     finally:
         os.umask(mask)
+
+
+def test_atomic_dir_is_complete_or_leaves_the_previous_version(tmp_path):
+    from tpsdrive.fileio import atomic_dir, atomic_json, atomic_text
+
+    out = tmp_path / "export"
+    with atomic_dir(out) as tmp:
+        (tmp / "a.txt").write_text("one")
+    assert (out / "a.txt").read_text() == "one" and not (tmp_path / "export.tmp").exists()
+    with pytest.raises(RuntimeError):
+        with atomic_dir(out) as tmp:
+            (tmp / "a.txt").write_text("half")
+            raise RuntimeError("killed mid-export")
+    assert (out / "a.txt").read_text() == "one" and not (tmp_path / "export.tmp").exists()
+    with atomic_dir(out) as tmp:  # a second export replaces the whole directory (no stale files)
+        (tmp / "b.txt").write_text("two")
+    assert sorted(p.name for p in out.iterdir()) == ["b.txt"]
+    atomic_json(tmp_path / "sub" / "x.json", {"k": 1})
+    assert read_json(tmp_path / "sub" / "x.json") == {"k": 1}
+    atomic_text(tmp_path / "sub" / "x.json", "[2]")
+    assert read_json(tmp_path / "sub" / "x.json") == [2] and sorted(p.name for p in (tmp_path / "sub").iterdir()) == ["x.json"]

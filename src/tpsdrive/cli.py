@@ -194,11 +194,9 @@ def _write_json_atomic(path: Path, doc: dict) -> None:
             return None
         return v
 
-    text = json.dumps(strict(doc), indent=1, default=float, allow_nan=False)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text + "\n")
-    os.replace(tmp, path)
+    from .fileio import atomic_text
+
+    atomic_text(path, json.dumps(strict(doc), indent=1, default=float, allow_nan=False) + "\n")
 
 
 def _cmd_eval_model(args) -> int:

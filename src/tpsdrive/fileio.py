@@ -8,9 +8,12 @@ files) reads through these, so a truncated or foreign file is one line — ``<pa
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import shutil
 import zipfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -94,6 +97,51 @@ def default_modes(path: str | Path) -> Path:
     return path
 
 
+def atomic_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (a temp file beside it, then a rename): a reader never sees half a
+    file, a killed writer leaves the previous version. Parents are created; modes as `default_modes`."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_text(text)
+        default_modes(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def atomic_json(path: str | Path, obj: Any, **dumps_kwargs) -> Path:
+    """`atomic_text` of ``json.dumps(obj, **dumps_kwargs)``."""
+    return atomic_text(path, json.dumps(obj, **dumps_kwargs))
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str | Path) -> Iterator[Path]:
+    """Build a directory in ``<path>.tmp`` (yielded), then put it in place of ``path`` in one rename: the export
+    is complete or absent. A failure inside removes the temp directory and leaves ``path`` as it was.
+
+        with atomic_dir(out / "model") as tmp:
+            write_safetensors(weights, tmp / "model.safetensors")
+    """
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        yield tmp
+        default_modes(tmp)
+        if path.exists():
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
 def write_safetensors(tensors: dict, path: str | Path, metadata: dict[str, str] | None = None) -> Path:
     """safetensors' ``save_file`` (torch tensors, or numpy arrays when the first value is one) with `default_modes`."""
     path = Path(path)
@@ -126,5 +174,5 @@ def _one_line(error: BaseException) -> str:
     return text[:200] or type(error).__name__
 
 
-__all__ = ["FileFormatError", "default_modes", "unfinished_hint", "read_json", "read_npz", "read_safetensors", "safetensors_metadata",
+__all__ = ["FileFormatError", "atomic_dir", "atomic_json", "atomic_text", "default_modes", "unfinished_hint", "read_json", "read_npz", "read_safetensors", "safetensors_metadata",
            "write_safetensors"]

@@ -9,28 +9,22 @@ Written to `<dir>.tmp` and renamed into place (atomic).
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from pathlib import Path
 
 from torch import nn
 
-from .fileio import read_json, read_safetensors, unfinished_hint, write_safetensors
+from .fileio import atomic_dir, read_json, read_safetensors, unfinished_hint, write_safetensors
 
 
 def save_pretrained(module: nn.Module, config, directory: str | Path) -> Path:
     from .config import to_dict
 
     directory = Path(directory)
-    tmp = directory.with_name(directory.name + ".tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    write_safetensors({k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}, str(tmp / "model.safetensors"))
-    (tmp / "config.json").write_text(json.dumps({"class": type(module).__name__, "config": to_dict(config)}, indent=1))
-    if directory.exists():
-        shutil.rmtree(directory)
-    os.replace(tmp, directory)
+    with atomic_dir(directory) as tmp:
+        write_safetensors({k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()},
+                          tmp / "model.safetensors")
+        (tmp / "config.json").write_text(json.dumps({"class": type(module).__name__, "config": to_dict(config)},
+                                                    indent=1))
     return directory
 
 

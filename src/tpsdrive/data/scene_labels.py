@@ -165,6 +165,7 @@ from ..constants import (
     EGO_LENGTH_M,
     EGO_ORIGIN_TO_BOX_CENTRE_M,
 )
+from ..fileio import atomic_text
 from ..frames import wrap_angle
 from ..types import Boxes, EgoKinematics, Sample, Targets, VectorMap
 
@@ -1421,12 +1422,8 @@ def write_review_file(path: str, records: Sequence[ReviewRecord], template: Scen
     """JSONL: a header {'format', 'fields', 'decisions'}, then one record per line (atomic write)."""
     template = template or SceneTemplate()
     header = {"format": REVIEW_FORMAT, "fields": list(template.keys), "decisions": list(DECISIONS)}
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write(json.dumps(header) + "\n")
-        f.writelines(json.dumps(asdict(rec), ensure_ascii=False) + "\n" for rec in records)
-    os.replace(tmp, path)
+    atomic_text(path, json.dumps(header) + "\n"
+                + "".join(json.dumps(asdict(rec), ensure_ascii=False) + "\n" for rec in records))
 
 
 def read_review_file(path: str) -> list[ReviewRecord]:

@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 
 from ..constants import NAVSIM_FUTURE_STEPS, NUSCENES_FUTURE_STEPS
+from ..fileio import atomic_text
 from .baselines import EgoStatusMLP, constant_velocity_batch, constant_velocity_yaw_rate_batch, ego_features
 from .pdm.evaluate import PDMEvalConfig, references, score_scenes
 from .pdm.export import export_scenes
@@ -118,6 +118,4 @@ def tables(results: dict, fmt: str = "markdown") -> str:
 def _write(out_dir: Path, results: dict) -> None:
     for name, text in (("results.json", json.dumps(results, indent=1)), ("tables.md", tables(results)),
                        ("tables.tex", tables(results, "latex"))):
-        tmp = out_dir / (name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, out_dir / name)
+        atomic_text(out_dir / name, text)

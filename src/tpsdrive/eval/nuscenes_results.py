@@ -7,11 +7,9 @@ velocity (vx, vy) in the global frame, plus detection name, score and attribute.
 
 from __future__ import annotations
 
-import json
-import os
-
 import numpy as np
 
+from ..fileio import atomic_json
 from ..frames import Pose, yaw_to_quaternion
 from ..types import Boxes
 
@@ -57,8 +55,4 @@ def write_results(path: str, results: dict[str, list[dict]], modality: str = "ca
     """The results JSON the devkit's DetectionEval reads (atomic write). results: sample token -> records."""
     meta = {"use_camera": modality == "camera", "use_lidar": modality == "lidar", "use_radar": False,
             "use_map": False, "use_external": modality == "privileged"}
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump({"meta": meta, "results": results}, f)
-    os.replace(tmp, path)
+    atomic_json(path, {"meta": meta, "results": results})

@@ -37,15 +37,13 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
-import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from ..fileio import default_modes, read_json
+from ..fileio import atomic_dir, read_json
 from .configuration import VLMConfig
 from .positions import grid_position_ids
 from .processor import VLMProcessor, load_processor, tiny_image_processor
@@ -256,23 +254,16 @@ class Backbone(nn.Module):
         from ..config import to_dict
 
         directory = Path(directory)
-        tmp = directory.with_name(directory.name + ".tmp")
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir(parents=True)
-        meta = {"format": FORMAT_VERSION, "config": to_dict(self.cfg),
-                "vocab": self.vocab.to_dict() if self.vocab is not None else None}
-        (tmp / "backbone.json").write_text(json.dumps(meta, indent=1))
-        self.processor.save_pretrained(tmp / "processor")
-        if self.is_peft:
-            self.model.save_pretrained(str(tmp / "adapter"), save_embedding_layers=False)
-        if self.cfg.is_tiny:
-            base = copy.deepcopy(self.model).unload() if self.is_peft else self.model
-            base.save_pretrained(str(tmp / "base"))
-        default_modes(tmp)  # (transformers / peft write their safetensors 0600)
-        if directory.exists():
-            shutil.rmtree(directory)
-        os.replace(tmp, directory)
+        with atomic_dir(directory) as tmp:  # (it also fixes the 0600 modes transformers / peft write)
+            meta = {"format": FORMAT_VERSION, "config": to_dict(self.cfg),
+                    "vocab": self.vocab.to_dict() if self.vocab is not None else None}
+            (tmp / "backbone.json").write_text(json.dumps(meta, indent=1))
+            self.processor.save_pretrained(tmp / "processor")
+            if self.is_peft:
+                self.model.save_pretrained(str(tmp / "adapter"), save_embedding_layers=False)
+            if self.cfg.is_tiny:
+                base = copy.deepcopy(self.model).unload() if self.is_peft else self.model
+                base.save_pretrained(str(tmp / "base"))
         return directory
 
     @classmethod

@@ -67,8 +67,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -77,7 +75,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..constants import COMMANDS
-from ..fileio import read_json, read_safetensors, write_safetensors
+from ..fileio import atomic_dir, read_json, read_safetensors, write_safetensors
 from ..planner import OUT_LOSS as PLANNER_LOSS
 from ..planner import SEGMENT_ACTION, SEGMENT_SCENE, SEGMENT_WORLD, DiffusionPlanner, PlannerConfig
 from .backbone import Backbone, _effective_weight, build_backbone
@@ -593,24 +591,18 @@ class TPSDriveModel(nn.Module):
         from ..config import to_dict
 
         directory = Path(directory)
-        tmp = directory.with_name(directory.name + ".tmp")
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir(parents=True)
-        (tmp / META_NAME).write_text(json.dumps({"format": FORMAT, "config": to_dict(self.config)}, indent=1))
-        self.backbone.save_pretrained(tmp / "backbone")
-        write_safetensors({k: v.detach().cpu().contiguous() for k, v in self.residual_heads.state_dict().items()},
-                  str(tmp / HEADS_NAME))
-        self.planner.save_pretrained(tmp / "planner")
-        if self.persistence is not None:
-            tensors = {f"primary_{k}" if k != "beta" else k: v.detach().cpu().reshape(-1 if k == "beta" else v.shape)
-                       .contiguous() for k, v in self.persistence.state_dict().items()}
-            if self.residual_persistence is not None:
-                tensors["residual_beta"] = self.residual_persistence.beta.detach().cpu().contiguous()
-            write_safetensors(tensors, str(tmp / PRIOR_NAME))
-        if directory.exists():
-            shutil.rmtree(directory)
-        os.replace(tmp, directory)
+        with atomic_dir(directory) as tmp:
+            (tmp / META_NAME).write_text(json.dumps({"format": FORMAT, "config": to_dict(self.config)}, indent=1))
+            self.backbone.save_pretrained(tmp / "backbone")
+            write_safetensors({k: v.detach().cpu().contiguous() for k, v in self.residual_heads.state_dict().items()},
+                              tmp / HEADS_NAME)
+            self.planner.save_pretrained(tmp / "planner")
+            if self.persistence is not None:
+                tensors = {f"primary_{k}" if k != "beta" else k: v.detach().cpu().reshape(-1 if k == "beta" else v.shape)
+                           .contiguous() for k, v in self.persistence.state_dict().items()}
+                if self.residual_persistence is not None:
+                    tensors["residual_beta"] = self.residual_persistence.beta.detach().cpu().contiguous()
+                write_safetensors(tensors, tmp / PRIOR_NAME)
         return directory
 
     @classmethod

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from ...fileio import atomic_json
 
 STAMP = "tpsdrive_world.json"
 
@@ -30,7 +31,5 @@ def ensure_world(cfg, dataroot: str | Path) -> float:
     print(f"[world] generating {cfg.data.n_scenes} synthetic scenes into {dataroot}")
     generate(str(dataroot), cfg.data.n_scenes, seed=cfg.data.seed, cfg=cfg.world, workers=cfg.data.workers,
              progress=True, overwrite=True)
-    tmp = stamp.with_suffix(".tmp")
-    tmp.write_text(json.dumps(wanted))
-    tmp.replace(stamp)
+    atomic_json(stamp, wanted)
     return time.perf_counter() - t

@@ -32,6 +32,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
 from ...constants import KEYFRAME_HZ
+from ...fileio import atomic_json
 from .capture import CaptureConfig, KeyframeCapture, capture_keyframe, ground_raster
 from .layout import LayoutConfig
 from .scenario import Scenario, ScenarioConfig, build_scenario
@@ -125,9 +126,7 @@ def generate(dataroot: str, n_scenes: int, seed: int = 0, cfg: WorldConfig | Non
     _clear_interrupted(dataroot)
     _clear_previous(dataroot, names, overwrite)
     marker = os.path.join(dataroot, MARKER)
-    with open(marker + ".tmp", "w") as f:
-        json.dump({"version": VERSION, "scenes": names, "seed": seed}, f)
-    os.replace(marker + ".tmp", marker)
+    atomic_json(marker, {"version": VERSION, "scenes": names, "seed": seed})
     jobs = [(dataroot, i, seed, cfg) for i in range(n_scenes)]
     if workers > 1:
         with ProcessPoolExecutor(workers, initializer=_die_with_parent, initargs=(os.getpid(),)) as pool:
@@ -160,7 +159,8 @@ def generate(dataroot: str, n_scenes: int, seed: int = 0, cfg: WorldConfig | Non
 def _scene_files(dataroot: str, name: str) -> list[str]:
     """Every file `scene_tables` writes for scene ``name`` (and their .tmp partials)."""
     patterns = (f"samples/*/{name}__*", f"maps/expansion/synthetic-{name}.json*", f"can_bus/{name}_pose.json*",
-                f"maps/{token(name, 'map')}.png*", f"{VERSION}/world_states/{name}.npz*")
+                f"maps/{token(name, 'map')}.png*", f"{VERSION}/world_states/{name}.npz*",
+                f"maps/expansion/.synthetic-{name}.json.tmp", f"can_bus/.{name}_pose.json.tmp")  # atomic_json's temps
     return [p for pattern in patterns for p in glob.glob(os.path.join(dataroot, pattern))]
 
 

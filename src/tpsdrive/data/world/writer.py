@@ -21,7 +21,6 @@ Tokens are 32-hex strings derived from names, so a dataset is reproducible byte 
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 
 import numpy as np
@@ -31,6 +30,7 @@ from shapely.geometry import LineString, MultiPolygon, Polygon
 
 from ...constants import (CAMERA_CHANNELS, KEYFRAME_DT_S, LIDAR_CHANNEL, LIGHT_STATES_FILE, LIGHT_STATES_FORMAT,
                           NUSCENES_TABLES, SIM_HZ, VISIBILITY_LEVELS)
+from ...fileio import atomic_json
 from ...frames import yaw_to_quaternion
 from .agents import CLASS_SPECS, NUSCENES_ATTRIBUTES, NUSCENES_CATEGORIES
 from .capture import KeyframeCapture
@@ -55,11 +55,7 @@ def scene_start_us(index: int) -> int:
 
 def _write_json(path: str, obj: object) -> None:
     """Atomic JSON write (temp file + rename)."""
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f)
-    os.replace(tmp, path)
+    atomic_json(path, obj)
 
 
 def static_tables() -> dict[str, list[dict]]:

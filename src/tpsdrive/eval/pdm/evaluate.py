@@ -39,6 +39,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from ...fileio import atomic_json
 from ...frames import wrap_angle
 from .comfort import comfort_ok, extended_comfort_ok, history_comfort_ok
 from .reference import PDMClosedConfig, pdm_closed_proposals
@@ -285,9 +286,5 @@ def run_eval_pdm(scenes_path: str, trajectories_path: str, version: str, out_pat
     result["runtime_s"] = time.perf_counter() - t0
     result["scenes_file"], result["trajectories_file"] = os.path.abspath(scenes_path), os.path.abspath(trajectories_path)
     if out_path:
-        os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
-        tmp = out_path + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(result, f, indent=1)
-        os.replace(tmp, out_path)
+        atomic_json(out_path, result, indent=1)
     return result

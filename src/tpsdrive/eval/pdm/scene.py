@@ -48,6 +48,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ...fileio import atomic_json
+
 PDM_SCENES_FORMAT = "tpsdrive.pdm_scenes/1"
 PDM_TRAJECTORIES_FORMAT = "tpsdrive.pdm_trajectories/1"
 PDM_DT_S = 0.1
@@ -318,8 +320,4 @@ def save_trajectories(trajectories: dict[str, np.ndarray], path: str) -> None:
 
 
 def _atomic_json(path: str, obj: dict) -> None:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f)
-    os.replace(tmp, path)
+    atomic_json(path, obj)
