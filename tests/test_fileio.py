@@ -43,6 +43,19 @@ def test_a_damaged_file_is_one_line_naming_it(files, name, damage):
     assert str(path) in str(e.value) and "\n" not in str(e.value)
 
 
+def test_a_json_of_the_wrong_type_is_one_line():
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "config.json"
+        path.write_text("[1, 2]")
+        assert read_json(path) == [1, 2]
+        with pytest.raises(FileFormatError, match="a JSON list, expected a JSON object") as e:
+            read_json(path, dict)
+        assert str(path) in str(e.value)
+
+
 @pytest.mark.parametrize("name", sorted(READERS))
 def test_missing_and_directory(files, name):
     with pytest.raises(FileNotFoundError, match="no such file"):

@@ -31,12 +31,18 @@ def _check_file(path: Path, what: str) -> None:
         raise FileNotFoundError(f"{path}: no such file (a {what} file was expected)")
 
 
-def read_json(path: str | Path) -> Any:
-    """The parsed JSON of ``path``; FileNotFoundError / FileFormatError naming it otherwise."""
+def read_json(path: str | Path, expect: type | None = None) -> Any:
+    """The parsed JSON of ``path``; FileNotFoundError / FileFormatError naming it otherwise.
+
+    expect: the type the top level must have (e.g. dict for a config / metadata file)."""
     path = Path(path)
     _check_file(path, "JSON")
     try:
-        return json.loads(path.read_text())
+        data = json.loads(path.read_text())
+        if expect is not None and not isinstance(data, expect):
+            raise FileFormatError(f"{path}: a JSON {type(data).__name__}, expected a JSON "
+                                  f"{'object' if expect is dict else expect.__name__}")
+        return data
     except json.JSONDecodeError as e:
         raise FileFormatError(f"{path}: not valid JSON ({e.msg} at line {e.lineno}, column {e.colno}; "
                               "truncated by an interrupted write?)") from None

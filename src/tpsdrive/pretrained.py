@@ -37,7 +37,7 @@ def load_pretrained(module_cls, config_cls, directory: str | Path):
     if not meta_path.is_file() or not (directory / "model.safetensors").is_file():
         raise FileNotFoundError(f"{directory}: not a save_pretrained directory (expected config.json and "
                                 f"model.safetensors){unfinished_hint(directory)}")
-    meta = read_json(meta_path)
+    meta = read_json(meta_path, dict)
     if meta.get("class") != module_cls.__name__:
         raise ValueError(f"{meta_path}: holds a {meta.get('class')!r}, expected a {module_cls.__name__!r}")
     module = module_cls(build(config_cls, meta["config"]))

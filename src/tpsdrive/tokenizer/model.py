@@ -215,7 +215,7 @@ class AgentCentricTokenizer(nn.Module):
         """Inverse of `save_pretrained`; the model comes back in eval mode in its saved phase."""
         if not os.path.isfile(os.path.join(directory, CONFIG_NAME)):
             raise FileNotFoundError(f"{directory}: not a saved tokenizer (no {CONFIG_NAME}){unfinished_hint(directory)}")
-        meta = read_json(os.path.join(directory, CONFIG_NAME))
+        meta = read_json(os.path.join(directory, CONFIG_NAME), dict)
         if meta.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{directory}: format {meta.get('format')!r} is not {CHECKPOINT_FORMAT!r}")
         model = cls(TokenizerConfig(**meta["config"]))

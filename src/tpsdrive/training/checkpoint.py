@@ -115,7 +115,7 @@ def load_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict | N
     optimizer_state = None
     if (path / "optimizer.safetensors").is_file():
         optimizer_state = _optimizer_from_flat(read_safetensors(path / "optimizer.safetensors"),
-                                               read_json(path / "optimizer.json"))
-    trainer_state = read_json(path / "trainer_state.json")
-    config = read_json(path / "config.json")
+                                               read_json(path / "optimizer.json", dict))
+    trainer_state = read_json(path / "trainer_state.json", dict)
+    config = read_json(path / "config.json", dict)
     return model_state, optimizer_state, trainer_state, config

@@ -185,7 +185,7 @@ def fit_planner(model, dataset, cfg: PlannerFitConfig, out: str | Path, progress
         if path.is_file():
             try:  # a cache: a truncated or foreign file is recomputed
                 loaded = read_safetensors(path)
-                meta = read_json(out / "conditions.json") if (out / "conditions.json").is_file() else {}
+                meta = read_json(out / "conditions.json", dict) if (out / "conditions.json").is_file() else {}
             except FileFormatError:
                 loaded, meta = {}, {}
             if meta.get("key") == key and COND in loaded and MASK in loaded:

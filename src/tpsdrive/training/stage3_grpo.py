@@ -199,7 +199,7 @@ def _stage2_run_config(sft_dir: Path) -> dict:
     path = sft_dir / RUN_CONFIG
     if not path.is_file():
         raise FileNotFoundError(f"{sft_dir}: no {RUN_CONFIG}; --sft must be a `tpsdrive train sft` output dir")
-    return read_json(path)
+    return read_json(path, dict)
 
 
 def train_grpo(cfg: TPSDriveConfig, data, sft_dir: str | Path, out: str | Path, resume: bool = True,

@@ -278,7 +278,7 @@ class Backbone(nn.Module):
         meta_path = directory / "backbone.json"
         if not meta_path.is_file():
             raise FileNotFoundError(f"{directory}: not a saved backbone (no backbone.json)")
-        meta = read_json(meta_path)
+        meta = read_json(meta_path, dict)
         if meta.get("format") != FORMAT_VERSION:
             raise ValueError(f"{meta_path}: format {meta.get('format')!r}, expected {FORMAT_VERSION}")
         cfg = build(VLMConfig, meta["config"])
@@ -385,7 +385,7 @@ def _from_pretrained(cfg: VLMConfig, path: Path):
         what = "no such directory" if not path.is_dir() else "no config.json in it"
         raise FileNotFoundError(f"VLM checkpoint {str(path)!r}: {what} (weights load from local disk only, "
                                 "nothing is downloaded)")
-    model_type = read_json(config_file).get("model_type")
+    model_type = read_json(config_file, dict).get("model_type")
     if model_type != FAMILIES[cfg.family].model_type:
         raise ValueError(f"VLM checkpoint {str(path)!r} is a {model_type!r} model, but VLMConfig.family="
                          f"{cfg.family!r} expects {FAMILIES[cfg.family].model_type!r}")

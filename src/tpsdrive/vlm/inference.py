@@ -101,7 +101,7 @@ def _resolve_model_dir(directory: str | Path) -> tuple[Path, dict]:
         raise FileNotFoundError(f"{d}: no saved TPS-Drive model (expected {d / MODEL_DIR / META_NAME} or "
                                 f"{d / META_NAME}){unfinished_hint(d / MODEL_DIR)}")
     rc_path = run_dir / RUN_CONFIG
-    return model_dir, (read_json(rc_path) if rc_path.is_file() else {})
+    return model_dir, (read_json(rc_path, dict) if rc_path.is_file() else {})
 
 
 def run_config_of(directory: str | Path) -> dict:

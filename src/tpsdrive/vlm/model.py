@@ -616,7 +616,7 @@ class TPSDriveModel(nn.Module):
         meta_path = directory / META_NAME
         if not meta_path.is_file():
             raise FileNotFoundError(f"{directory}: not a saved TPSDriveModel (no {META_NAME})")
-        meta = read_json(meta_path)
+        meta = read_json(meta_path, dict)
         if meta.get("format") != FORMAT:
             raise ValueError(f"{meta_path}: format {meta.get('format')!r}, expected {FORMAT!r}")
         cfg = build(WorldModelConfig, meta["config"])

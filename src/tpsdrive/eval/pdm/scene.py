@@ -307,7 +307,10 @@ def load_trajectories(path: str) -> dict[str, np.ndarray]:
         raise SceneFormatError(f"{path}: format {got!r}, expected {{'format': {PDM_TRAJECTORIES_FORMAT!r}, 'trajectories': {{token: 8x3}}}}")
     out = {}
     for tok, traj in data["trajectories"].items():
-        a = np.asarray(traj, dtype=np.float64) if isinstance(traj, list) else np.zeros(0)
+        try:
+            a = np.asarray(traj, dtype=np.float64) if isinstance(traj, list) else np.zeros(0)
+        except (ValueError, TypeError):  # ragged or non-numeric poses
+            a = np.zeros(0)
         if a.shape != (PLAN_POSES, 3) or not np.isfinite(a).all():
             raise SceneFormatError(f"{path}: trajectory {tok!r} has shape {a.shape} or non-finite values, expected {PLAN_POSES}x3 finite [x, y, heading]")
         out[tok] = a
