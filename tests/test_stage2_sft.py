@@ -24,6 +24,7 @@ from tiny_tpsdrive import MODEL  # the tiny model of every Stage-2 test
 from tpsdrive.cli import main
 from tpsdrive.config import ConfigError, load_config
 from tpsdrive.data.sft_dataset import SFTDataset, SFTSamples
+from tpsdrive.fileio import read_safetensors
 from tpsdrive.training.checkpoint import load_checkpoint
 from tpsdrive.training.loop import LAST, StepBatchSampler
 from tpsdrive.vlm.model import (
@@ -285,7 +286,7 @@ def test_planner_fit_on_decoded_conditions(samples, cfg, tok_dir, tmp_path, monk
     # the backbone is untouched by the fit: equal to the SFT-only run's
     for (name, p), q in zip(model.backbone.named_parameters(), sft_only.backbone.parameters()):
         assert torch.equal(p, q), name
-    cache = pf.load_file(str(tmp_path / "s2" / PLANNER_FIT_DIR / pf.CACHE_NAME))
+    cache = read_safetensors(tmp_path / "s2" / PLANNER_FIT_DIR / pf.CACHE_NAME)
     assert cache[pf.COND].shape[0] == 16 and cache[pf.COND].shape[1] >= cfg.stage2.model.num_cells
     # max_conditions: only that many evenly spaced samples are decoded and cached, under their own cache key
     from tpsdrive.data.sft_dataset import SFTDataset
@@ -294,9 +295,20 @@ def test_planner_fit_on_decoded_conditions(samples, cfg, tok_dir, tmp_path, monk
     import copy
 
     pf.fit_planner(copy.deepcopy(model), SFTDataset(data, model.builder), sub, tmp_path / "sub", progress=False)
-    assert pf.load_file(str(tmp_path / "sub" / pf.CACHE_NAME))[pf.COND].shape[0] == 5
+    assert read_safetensors(tmp_path / "sub" / pf.CACHE_NAME)[pf.COND].shape[0] == 5
     assert json.loads((tmp_path / "sub" / "conditions.json").read_text())["key"] != json.loads(
         (tmp_path / "s2" / PLANNER_FIT_DIR / "conditions.json").read_text())["key"]
     monkeypatch.setattr(pf, "condition_cache", lambda *a, **k: pytest.fail("the cached conditions were recomputed"))
     again = train_sft(c, data, tok_dir, tmp_path / "s2", progress=False)
     assert all(torch.equal(p, q) for p, q in zip(again.planner.parameters(), model.planner.parameters()))
+    monkeypatch.undo()
+    # raising stage2.steps extends the SFT: the old model/ is removed while it trains, the conditions of the new
+    # VLM are decoded again and the planner fitted again on them, and model/ then holds the extended VLM + new fit
+    longer = dataclasses.replace(c, stage2=dataclasses.replace(c.stage2, steps=3))
+    extended = train_sft(longer, data, tok_dir, tmp_path / "s2", progress=False)
+    assert len(losses(tmp_path / "s2")) == 3
+    saved = TPSDriveModel.from_pretrained(tmp_path / "s2" / MODEL_DIR)
+    for (name, p), q in zip(saved.state_dict().items(), extended.state_dict().values()):
+        assert torch.equal(p, q), name
+    assert any(not torch.equal(p, q) for p, q in zip(extended.backbone.parameters(), model.backbone.parameters()))
+    assert any(not torch.equal(p, q) for p, q in zip(extended.planner.parameters(), model.planner.parameters()))

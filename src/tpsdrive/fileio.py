@@ -50,6 +50,15 @@ def read_json(path: str | Path, expect: type | None = None) -> Any:
         raise FileFormatError(f"{path}: not valid JSON (not UTF-8 text: {e.reason} at byte {e.start})") from None
 
 
+def _safetensors_errors() -> tuple[type[BaseException], ...]:
+    from safetensors import SafetensorError  # a truncated / foreign header or a bad offset
+
+    return (SafetensorError, ValueError, EOFError)
+
+
+_SAFETENSORS_ERRORS = _safetensors_errors()
+
+
 def read_safetensors(path: str | Path, device: str = "cpu", framework: str = "pt") -> dict:
     """All tensors of a safetensors file ({name: tensor}, numpy arrays with ``framework="numpy"``)."""
     from safetensors import safe_open
@@ -59,9 +68,7 @@ def read_safetensors(path: str | Path, device: str = "cpu", framework: str = "pt
     try:
         with safe_open(str(path), framework=framework, device=device) as f:
             return {k: f.get_tensor(k) for k in f.keys()}
-    except Exception as e:  # SafetensorError (a Rust exception type) and the header's own errors
-        if isinstance(e, (OSError, MemoryError)):
-            raise
+    except _SAFETENSORS_ERRORS as e:  # (not out-of-memory or device errors: those are no file problem)
         raise FileFormatError(f"{path}: not a readable safetensors file ({_one_line(e)})") from None
 
 
@@ -74,9 +81,7 @@ def safetensors_metadata(path: str | Path) -> dict[str, str]:
     try:
         with safe_open(str(path), framework="numpy") as f:
             return dict(f.metadata() or {})
-    except Exception as e:
-        if isinstance(e, (OSError, MemoryError)):
-            raise
+    except _SAFETENSORS_ERRORS as e:
         raise FileFormatError(f"{path}: not a readable safetensors file ({_one_line(e)})") from None
 
 
@@ -160,6 +165,20 @@ def write_safetensors(tensors: dict, path: str | Path, metadata: dict[str, str] 
     return default_modes(path)
 
 
+def tree_stamp(path: str | Path) -> str:
+    """SHA-256 of a file tree's (relative path, size, mtime_ns) rows: changes whenever an export is rewritten (its
+    files are new), cheap for multi-GB weights. What a cached result derived from an export is keyed by."""
+    import hashlib
+
+    path = Path(path)
+    h = hashlib.sha256()
+    for p in sorted(path.rglob("*")) if path.is_dir() else [path]:
+        if p.is_file():
+            st = p.stat()
+            h.update(f"{p.relative_to(path) if path.is_dir() else p.name}|{st.st_size}|{st.st_mtime_ns};".encode())
+    return h.hexdigest()
+
+
 def unfinished_hint(export_dir: str | Path) -> str:
     """" (the run in <run dir> is unfinished: ...)" when the run directory holding ``export_dir`` has a
     checkpoint but no export yet (exports are written only when a run finishes, `training.loop.train`), else ""."""
@@ -180,5 +199,6 @@ def _one_line(error: BaseException) -> str:
     return text[:200] or type(error).__name__
 
 
-__all__ = ["FileFormatError", "atomic_dir", "atomic_json", "atomic_text", "default_modes", "unfinished_hint", "read_json", "read_npz", "read_safetensors", "safetensors_metadata",
+__all__ = ["FileFormatError", "atomic_dir", "atomic_json", "atomic_text", "default_modes", "tree_stamp",
+           "unfinished_hint", "read_json", "read_npz", "read_safetensors", "safetensors_metadata",
            "write_safetensors"]

@@ -462,7 +462,7 @@ class NuScenesReader:
                 for tok, ts, pose in zip(scene.sample_tokens, scene.timestamps, scene.ego_poses):
                     t = np.round(np.asarray(pose.translation, dtype=np.float64) * 1e3).astype(np.int64)
                     r = np.round(np.asarray(pose.rotation, dtype=np.float64) * 1e6).astype(np.int64)
-                    anns = ",".join(self.nusc.get("sample", tok)["anns"])
+                    anns = ",".join(sorted(self.nusc.get("sample", tok)["anns"]))
                     digest.update(f"{tok}|{int(ts)}|{t.tolist()}|{r.tolist()}|{anns};".encode())
             self._fingerprint = digest.hexdigest()
         return self._fingerprint

@@ -52,7 +52,9 @@ from pathlib import Path
 import numpy as np
 
 from ..config import ConfigError, Stage1Config, TPSDriveConfig, to_dict
+from ..fileio import atomic_text, read_json, tree_stamp
 from ..rl.rewards import RewardConfig
+from ..training.stage2_sft import MODEL_DIR
 
 ROWS = ("recon_only", "task_guided", "task_guided_residual", "reward_refined")
 SCENE_ROW = "reward_refined_scene_terms"
@@ -143,14 +145,23 @@ def add_runtime(seed_dir: Path, seconds: float) -> float:
     return sum(calls)
 
 
-def cached_score(out: Path, compute) -> dict:
-    """`out/score.json` if a previous run wrote it, else `compute()` (written there)."""
+SOURCE_STAMP = "source_tree_stamp"  # score.json: the tree_stamp of the model dir it scored
+
+
+def cached_score(out: Path, compute, source: Path | None = None) -> dict:
+    """`out/score.json` if a previous run wrote it for the same ``source`` (the model dir scored: its
+    `fileio.tree_stamp`, so a model extended or retrained in place is scored again), else `compute()` (written
+    there)."""
     path = Path(out) / SCORE
+    stamp = tree_stamp(source) if source is not None else None
     if path.is_file():
-        return json.loads(path.read_text())
+        score = read_json(path, dict)
+        if score.get(SOURCE_STAMP) == stamp:
+            return score
     score = compute()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(score, indent=1, default=float))
+    if stamp is not None:
+        score = {**score, SOURCE_STAMP: stamp}
+    atomic_text(path, json.dumps(score, indent=1, default=float))
     return score
 
 
@@ -191,7 +202,7 @@ def _one_seed(cfg: TPSDriveConfig, dataroot: Path, out: Path, progress: bool,
 
     def score(model_dir: Path, eval_dir: Path) -> dict:
         return cached_score(eval_dir, lambda: _score(TPSDrive.from_pretrained(model_dir), val, eval_dir,
-                                                     cfg.stage3.reward))
+                                                     cfg.stage3.reward), source=Path(model_dir) / MODEL_DIR)
 
     for name, tok in tokenizers.items():
         levels = tok.default_levels

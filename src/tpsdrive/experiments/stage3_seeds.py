@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 
 from ..config import ConfigError, TPSDriveConfig, to_dict
+from ..training.stage2_sft import MODEL_DIR
 from .method_ablation import METRICS, _score, cached_score, summarise
 
 HIGHER_IS_BETTER = {"nds": True, "l2": False, "cr": False, "epdms": True, "reward": True}
@@ -80,7 +81,8 @@ def run_stage3_seeds(cfg: TPSDriveConfig, sft_dir: str | Path, out: str | Path, 
     first = TPSDrive.from_pretrained(sft_dir)
     val = first.make_reader(root, cfg.data.val_split)
     reward_cfg = cfg.stage3.reward
-    stage2 = cached_score(out / "stage2_eval", lambda: _score(first, val, out / "stage2_eval", reward_cfg))
+    stage2 = cached_score(out / "stage2_eval", lambda: _score(first, val, out / "stage2_eval", reward_cfg),
+                          source=Path(sft_dir) / MODEL_DIR)
     per_seed = []
     for seed in seeds:
         print(f"[stage3] seed {seed}")
@@ -88,7 +90,7 @@ def run_stage3_seeds(cfg: TPSDriveConfig, sft_dir: str | Path, out: str | Path, 
         run = out / f"seed{seed}"
         train_grpo(scfg, train_reader, sft_dir, run, progress=progress)
         per_seed.append(cached_score(run / "eval", lambda: _score(TPSDrive.from_pretrained(run), val, run / "eval",
-                                                                   reward_cfg)))
+                                                                   reward_cfg), source=run / MODEL_DIR))
     stage3 = {m: summarise([s[m] for s in per_seed]) for m in METRICS}
     n = stage2["n_keyframes"]
     result = {"stage2": {m: stage2[m] for m in METRICS}, "stage3": stage3, "seeds": list(seeds),

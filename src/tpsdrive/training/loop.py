@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -155,15 +156,18 @@ _ABSENT = object()
 # total, so an extended run's lr re-stretches over the new total from the resumed step on (it is not a fresh run
 # of that length).
 BUDGET_KEYS = ("steps", "log_every", "save_every")
-
-
+# Not the run's identity either: where the data lies (`dataset` says what it is) and how many generator processes
+# made it.
+LOCATION_KEYS = ("dataroot", "workers")
 def _resume_key(config: dict) -> dict:
-    """``config`` without its budget keys (`BUDGET_KEYS`), the part a resume must match."""
+    """``config`` without its budget and location keys (top level and one level down), the part a resume must
+    match."""
+    drop = BUDGET_KEYS + LOCATION_KEYS
     out = {}
     for k, v in config.items():
-        if k in BUDGET_KEYS:
+        if k in drop:
             continue
-        out[k] = {kk: vv for kk, vv in v.items() if kk not in BUDGET_KEYS} if isinstance(v, dict) else v
+        out[k] = {kk: vv for kk, vv in v.items() if kk not in drop} if isinstance(v, dict) else v
     return out
 
 
@@ -191,7 +195,7 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
           collate: Callable | None = None, resume: bool = True, progress: bool = True,
           on_save: Callable[[Path], None] | None = None, stop_at: int | None = None,
           on_log: Callable[[dict], None] | None = None, repeat: int = 1,
-          data_source: str | None = None) -> list[dict]:
+          data_source: str | None = None, export: str | Path | None = None) -> list[dict]:
     """Train `module` for cfg.steps steps (continuing from `out_dir/checkpoint-last` if present).
 
     Returns the per-step logs of the whole run (resumed part included). Only parameters with
@@ -205,6 +209,8 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
     (Stage 3: m inner epochs over one batch of rollouts). `data_source` (e.g. the dataroot read) is kept
     in the checkpoint and named when a resume is refused because ``run_config["dataset"]`` (what the
     data is, e.g. `NuScenesReader.dataset_id`) differs; it is not compared itself, so a moved dataset resumes.
+    `export`: the directory `on_save` writes. A run that will train further removes it first (an extended or
+    restarted run's old export would look like its result); a finished run rewrites it only when it is missing.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -228,7 +234,10 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
             diff = config_diff(_resume_key(saved_config), _resume_key(now))
             more = f" (+{len(diff) - 4} more)" if len(diff) > 4 else ""
             what = "another config"
-            if saved_config.get("dataset") != now.get("dataset"):
+            if "dataset" not in saved_config and "dataset" in now:
+                what = ("an older version of tpsdrive that did not record its data (its dataset cannot be checked, "
+                        "and its config differs)")
+            elif saved_config.get("dataset") != now.get("dataset"):
                 what = (f"other data ({state.get('data_source') or 'unrecorded'} -> {data_source or 'unrecorded'}; "
                         "resuming would mix the two datasets)")
             raise CheckpointMismatchError(f"{last} was trained with {what} ({'; '.join(diff[:4])}{more}); use a "
@@ -238,10 +247,13 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
             optimizer.load_state_dict(opt_state)
         start, logs = int(state["step"]), list(state["logs"])
         if start >= cfg.steps:
-            if on_save is not None and accelerator.is_main_process:
-                on_save(last)  # the export of a finished run, written again (it may have been lost)
+            lost = export is None or not Path(export).exists()
+            if on_save is not None and lost and accelerator.is_main_process:
+                on_save(last)  # the export of a finished run, written again (it was lost)
             accelerator.wait_for_everyone()
             return logs
+    if export is not None and Path(export).exists() and accelerator.is_main_process:
+        shutil.rmtree(export)  # this run trains further: the old export is not its result
     rank, world, micro = accelerator.process_index, accelerator.num_processes, cfg.grad_accum_steps
     sampler = StepBatchSampler(len(dataset), cfg.batch_size, cfg.steps, cfg.seed, start,
                                rank=rank, world=world, micro=micro, repeat=repeat)

@@ -25,6 +25,7 @@ it is compared with is fitted to convergence on the same inputs. So after the SF
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,7 +37,7 @@ from ..planner import OUT_LOSS
 from ..vlm.decoding import DecodingConfig
 from ..vlm.prompt import ATTENTION_MASK, COND_MASK, COND_POSITIONS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
 from .checkpoint import state_sha256
-from .loop import TrainConfig, train
+from .loop import LAST, TrainConfig, train
 
 CONDITIONS = ("decoded", "teacher_forced")
 CACHE_NAME = "conditions.safetensors"
@@ -162,9 +163,11 @@ class PlannerOnConditions(nn.Module):
 
 
 def fit_planner(model, dataset, cfg: PlannerFitConfig, out: str | Path, progress: bool = True,
-                on_save=None, resume: bool = True) -> list[dict]:
+                on_save=None, resume: bool = True, export: str | Path | None = None) -> list[dict]:
     """Cache f_t of `dataset` (an SFTDataset; reused from `<out>/conditions.safetensors`), then train
-    model.planner on it (module docstring). Returns the loop's per-step logs."""
+    model.planner on it (module docstring). Returns the loop's per-step logs. A fit checkpoint of other VLM
+    weights (the SFT was extended or retrained in place) is not resumed: the fit starts again on the new
+    conditions. `export`: the directory `on_save` writes (`training.loop.train`)."""
     from accelerate import PartialState
 
     out = Path(out)
@@ -202,5 +205,12 @@ def fit_planner(model, dataset, cfg: PlannerFitConfig, out: str | Path, progress
     segments = model.condition_segments(cache[MASK])  # (M, S)
     run_config = {"stage": "planner_fit", "fit": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
                   "planner": planner.config.to_dict(), "samples": len(dataset), "vlm_sha256": json.loads(key)["vlm_sha256"]}
+    last = out / LAST
+    if resume and (last / "config.json").is_file() and state.is_main_process:
+        saved = read_json(last / "config.json", dict)
+        if saved.get("vlm_sha256") != run_config["vlm_sha256"]:  # (older fits recorded none: also refitted)
+            print(f"[planner_fit] {last} fitted the planner on another VLM's conditions: fitting again", flush=True)
+            shutil.rmtree(last)
+    state.wait_for_everyone()
     return train(PlannerOnConditions(planner, cfg.noise_samples), ConditionDataset(cache, dataset.samples, segments), cfg, out,
-                 json.loads(json.dumps(run_config)), resume=resume, progress=progress, on_save=on_save)
+                 json.loads(json.dumps(run_config)), resume=resume, progress=progress, on_save=on_save, export=export)

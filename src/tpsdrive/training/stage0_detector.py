@@ -56,5 +56,5 @@ def train_detector(cfg: TPSDriveConfig, frames: BEVFrames, out: str | Path, head
                   "train": to_dict(train_cfg), **dataset_record(frames)}
     train(module, frames, train_cfg, out, run_config, collate=collate_bev, resume=resume, progress=progress,
           stop_at=stop_at, on_save=lambda ckpt: save_pretrained(head, head.config, out / DETECTOR_DIR),
-          data_source=getattr(frames, "source", None))
+          data_source=getattr(frames, "source", None), export=out / DETECTOR_DIR)
     return head

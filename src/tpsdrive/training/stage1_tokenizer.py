@@ -105,7 +105,7 @@ def train_tokenizer(cfg: TPSDriveConfig, frames: BEVFrames, out: str | Path, pha
                   **dataset_record(frames)}
     train(module, frames, train_cfg, out, run_config, collate=collate_bev, resume=resume,
           progress=progress, stop_at=stop_at, on_save=lambda ckpt: tokenizer.save_pretrained(str(out / TOKENIZER_DIR)),
-          data_source=getattr(frames, "source", None))
+          data_source=getattr(frames, "source", None), export=out / TOKENIZER_DIR)
     return tokenizer
 
 

@@ -176,13 +176,13 @@ def train_sft(cfg: TPSDriveConfig, data, tokenizer_dir: str | Path, out: str | P
         # with a planner fit the model is exported after it (an export with the unfitted planner would look final)
         logs = train(model, dataset, s2, out, run_config, collate=dataset.collate, resume=resume, progress=progress,
                      stop_at=stop_at, on_log=log, on_save=None if s2.planner_fit is not None else save,
-                     data_source=read)
+                     data_source=read, export=out / MODEL_DIR)
     finally:
         log.close()
     if s2.planner_fit is not None and logs and logs[-1]["step"] + 1 >= s2.steps:
         # the detached planner to convergence on cached conditions of the trained VLM (planner_fit.py)
         fit_planner(model, dataset, s2.planner_fit, out / PLANNER_FIT_DIR, progress=progress, on_save=save,
-                    resume=resume)
+                    resume=resume, export=out / MODEL_DIR)
     # -- save: done by the last train() call (on_save), once its run is finished -------------------
     return model.eval()
 

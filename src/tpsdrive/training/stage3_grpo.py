@@ -61,7 +61,8 @@ from ..vlm.decoding import DecodingConfig
 from ..vlm.inference import RECORDED_DIRS, default_detector_dir, recorded_dir, relative_dirs
 from ..vlm.model import TPSDriveModel
 from ..vlm.prompt import TRAJECTORY, TRAJECTORY_VALID
-from .loop import train
+from .checkpoint import state_sha256
+from .loop import dataset_record, train
 from .scalars import ScalarLog
 from .stage2_sft import MODEL_DIR, RUN_CONFIG, freeze_unfed_parts, sft_samples
 
@@ -212,10 +213,17 @@ def train_grpo(cfg: TPSDriveConfig, data, sft_dir: str | Path, out: str | Path, 
     sft_dir, out = Path(sft_dir), Path(out)
     s3 = cfg.stage3
     rc2 = _stage2_run_config(sft_dir)
+    # the Stage-2 run's upstream dirs where they now lie (moved runs); the head is optional here (not loaded)
+    doc = {k: recorded_dir(rc2, k, sft_dir) for k in RECORDED_DIRS if k in rc2 and
+           (k != "head_dir" or Path(rc2[k]).exists() or (sft_dir / rc2.get(k + "_relative", "\0")).exists())}
+    rc2 = {**rc2, **doc}
     if isinstance(data, SFTSamples):
         samples = data
     else:
-        samples, _ = sft_samples(cfg, data, rc2["tokenizer_dir"], sft_dir / "sft_cache", progress)
+        samples, tok_hash = sft_samples(cfg, data, rc2["tokenizer_dir"], sft_dir / "sft_cache", progress)
+        if rc2.get("upstream_sha256") and tok_hash != rc2["upstream_sha256"]:
+            raise ValueError(f"{rc2['tokenizer_dir']}: tokenizer sha256 {tok_hash[:12]}… is not the one {sft_dir} was "
+                             f"trained with ({rc2['upstream_sha256'][:12]}…): it was retrained or replaced")
         image_reader = image_reader or data
     if s3.max_prompts:
         samples = samples.subset(prompt_subset(len(samples), s3))
@@ -233,9 +241,11 @@ def train_grpo(cfg: TPSDriveConfig, data, sft_dir: str | Path, out: str | Path, 
         tokens = list(samples.tokens)
     module = GRPOModule(policy, cfg, tokens, scene)
     dataset = PromptDataset(samples, policy.builder, image_reader if policy.config.prompt.cameras else None)
-    run_config = {"stage": "grpo", "sft_dir": str(sft_dir.resolve()), "samples": len(samples),
-                  "stage3": to_dict(s3), "data": rc2.get("data"), "bev": rc2.get("bev")}
-    doc = {k: recorded_dir(rc2, k, sft_dir) for k in RECORDED_DIRS if k in rc2}
+    # the SFT weights it refines (a Stage-2 run extended or retrained in place is another start), the data
+    sft_sha = state_sha256({k: v for k, v in policy.state_dict().items()})
+    run_config = {"stage": "grpo", "sft_sha256": sft_sha, "samples": len(samples),
+                  "stage3": to_dict(s3), "data": rc2.get("data"), "bev": rc2.get("bev"), **dataset_record(data)}
+    doc["sft_dir"] = str(sft_dir.resolve())
     detector = default_detector_dir(sft_dir, rc2)  # the one the Stage-2 model loads, so the refined model
     if detector is not None:                        # loads the same wherever `out` lies
         doc["detector_dir"] = str(Path(detector).resolve())
@@ -248,7 +258,7 @@ def train_grpo(cfg: TPSDriveConfig, data, sft_dir: str | Path, out: str | Path, 
     try:
         train(module, dataset, s3, out, run_config, collate=dataset.collate, resume=resume, progress=progress,
               stop_at=stop_at, on_log=log, on_save=lambda ckpt: policy.save_pretrained(out / MODEL_DIR),
-              repeat=s3.inner_epochs)
+              repeat=s3.inner_epochs, data_source=getattr(data, "dataroot", None), export=out / MODEL_DIR)
     finally:
         log.close()
     return policy.eval()

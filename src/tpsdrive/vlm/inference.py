@@ -218,7 +218,9 @@ class TPSDrive:
         a head fine-tuned on decoded features; default run_config["head_dir"] if present, else none.
         """
         mdir, rc = _resolve_model_dir(model_dir)
-        rc = {**rc, **{k: recorded_dir(rc, k, mdir.parent) for k in RECORDED_DIRS if k in rc}}
+        given = {"tokenizer_dir": tokenizer_dir, "detector_dir": detector_dir, "head_dir": head_dir}
+        # the recorded upstream dirs the caller did not pass, found where the run now lies (`recorded_dir`)
+        rc = {**rc, **{k: recorded_dir(rc, k, mdir.parent) for k in RECORDED_DIRS if k in rc and given[k] is None}}
         if tokenizer_dir is None:
             if "tokenizer_dir" not in rc:
                 raise FileNotFoundError(f"{mdir}: no {RUN_CONFIG} naming the tokenizer; pass tokenizer_dir")

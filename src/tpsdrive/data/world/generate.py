@@ -20,12 +20,15 @@ PR_SET_PDEATHSIG), so a killed run leaves no process writing behind it.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import glob
 import json
+import multiprocessing
 import os
 import shutil
 import signal
+import socket
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -108,7 +111,7 @@ def _die_with_parent(parent_pid: int) -> None:
             ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG = 1
         except (OSError, AttributeError):
             pass
-    if os.getppid() != parent_pid:  # the parent died before prctl took effect
+    if multiprocessing.get_start_method() == "fork" and os.getppid() != parent_pid:  # it died before prctl
         os._exit(1)
 
 
@@ -126,7 +129,8 @@ def generate(dataroot: str, n_scenes: int, seed: int = 0, cfg: WorldConfig | Non
     _clear_interrupted(dataroot)
     _clear_previous(dataroot, names, overwrite)
     marker = os.path.join(dataroot, MARKER)
-    atomic_json(marker, {"version": VERSION, "scenes": names, "seed": seed})
+    atomic_json(marker, {"version": VERSION, "scenes": names, "seed": seed, "pid": os.getpid(),
+                         "host": socket.gethostname()})
     jobs = [(dataroot, i, seed, cfg) for i in range(n_scenes)]
     if workers > 1:
         with ProcessPoolExecutor(workers, initializer=_die_with_parent, initargs=(os.getpid(),)) as pool:
@@ -152,8 +156,26 @@ def generate(dataroot: str, n_scenes: int, seed: int = 0, cfg: WorldConfig | Non
     splits = {"synthetic_train": [n for n in names if n not in val], "synthetic_val": val, "synthetic_all": names}
     lights = {res.scenario.name: light_state_changes(res.scenario, scene_start_us(res.index)) for res in results}
     write_dataset_files(dataroot, tables, splits, lights)
-    os.remove(marker)  # last: the dataset is complete
+    with contextlib.suppress(FileNotFoundError):
+        os.remove(marker)  # last: the dataset is complete
     return results
+
+
+def _alive(pid) -> bool:
+    """Whether process ``pid`` (this host) exists and is not a zombie."""
+    if not isinstance(pid, int) or pid <= 0 or pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return True
 
 
 def _scene_files(dataroot: str, name: str) -> list[str]:
@@ -172,10 +194,14 @@ def _clear_interrupted(dataroot: str) -> None:
         return
     try:
         with open(marker) as f:
-            names = list(json.load(f)["scenes"])
+            doc = json.load(f)
+        names = list(doc["scenes"])
     except (OSError, ValueError, KeyError, TypeError):
         raise DatarootExistsError(f"{marker} is unreadable: cannot tell which files the interrupted run wrote; "
                                   "remove the partial dataset by hand") from None
+    if doc.get("host") == socket.gethostname() and _alive(doc.get("pid")):
+        raise DatarootExistsError(f"{dataroot}: another tpsdrive generate (pid {doc['pid']}) is writing into it; wait "
+                                  f"for it, or stop it and run again")
     print(f"{dataroot}: a previous generate run was interrupted ({len(names)} scenes); removing its files and "
           "generating again", flush=True)
     for name in names:
