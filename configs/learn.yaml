@@ -12,8 +12,8 @@
 # free-running greedy decode had collapsed onto ~40 frequent codes), the decoder layers trained in
 # full (language_model: full; with LoRA on the random frozen base the model forecast from the previous
 # forecast cells and hardly from the current map), and full attention in all four layers (below).
-# Budget: at most 90 minutes on 2 cores from an empty run directory (README: 89.5 min measured with the world
-# and Stage 0 reused and a job beside it; ~85 min estimated fresh).
+# Budget: at most 90 minutes on 2 cores from an empty run directory (README: 93.8 min measured from an empty run
+# directory with test jobs beside it; ~89-90 min alone, an estimate from the parts).
 base: demo.yaml
 data:
   n_scenes: 40
