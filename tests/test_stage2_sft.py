@@ -109,7 +109,7 @@ def test_samples_hold_the_supervision(samples, cfg):
 
 def test_cli_two_steps_then_a_loadable_model(world, cfg, tok_dir, tmp_path, monkeypatch):
     from tpsdrive.tokenizer.model import AgentCentricTokenizer
-    from tpsdrive.training.stage1_tokenizer import _state_hash
+    from tpsdrive.training.checkpoint import state_sha256 as _state_hash
     from tpsdrive.training.stage2_sft import MODEL_DIR, RUN_CONFIG, build_model
 
     out = tmp_path / "s2"

@@ -87,7 +87,7 @@ def train_tokenizer(cfg: TPSDriveConfig, frames: BEVFrames, out: str | Path, pha
             head = load_detector(Path(detector_dir) / "detector")
         train_cfg = cfg.stage1_primary
         if head is not None and (guidance.heatmap_weight or guidance.box_weight):
-            upstream = _state_hash(head.state_dict())
+            upstream = state_sha256(head.state_dict())
     elif phase == "residual":
         if primary_dir is None:
             raise ValueError("phase residual needs the phase-primary output (--primary DIR)")
@@ -96,7 +96,7 @@ def train_tokenizer(cfg: TPSDriveConfig, frames: BEVFrames, out: str | Path, pha
                              "use 'grad' (the measured better choice)")
         tokenizer = AgentCentricTokenizer.from_pretrained(str(Path(primary_dir) / TOKENIZER_DIR)).set_phase("residual")
         head, train_cfg = None, cfg.stage1_residual
-        upstream = _state_hash(tokenizer.state_dict())
+        upstream = state_sha256(tokenizer.state_dict())
     else:
         raise ValueError(f"{phase=}, expected 'primary' or 'residual'")
     module = TokenizerTraining(tokenizer, head, guidance)
@@ -107,6 +107,3 @@ def train_tokenizer(cfg: TPSDriveConfig, frames: BEVFrames, out: str | Path, pha
           progress=progress, stop_at=stop_at, on_save=lambda ckpt: tokenizer.save_pretrained(str(out / TOKENIZER_DIR)),
           data_source=getattr(frames, "source", None), export=out / TOKENIZER_DIR)
     return tokenizer
-
-
-_state_hash = state_sha256  # a resumed run must continue from the same upstream model

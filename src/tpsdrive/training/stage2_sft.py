@@ -38,10 +38,11 @@ from ..tokenizer.model import AgentCentricTokenizer
 from ..vlm.backbone import VISUAL
 from ..vlm.inference import relative_dirs
 from ..vlm.model import TPSDriveModel, WorldModelConfig
+from .checkpoint import state_sha256
 from .loop import dataset_record, train
 from .planner_fit import fit_planner
 from .scalars import ScalarLog
-from .stage1_tokenizer import TOKENIZER_DIR, _state_hash
+from .stage1_tokenizer import TOKENIZER_DIR
 
 MODEL_DIR = "model"
 PLANNER_FIT_DIR = "planner_fit"
@@ -113,7 +114,7 @@ def sft_samples(cfg: TPSDriveConfig, reader, tokenizer_dir: str | Path, cache_di
 
     tokenizer = AgentCentricTokenizer.from_pretrained(str(resolve_tokenizer_dir(tokenizer_dir)))
     check_code_sizes(cfg.stage2.model, tokenizer)
-    tok_hash = _state_hash(tokenizer.state_dict())
+    tok_hash = state_sha256(tokenizer.state_dict())
     from ..data.scene_labels import RULES_VERSION, RuleLabeler
 
     labeler = RuleLabeler()
@@ -149,7 +150,7 @@ def train_sft(cfg: TPSDriveConfig, data, tokenizer_dir: str | Path, out: str | P
         samples = data
         tokenizer = AgentCentricTokenizer.from_pretrained(str(tokenizer_dir))
         check_code_sizes(s2.model, tokenizer)
-        tok_hash = _state_hash(tokenizer.state_dict())
+        tok_hash = state_sha256(tokenizer.state_dict())
     else:
         samples, tok_hash = sft_samples(cfg, data, tokenizer_dir, out / CACHE_DIR, progress)
         image_reader = image_reader or data

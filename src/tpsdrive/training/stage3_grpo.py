@@ -242,7 +242,7 @@ def train_grpo(cfg: TPSDriveConfig, data, sft_dir: str | Path, out: str | Path, 
     module = GRPOModule(policy, cfg, tokens, scene)
     dataset = PromptDataset(samples, policy.builder, image_reader if policy.config.prompt.cameras else None)
     # the SFT weights it refines (a Stage-2 run extended or retrained in place is another start), the data
-    sft_sha = state_sha256({k: v for k, v in policy.state_dict().items()})
+    sft_sha = state_sha256(policy.state_dict())
     run_config = {"stage": "grpo", "sft_sha256": sft_sha, "samples": len(samples),
                   "stage3": to_dict(s3), "data": rc2.get("data"), "bev": rc2.get("bev"), **dataset_record(data)}
     doc["sft_dir"] = str(sft_dir.resolve())
