@@ -19,8 +19,7 @@ stage2:
   steps: 200
   log_every: 20
   save_every: 100
-  model:
-    num_cells: 256
+  model:                    # 16 x 16 = 256 world cells follow from the smaller BEV grid
     persistence_prior: true   # every row needs a non-zero future NDS (issue 13); the demo keeps it off
     planner:
       world_pool: 4         # 16 x 16 cells -> 4 x 4 world tokens (the demo's 5 does not divide 16)

@@ -80,11 +80,7 @@ stage2:
   mixed_precision: auto   # bf16 on a GPU that has it, fp32 on the CPU
   log_every: 10
   save_every: 50
-  model:
-    num_codes: 512              # K_1 of the demo tokenizer
-    num_cells: 625              # its 25 x 25 token grid (100 x 100 BEV / 4)
-    num_residual_levels: 3      # L - 1 = 4 - 1
-    residual_codebook_size: 512
+  model:                        # its code sizes (K_1, K_l, the 25 x 25 token grid, L - 1) follow the tokenizer
     persistence_prior: false    # true: + a learned logit at each cell's current code (every level), so the forecast
                                 # copies the present by default (vlm/persistence_prior.py). Measured here (seed 0):
                                 # future NDS 0.000 -> 0.138 (persistence 0.134) but EPDMS 52.9-59.2 -> 43.1 (README), so

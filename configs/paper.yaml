@@ -55,11 +55,7 @@ stage2:
   mixed_precision: auto   # bf16 on the GPUs
   log_every: 50
   save_every: 2000
-  model:
-    num_codes: 8192             # K_1
-    num_cells: 625              # 25 x 25 tokens
-    num_residual_levels: 3      # L - 1
-    residual_codebook_size: 8192
+  model:                        # its code sizes (K_1, K_l, the 25 x 25 token grid, L - 1) follow the tokenizer
     prompt:
       cameras: [CAM_FRONT, CAM_FRONT_RIGHT, CAM_BACK_RIGHT, CAM_BACK, CAM_BACK_LEFT, CAM_FRONT_LEFT]
     vlm:

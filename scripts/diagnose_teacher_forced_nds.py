@@ -11,7 +11,8 @@ torch.set_num_threads(1)
 from pathlib import Path
 from tpsdrive.config import load_config
 from tpsdrive.data.sft_dataset import SFTSamples, SFTDataset
-from tpsdrive.eval import tpsdrive_eval as te
+from tpsdrive.eval.agent import Agent, AgentOutput
+from tpsdrive.eval.score import Scorer
 from tpsdrive.vlm.inference import TPSDrive
 run, cfgp, out = sys.argv[1], sys.argv[2], Path(sys.argv[3])
 planner = TPSDrive.from_pretrained(run)
@@ -21,7 +22,7 @@ val = planner.make_reader(json.load(open(f"{run}/run_config.json"))["data"]["dat
 ds = SFTDataset(samples, model.builder)
 vocab = model.backbone.vocab
 h_, w_ = planner.grid_shape
-codes, poses = {}, {}
+codes = {}  # sample token t -> teacher-forced codes of B_{t+dt}
 for i in range(0, len(samples), 4):
     items = [ds[j] for j in range(i, min(i + 4, len(samples)))]
     batch = ds.collate(items)
@@ -33,9 +34,17 @@ for i in range(0, len(samples), 4):
         res = model.residual_logits(hid, w, batch.get("current_residual_codes")).argmax(-1)  # (b, N, L-1)
     world = torch.cat([prim[:, None], res.permute(0, 2, 1)], 1).reshape(len(items), -1, h_, w_)
     for k, j in enumerate(range(i, i + len(items))):
-        _, t = val[int(samples.reader_index[j])]
-        if t.future_token is not None:
-            codes[t.future_token] = world[k].numpy()
-            poses[t.future_token] = t.future_ego_pose
-row = te._detection_rows(planner, val, codes, poses, out, prefix="teacher_forced_")
+        codes[val.sample_tokens[int(samples.reader_index[j])]] = world[k].numpy()
+
+
+class TeacherForced(Agent):
+    """Replays the teacher-forced codes as a forecast, decoded and scored as TPS-Drive's is."""
+
+    name, forecast_decoder = "teacher-forced forecast", planner
+
+    def plan(self, samples, targets=None):
+        return [AgentOutput(s.token, world_codes=codes.get(s.token)) for s in samples]
+
+
+row = Scorer(val, batch_size=16).score(TeacherForced(), out)
 print(json.dumps({k: row[k] for k in row if k.startswith(("nds", "map", "n_"))}, indent=1))

@@ -30,14 +30,15 @@ import torch
 from safetensors.torch import load_file
 
 from tpsdrive.data.sft_dataset import SFTDataset, SFTSamples
-from tpsdrive.eval.baseline_tables import _read_split, baseline_plans
+from tpsdrive.eval.baseline_tables import baseline_agents
 from tpsdrive.eval.pdm.evaluate import PDMEvalConfig, references, score_scenes
 from tpsdrive.eval.pdm.export import export_scenes
 from tpsdrive.eval.planning import build_planning_npz, heading_from_waypoints
 from tpsdrive.eval.planning import score as planning_score
-from tpsdrive.eval.tpsdrive_eval import gt_reader
+from tpsdrive.eval.score import gt_reader
 from tpsdrive.planner import DiffusionPlanner
-from tpsdrive.training.planner_fit import PlannerFitConfig, fit_planner
+from tpsdrive.training.configuration import PlannerFitConfig
+from tpsdrive.training.planner_fit import fit_planner
 from tpsdrive.vlm.inference import TPSDrive, reader_of_run, run_config_of
 
 FIT_DEFAULTS = {"batch_size": 32, "lr": 1e-3, "warmup_steps": 50, "log_every": 1000, "decode_batch_size": 64}
@@ -99,9 +100,12 @@ def main() -> None:
         return {t: p.numpy() for (cond, mask, kw), toks in zip(calls, tokens)
                 for t, p in zip(toks, planner.sample(cond, mask, **kw))}
 
-    val, train = _read_split(val_reader), _read_split(reader_of_run(rc, dataroot, "synthetic_train"))
-    for name, plans in baseline_plans(train, val).items():
-        print(json.dumps({"row": name, **score({t: plans[i] for i, t in enumerate(val["tokens"])})}), flush=True)
+    gt_val = gt_reader(val_reader)
+    items = [gt_val[i] for i in range(len(gt_val))]
+    samples_val, targets_val = [s for s, _ in items], [t for _, t in items]
+    for agent in baseline_agents(reader_of_run(rc, dataroot, "synthetic_train")):
+        outs = agent.plan(samples_val, targets_val) if agent.requires_targets else agent.plan(samples_val)
+        print(json.dumps({"row": agent.name, **score({o.token: o.trajectory for o in outs})}), flush=True)
     print(json.dumps({"row": "as trained", **score(planner_plans(model.planner))}), flush=True)
     sft = load_file(str(run / "checkpoint-last/model.safetensors"))
     sft_planner = {k[len("planner."):]: v for k, v in sft.items() if k.startswith("planner.")}

@@ -9,13 +9,12 @@ from synthetic_sample import make_sample_and_targets
 from tpsdrive.eval.baselines import (
     EgoStatusMLP,
     constant_velocity,
-    constant_velocity_batch,
     constant_velocity_yaw_rate,
-    constant_velocity_yaw_rate_batch,
     ego_features,
     ego_features_batch,
     expert,
 )
+from tpsdrive.planner.kinematic import constant_velocity_batch, constant_velocity_yaw_rate_batch
 from tpsdrive.types import EgoKinematics
 
 

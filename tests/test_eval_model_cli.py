@@ -17,12 +17,12 @@ import pytest
 from tiny_tpsdrive import MODEL, TINY, build_tiny_run
 from tpsdrive.cli import main
 from tpsdrive.config import load_config
-from tpsdrive.eval.tpsdrive_eval import ROW_KEYS
+from tpsdrive.eval.score import ROW_KEYS
 
 SPLIT = "synthetic_val"
 VERSION = "v1.0-synthetic"
-# what the row holds beside ROW_KEYS (tpsdrive_eval module docstring) and what the command adds
-EXTRA_KEYS = {"head", "n_forecast", "reward_mean", "reward_terms", "pdm_v1", "pdm_v2", "latency_s_per_sample",
+# what the row holds beside ROW_KEYS (eval/score.py module docstring) and what the command adds
+EXTRA_KEYS = {"name", "head", "n_forecast", "pdm_v1", "pdm_v2", "latency_s_per_sample",
               "runtime_s", "checkpoint", "dataroot", "version", "split"}
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: tiny models, one intra-op thread

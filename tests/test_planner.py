@@ -548,7 +548,7 @@ def test_segments_tell_scene_from_action_and_are_required():
 def test_cv_yaw_rate_prior_is_the_baseline_and_the_planner_denoises_the_residual_to_it():
     import numpy as np
 
-    from tpsdrive.eval.baselines import constant_velocity_yaw_rate_batch
+    from tpsdrive.planner.kinematic import constant_velocity_yaw_rate_batch
     from tpsdrive.planner.prior import cv_yaw_rate_prior, from_residual, to_residual
 
     ego = torch.tensor([[8.0, 0.2, 0.5, 0.0, 0.15], [3.0, 0.0, -1.0, 0.0, -0.4], [0.0, 0.0, 0.0, 0.0, 0.0]])

@@ -109,7 +109,7 @@ def test_samples_hold_the_supervision(samples, cfg):
 
 def test_cli_two_steps_then_a_loadable_model(world, cfg, tok_dir, tmp_path, monkeypatch):
     from tpsdrive.tokenizer.model import AgentCentricTokenizer
-    from tpsdrive.training.checkpoint import state_sha256 as _state_hash
+    from tpsdrive.pretrained import state_sha256 as _state_hash
     from tpsdrive.training.stage2_sft import MODEL_DIR, RUN_CONFIG, build_model
 
     out = tmp_path / "s2"
@@ -181,13 +181,21 @@ def test_loss_falls_on_a_fixed_batch(samples, cfg, tok_dir, tmp_path):
     assert last[OUT_L_MARKERS] < 0.2 * first[OUT_L_MARKERS]
 
 
-def test_code_sizes_must_match_the_tokenizer(samples, cfg, tok_dir, tmp_path):
+def test_code_sizes_follow_the_tokenizer_and_must_match_the_trained_one(samples, cfg, tok_dir, tmp_path):
     from tpsdrive.training.stage2_sft import train_sft
 
-    bad = dataclasses.replace(cfg, stage2=dataclasses.replace(
-        cfg.stage2, model=dataclasses.replace(cfg.stage2.model, num_cells=625)))
-    with pytest.raises(ConfigError, match="stage2.model.num_cells=16"):
-        train_sft(bad, samples, tok_dir, tmp_path / "bad", progress=False)
+    m = cfg.stage2.model  # derived from the tokenizer config: 16 codes, 4 x 4 cells, L - 1 = 2
+    assert (m.num_codes, m.num_cells, m.num_residual_levels, m.residual_codebook_size) == (16, 16, 2, 16)
+    with pytest.raises(ValueError, match="stage2.model.num_cells=625 differs from the tokenizer's 16"):
+        dataclasses.replace(cfg, stage2=dataclasses.replace(cfg.stage2, model=dataclasses.replace(m, num_cells=625)))
+    with pytest.raises(ValueError, match="num_residual_levels=3 exceeds the tokenizer's L - 1 = 2"):
+        dataclasses.replace(cfg, stage2=dataclasses.replace(cfg.stage2, model=dataclasses.replace(m, num_residual_levels=3)))
+    # a config whose tokenizer is not the trained one: refused before training, naming the trained sizes
+    other = dataclasses.replace(cfg, tokenizer=dataclasses.replace(cfg.tokenizer, codebook_size=32),
+                                stage2=dataclasses.replace(cfg.stage2, model=dataclasses.replace(m, num_codes=0)))
+    assert other.stage2.model.num_codes == 32
+    with pytest.raises(ConfigError, match="K_1=16"):
+        train_sft(other, samples, tok_dir, tmp_path / "bad", progress=False)
 
 
 def test_two_processes_equal_one_with_two_micro_batches(world, samples, cfg, tok_dir, tmp_path):
@@ -253,7 +261,8 @@ def test_condition_segments_read_packed_and_decoded_layouts(cfg):
 
 
 def test_condition_subset_spreads_evenly_over_the_split():
-    from tpsdrive.training.planner_fit import PlannerFitConfig, condition_subset
+    from tpsdrive.training.configuration import PlannerFitConfig
+    from tpsdrive.training.planner_fit import condition_subset
 
     assert condition_subset(10, 0) == condition_subset(10, 10) == condition_subset(10, 99) == list(range(10))
     assert condition_subset(10, 4) == [0, 3, 6, 9] and condition_subset(10, 1) == [0]

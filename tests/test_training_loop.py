@@ -4,7 +4,8 @@ import torch
 from torch import nn
 
 from tpsdrive.training.checkpoint import load_checkpoint
-from tpsdrive.training.loop import LAST, StepBatchSampler, TrainConfig, train
+from tpsdrive.training.configuration import TrainConfig
+from tpsdrive.training.loop import LAST, StepBatchSampler, train
 
 
 class Toy(nn.Module):

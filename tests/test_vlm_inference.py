@@ -128,87 +128,80 @@ def test_plan_cli_writes_a_png(run_dir, world, tmp_path):
 
 
 def test_evaluate_returns_one_metrics_row(planner, reader, tmp_path):
-    from tpsdrive.eval.tpsdrive_eval import evaluate_tpsdrive, persistence_row
+    from tpsdrive.eval.forecasting import PersistenceAgent
+    from tpsdrive.eval.score import Scorer
 
-    row = evaluate_tpsdrive(planner, reader, tmp_path / "eval", max_samples=4)
+    scorer = Scorer(reader, max_samples=4)
+    row = scorer.score(planner, tmp_path / "eval")
     for key in ("stp3", "uniad"):
         assert set(row[key]) >= {"L2", "CR"} and math.isfinite(row[key]["L2"]["avg"]) and row[key]["n"] == 4
     for key in ("nds", "map", "pdms", "epdms"):
         assert math.isfinite(row[key]), (key, row[key])
-    assert row["head"] == "frozen_stage0"
-    p = persistence_row(planner, reader, tmp_path / "persist", max_samples=4)
+    assert row["head"] == "frozen_stage0" and row["name"] == "TPS-Drive" and row["skipped"] == {}
+    p = scorer.score(PersistenceAgent(planner), tmp_path / "persist")
     assert math.isfinite(p["nds"]) and math.isfinite(p["map"])
+    # persistence plans no trajectory: its planning metrics are skipped with the reason, never a crash
+    assert p["stp3"] is None and p["epdms"] is None and "plans no trajectory" in p["skipped"]["stp3"]
 
 
 def test_a_finetuned_head_is_used_and_the_frozen_one_reported_beside_it(run_dir, reader, tmp_path):
-    from tpsdrive.eval.tpsdrive_eval import persistence_row
+    from tpsdrive.eval.forecasting import PersistenceAgent
+    from tpsdrive.eval.score import score
     from tpsdrive.vlm.inference import HEAD_FINETUNED, TPSDrive
 
     tuned = TPSDrive.from_pretrained(run_dir / "stage2" / "model", detector_dir=run_dir / "stage0",
                                      head_dir=run_dir / "stage0" / "detector")  # a stand-in "fine-tuned" copy
     assert tuned.head_kind == HEAD_FINETUNED and tuned.head is not tuned.frozen_head
     assert tuned.plan([reader[0][0]])[0].head == HEAD_FINETUNED
-    row = persistence_row(tuned, reader, tmp_path / "p", max_samples=3)
+    row = score(PersistenceAgent(tuned), reader, tmp_path / "p", max_samples=3)
     assert row["head"] == HEAD_FINETUNED and {"nds", "map", "nds_frozen_head", "map_frozen_head"} <= set(row)
     assert row["nds"] == pytest.approx(row["nds_frozen_head"])  # the same weights score the same
 
 
-def test_compensated_persistence_moves_the_current_codes_back_by_the_ego_motion(planner, reader, tmp_path, monkeypatch):
-    """persistence_row(compensate=True): B_t's codes shifted back by round(v_x dt / token size) rows (`shift_rows`)."""
-    import tpsdrive.eval.tpsdrive_eval as te
+def test_compensated_persistence_moves_the_current_codes_back_by_the_ego_motion(planner, reader):
+    """PersistenceAgent(compensate=True): B_t's codes shifted back by round(v_x dt / token size) rows (`shift_rows`)."""
+    from tpsdrive.eval.forecasting import PersistenceAgent, shift_rows
 
     codes = np.arange(2 * 4 * 3).reshape(2, 4, 3)  # (L, H', W')
-    moved = te.shift_rows(codes, 1)
+    moved = shift_rows(codes, 1)
     assert (moved[:, 1:] == codes[:, :3]).all() and (moved[:, 0] == codes[:, 0]).all()
-    assert (te.shift_rows(codes, 0) == codes).all() and (te.shift_rows(codes, 9) == codes).all()
+    assert (shift_rows(codes, 0) == codes).all() and (shift_rows(codes, 9) == codes).all()
     with pytest.raises(ValueError, match="rows=-1"):
-        te.shift_rows(codes, -1)
-    seen = {}
-
-    def capture(planner_, reader_, codes_by_future, poses, out_dir, prefix=""):
-        seen[prefix] = dict(codes_by_future)
-        return {"nds": 0.0, "map": 0.0, "n_forecast": len(codes_by_future)}
-
-    monkeypatch.setattr(te, "_detection_rows", capture)
-    monkeypatch.setattr(te, "KEYFRAME_DT_S", 8.0)  # the fixture's ego covers < half a token in 0.5 s: stretch dt
-    te.persistence_row(planner, reader, tmp_path / "p", max_samples=4)
-    te.persistence_row(planner, reader, tmp_path / "c", max_samples=4, compensate=True)
+        shift_rows(codes, -1)
     grid = reader.bev_source.grid
+    samples = [reader[i][0] for i in range(4)]
+    dk = 16  # the fixture's ego covers < half a token in 0.5 s: stretch dt to 16 keyframes (8 s)
+    plain = PersistenceAgent(planner).plan(samples)
+    compensated = PersistenceAgent(planner, compensate=True, grid=grid, delta_keyframes=dk).plan(samples)
     shifted = 0
-    for i in range(4):
-        sample, target = reader[i]
-        if target.future_token is None:
-            continue
-        same = seen["persistence_"][target.future_token]
-        rows = round(max(float(sample.kinematics.velocity[0]), 0.0) * reader.delta_keyframes * 8.0
-                     / (grid.resolution_m * grid.shape[0] / same.shape[-2]))
-        assert (seen["persistence_compensated_"][target.future_token] == te.shift_rows(same, rows)).all()
+    for sample, same, comp in zip(samples, plain, compensated):
+        rows = round(max(float(sample.kinematics.velocity[0]), 0.0) * dk * 0.5
+                     / (grid.resolution_m * grid.shape[0] / same.world_codes.shape[-2]))
+        assert (comp.world_codes == shift_rows(same.world_codes, rows)).all()
+        assert same.trajectory is None and comp.token == sample.token
         shifted += rows > 0
     assert shifted, "no keyframe of the fixture moved a token: the test checks nothing"
+    with pytest.raises(ValueError, match="needs the BEV grid"):
+        PersistenceAgent(planner, compensate=True)
 
 
-def test_oracle_row_scores_the_codes_of_the_true_future_map(planner, reader, tmp_path, monkeypatch):
-    """oracle_row's codes for keyframe t's future are the codes of B_{t+dt} itself: what persistence gives t+dt."""
-    import tpsdrive.eval.tpsdrive_eval as te
+def test_the_oracle_forecasts_the_codes_of_the_true_future_map(planner, reader):
+    """OracleAgent's codes for keyframe t's future are the codes of B_{t+dt} itself: what persistence gives t+dt."""
+    from tpsdrive.eval.forecasting import OracleAgent, PersistenceAgent
 
-    seen = {}
-
-    def capture(planner_, reader_, codes_by_future, poses, out_dir, prefix=""):
-        seen[prefix] = dict(codes_by_future)
-        return {"nds": 0.0, "map": 0.0, "n_forecast": len(codes_by_future)}
-
-    monkeypatch.setattr(te, "_detection_rows", capture)
-    te.oracle_row(planner, reader, tmp_path / "o", max_samples=3)
-    te.persistence_row(planner, reader, tmp_path / "p", max_samples=4)
-    tokens = list(reader.sample_tokens)
-    futures = {tokens[i]: reader[i][1].future_token for i in range(4)}
+    items = [reader[i] for i in range(4)]
+    oracle = OracleAgent(planner, reader).plan([s for s, _ in items], [t for _, t in items])
+    persistence = {o.token: o.world_codes for o in PersistenceAgent(planner).plan([s for s, _ in items])}
     checked = 0
-    for i in range(3):
-        f = futures[tokens[i]]
-        if f is not None and f == tokens[i + 1] and futures[tokens[i + 1]] is not None:
-            assert (seen["oracle_"][f] == seen["persistence_"][futures[tokens[i + 1]]]).all()
+    for (sample, target), out in zip(items, oracle):
+        if target.future_token is None:
+            assert out.world_codes is None
+        elif target.future_token in persistence:
+            assert (out.world_codes == persistence[target.future_token]).all()
             checked += 1
     assert checked >= 1
+    with pytest.raises(ValueError, match="needs the targets"):
+        OracleAgent(planner, reader).plan([items[0][0]])
 
 
 def test_a_dominant_persistence_prior_forecasts_the_current_codes_at_every_level(run_dir, items, tmp_path):
@@ -243,7 +236,7 @@ def test_a_moved_run_loads_and_a_replaced_tokenizer_is_refused(run_dir, cfg, tmp
     import shutil
 
     from tpsdrive.tokenizer.model import AgentCentricTokenizer
-    from tpsdrive.training.checkpoint import state_sha256
+    from tpsdrive.pretrained import state_sha256
     from tpsdrive.vlm.inference import TPSDrive, relative_dirs
 
     root = Path(shutil.copytree(run_dir, tmp_path / "run"))

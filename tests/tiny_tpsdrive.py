@@ -15,8 +15,8 @@ from pathlib import Path
 TINY = ["bev.grid.resolution_m=3.2", "detector.hidden_channels=8", "detector.num_blocks=2",
         "tokenizer.downsample=8", "tokenizer.hidden_channels=8", "tokenizer.latent_dim=8",
         "tokenizer.codebook_size=16", "tokenizer.residual_codebook_size=16", "tokenizer.num_levels=3"]
-MODEL = ["stage2.model.num_codes=16", "stage2.model.num_cells=16", "stage2.model.num_residual_levels=2",
-         "stage2.model.residual_codebook_size=16", "stage2.model.prompt.cameras=[]",
+# (the world model's code sizes follow the tokenizer's: 16 codes, 4 x 4 cells, L - 1 = 2)
+MODEL = ["stage2.model.prompt.cameras=[]",
          "stage2.model.vlm.tiny={hidden_size: 64, num_layers: 2, intermediate_size: 128, num_heads: 2, num_kv_heads: 1, "
          "head_dim: 32, full_attention_interval: 2, linear_num_key_heads: 2, linear_num_value_heads: 2, "
          "linear_head_dim: 16, vision_depth: 2, vision_hidden_size: 32, vision_num_heads: 2, "

@@ -202,7 +202,7 @@ def _write_json_atomic(path: Path, doc: dict) -> None:
 def _cmd_eval_model(args) -> int:
     import tempfile
 
-    from .eval.tpsdrive_eval import evaluate_tpsdrive
+    from .eval.score import score
     from .vlm.inference import TPSDrive, reader_of_run, run_config_of
 
     if args.max_samples is not None and args.max_samples < 1:
@@ -212,7 +212,7 @@ def _cmd_eval_model(args) -> int:
     planner = TPSDrive.from_pretrained(args.checkpoint, tokenizer_dir=args.tokenizer, detector_dir=args.detector,
                                        head_dir=args.head)
     with tempfile.TemporaryDirectory(prefix="tpsdrive_eval_") as work:  # the devkit's files; OUT.json is the result
-        row = evaluate_tpsdrive(planner, reader, work, max_samples=args.max_samples, workers=args.workers)
+        row = score(planner, reader, work, max_samples=args.max_samples, workers=args.workers)
     doc = {"checkpoint": str(Path(args.checkpoint).resolve()), "dataroot": str(Path(args.dataroot).resolve()),
            "version": reader.version, "split": args.split, **row}
     _write_json_atomic(Path(args.out), doc)

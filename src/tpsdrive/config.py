@@ -1,10 +1,10 @@
-"""Typed configuration: dataclasses are the single source of truth; YAML presets override them.
+"""The composition root: `TPSDriveConfig`, the whole project's typed configuration, and its stage sections.
 
     cfg = load_config("configs/demo.yaml", overrides=["data.n_scenes=4"])
 
-Unknown keys, wrong types and bad values fail with one line naming the dotted key, the bad
-value and what was expected. Tuples are written as YAML lists. `to_dict(cfg)` gives the
-resolved config (saved next to every output).
+Dataclasses are the single source of truth; YAML presets override them. The I/O (YAML, `base:` chains,
+`build` / `to_dict`, the one-line errors) lives on the floor in configio.py, so that the layers below
+this module can read and write their own configs without importing it.
 """
 
 from __future__ import annotations
@@ -12,68 +12,20 @@ from __future__ import annotations
 import dataclasses
 import fnmatch
 import math
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
-
-from .data.bev import CHANNELS, BEVGridConfig, BEVHistoryConfig, PerceptionNoiseConfig, history_channel_names
+from . import configio
+from .data.bev import BEVGridConfig
+from .data.configuration import BEVConfig, DataConfig  # re-exported: sections of TPSDriveConfig
 from .data.world.generate import WorldConfig
+from .configio import build, to_dict  # re-exported for the layers above (training, experiments, cli)
 from .errors import ConfigError  # re-exported: the one definition is in errors.py (imported by the CLI alone)
 from .perception.centerpoint import CenterPointConfig
 from .rl.rewards import RewardConfig
 from .tokenizer.configuration import TokenizerConfig
-from .training.loop import TrainConfig
-from .training.planner_fit import PlannerFitConfig
+from .training.configuration import PlannerFitConfig, TrainConfig
 from .vlm.model import WorldModelConfig
-
-
-@dataclass(frozen=True)
-class DataConfig:
-    """Where the dataset lives and, for the synthetic world, how to make it."""
-
-    dataroot: str = ""  # nuScenes-format dataroot (synthetic, or a real nuScenes copy); "" = <demo --out>/data
-    version: str = "v1.0-synthetic"  # e.g. v1.0-mini / v1.0-trainval for real nuScenes
-    train_split: str = "synthetic_train"
-    val_split: str = "synthetic_val"
-    n_scenes: int = 10  # synthetic world only
-    seed: int = 0
-    workers: int = 2  # generator processes
-    delta_keyframes: int = 1  # Δt of the world model, in keyframes (0.5 s each)
-    map_radius_m: float = 75.0  # vector-map crop around the ego (covers the ±51.2 m BEV at any heading)
-    require_maps: bool = True  # a scene without its maps/expansion/<location>.json is an error; false = no maps
-
-    def __post_init__(self) -> None:
-        if self.n_scenes < 1:
-            raise ValueError(f"{self.n_scenes=} must be >= 1")
-        if self.workers < 1:
-            raise ValueError(f"{self.workers=} must be >= 1")
-        if self.delta_keyframes < 1:
-            raise ValueError(f"{self.delta_keyframes=} must be >= 1")
-        if self.map_radius_m <= 0:
-            raise ValueError(f"{self.map_radius_m=} must be > 0")
-
-
-@dataclass(frozen=True)
-class BEVConfig:
-    """The raster BEV source (privileged, simulated perception).
-
-    grid: the BEV grid (ego frame). noise: the perception-noise model.
-    history: past keyframes' BEVs aligned into the current frame (`BEVHistoryConfig`). Off by default so
-        that a run config saved before it existed (no ``bev.history`` key) reads the channels it was
-        trained on; every preset switches it on.
-    """
-
-    grid: BEVGridConfig = field(default_factory=BEVGridConfig)
-    noise: PerceptionNoiseConfig = field(default_factory=PerceptionNoiseConfig)
-    history: BEVHistoryConfig = field(default_factory=BEVHistoryConfig)
-
-    @property
-    def channel_names(self) -> tuple[str, ...]:
-        """The C channel names of B_t: the raster's `CHANNELS`, then the history channels (if enabled)."""
-        return history_channel_names(CHANNELS, self.history)
 
 
 @dataclass(frozen=True)
@@ -267,6 +219,7 @@ class TPSDriveConfig:
                     raise ValueError(f"{name}.in_channels={sub.in_channels} differs from the BEV's {c} channels "
                                      f"(bev.history.enabled={self.bev.history.enabled}); leave it unset")
                 object.__setattr__(self, name, dataclasses.replace(sub, in_channels=c))
+        self._derive_code_sizes()
         for rules, resolved in (("rec_channel_weights", "channel_weights"), ("rec_cell_focus", "cell_focus")):
             values = self.stage1.channel_weights(tuple(self.bev.channel_names), rules)
             if values and getattr(self.tokenizer, resolved) and values != getattr(self.tokenizer, resolved):
@@ -275,121 +228,31 @@ class TPSDriveConfig:
                 object.__setattr__(self, "tokenizer", dataclasses.replace(self.tokenizer, **{resolved: values}))
 
 
-def _convert(tp, value, key: str):
-    """Build a value of type `tp` from plain YAML data, recursing into dataclasses."""
-    origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise ConfigError(f"{key or '<root>'}: expected a mapping for {tp.__name__}, got {value!r}")
-        return build(tp, value, key)
-    if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        if value is None:
-            return None
-        return _convert(args[0], value, key)
-    if origin is tuple:
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{key}: expected a list, got {value!r}")
-        args = typing.get_args(tp)
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(args[0], v, f"{key}[{i}]") for i, v in enumerate(value))
-        if len(args) != len(value):
-            raise ConfigError(f"{key}: expected {len(args)} values, got {value!r}")
-        return tuple(_convert(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ConfigError(f"{key}: expected a finite number, got {value!r}")
-        return float(value)
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}")
-        return value
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{key}: expected true/false, got {value!r}")
-        return value
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, got {value!r}")
-        return value
-    return value
+    def _derive_code_sizes(self) -> None:
+        """One set of code sizes: the world model reads the tokenizer's (K_1, K_l, its H' x W' token grid, L - 1).
+
+        Left unset (WorldModelConfig's 0 / -1) they follow the tokenizer; a size set to another value is an
+        error, except num_residual_levels below L - 1 (a model that reads fewer levels: the primary-only
+        ablation rows).
+        """
+        t, m = self.tokenizer, self.stage2.model
+        h, w = (s // t.downsample for s in t.input_size)
+        derived = {"num_codes": t.codebook_size, "num_cells": h * w, "residual_codebook_size": t.residual_codebook_size}
+        for name, want in derived.items():
+            have = getattr(m, name)
+            if have and have != want:
+                raise ValueError(f"stage2.model.{name}={have} differs from the tokenizer's {want} (derived from "
+                                 f"tokenizer.* and bev.grid); leave it unset")
+        levels = t.num_levels - 1
+        if m.num_residual_levels > levels:
+            raise ValueError(f"stage2.model.num_residual_levels={m.num_residual_levels} exceeds the tokenizer's "
+                             f"L - 1 = {levels} (tokenizer.num_levels={t.num_levels}); leave it unset")
+        resolved = {**derived, "num_residual_levels": levels if m.num_residual_levels < 0 else m.num_residual_levels}
+        if any(getattr(m, k) != v for k, v in resolved.items()):
+            object.__setattr__(self, "stage2", dataclasses.replace(self.stage2, model=dataclasses.replace(m, **resolved)))
 
 
-def build(cls, values: dict, prefix: str = ""):
-    """Instantiate dataclass `cls` from a (nested) dict; unknown keys are errors."""
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls) if f.init}
-    unknown = sorted(set(values) - names)
-    if unknown:
-        where = f"{prefix}." if prefix else ""
-        raise ConfigError(f"unknown config key {where}{unknown[0]!s}; expected one of: {', '.join(sorted(names))}")
-    kwargs = {k: _convert(hints[k], v, f"{prefix}.{k}" if prefix else k) for k, v in values.items()}
-    try:
-        return cls(**kwargs)
-    except (ValueError, TypeError) as e:
-        raise ConfigError(f"{prefix or cls.__name__}: {e}") from None
-
-
-def to_dict(cfg) -> dict:
-    """The resolved config as plain data (tuples become lists)."""
-
-    def plain(v):
-        if isinstance(v, (list, tuple)):
-            return [plain(x) for x in v]
-        if isinstance(v, dict):
-            return {k: plain(x) for k, x in v.items()}
-        return v
-
-    return plain(dataclasses.asdict(cfg))
-
-
-def _set_dotted(tree: dict, dotted: str, raw: str) -> None:
-    keys = dotted.split(".")
-    node = tree
-    for k in keys[:-1]:
-        node = node.setdefault(k, {})
-        if not isinstance(node, dict):
-            raise ConfigError(f"override {dotted}: {k} is not a section")
-    node[keys[-1]] = yaml.safe_load(raw)
-
-
-BASE_KEY = "base"  # a preset may start from another: `base: demo.yaml` (path relative to the preset)
-
-
-def _deep_merge(base: dict, top: dict) -> dict:
-    """`top` over `base`, recursively for nested mappings (lists and scalars are replaced)."""
-    out = dict(base)
-    for k, v in top.items():
-        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
-def _read_tree(p: Path, seen: tuple[Path, ...] = ()) -> dict:
-    """The mapping of a YAML preset, its `base:` chain merged underneath."""
-    if not p.is_file():
-        raise ConfigError(f"config file {p} does not exist")
-    if p.resolve() in seen:
-        raise ConfigError(f"config file {p}: its {BASE_KEY}: chain loops back to itself")
-    try:
-        tree = yaml.safe_load(p.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"config file {p} is not valid YAML: {str(e).splitlines()[0]}") from None
-    if not isinstance(tree, dict):
-        raise ConfigError(f"config file {p}: expected a mapping at the top level, got {type(tree).__name__}")
-    base = tree.pop(BASE_KEY, None)
-    if base is None:
-        return tree
-    if not isinstance(base, str):
-        raise ConfigError(f"config file {p}: {BASE_KEY}: {base!r} must be a file name")
-    return _deep_merge(_read_tree(p.parent / base, (*seen, p.resolve())), tree)
-
-
-def load_config(path: str | Path | None = None, overrides: list[str] | None = None, cls=TPSDriveConfig):
-    """Defaults <- YAML file (after the presets its `base:` names) <- `key.sub=value` overrides (YAML values)."""
-    tree: dict = _read_tree(Path(path)) if path is not None else {}
-    for item in overrides or []:
-        if "=" not in item:
-            raise ConfigError(f"override {item!r}: expected key.sub=value")
-        key, raw = item.split("=", 1)
-        _set_dotted(tree, key.strip(), raw)
-    return build(cls, tree)
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None, cls=None):
+    """Defaults <- YAML file (after the presets its `base:` names) <- `key.sub=value` overrides (YAML values);
+    `cls` defaults to TPSDriveConfig (configio.load_config is the generic form)."""
+    return configio.load_config(cls or TPSDriveConfig, path, overrides)

@@ -147,7 +147,7 @@ def _num(value, fmt: str = "{:.4f}") -> str:
 HEAD_DIR = "stage1_head"  # the head fine-tuned on decoded features
 STAGE2_DIRS = {"tps_drive": "stage2", "tps_drive_ego": "stage2_ego"}
 STAGE3_DIRS = {"tps_drive": "stage3", "tps_drive_ego": "stage3_ego"}
-# a variant's metrics.json row: evaluate_tpsdrive's ROW_KEYS (what `tpsdrive eval model` writes) and these
+# a variant's metrics.json row: eval/score.py's ROW_KEYS (what `tpsdrive eval model` writes) and these
 ROW_EXTRA_KEYS = ("nds_frozen_head", "map_frozen_head", "reward_mean")
 
 BASELINE_KEYS = {"Constant velocity": "constant_velocity", "Constant velocity + yaw rate": "constant_velocity_yaw_rate",
@@ -162,7 +162,9 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
     from .data.datasets import make_reader
     from .eval.baseline_tables import run_baselines
     from .eval.report import pdm_table, planning_table
-    from .eval.tpsdrive_eval import ROW_KEYS, evaluate_tpsdrive, oracle_row, persistence_row
+    from .eval.forecasting import OracleAgent, PersistenceAgent
+    from .eval.score import ROW_KEYS, Scorer
+    from .rl.scene_rewards import reward_metric
     from .training.stage2_sft import train_sft
     from .training.stage3_grpo import train_grpo
     from .vlm.inference import TPSDrive
@@ -177,8 +179,8 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
         print(f"[demo] evaluating {name} on {cfg.data.val_split}")
         planner = TPSDrive.from_pretrained(directory)
         val = planner.make_reader(dataroot, cfg.data.val_split)
-        results[key] = evaluate_tpsdrive(planner, val, out / "eval" / key, batch_size=16, workers=2,
-                                         reward_config=cfg.stage3.reward)
+        results[key] = Scorer(val, batch_size=16, workers=2).score(planner, out / "eval" / key, name=name,
+                                                                  extra=[reward_metric(cfg.stage3.reward)])
         rows[key] = {k: results[key][k] for k in (*ROW_KEYS, *ROW_EXTRA_KEYS) if k in results[key]}
         names[key] = name
         runtime[f"evaluation_{key}"] = time.perf_counter() - t0
@@ -207,8 +209,9 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
             trained.append((f"{key}_stage3", f"Stage 3 GRPO of {name}", cfg.stage3.steps, f"stage3_grpo_{key}"))
             evaluate(f"{key}_stage3", f"{name} + Stage 3", out / STAGE3_DIRS[key])
     t0 = time.perf_counter()
-    persistence = persistence_row(planner, val, out / "eval" / "persistence")
-    oracle = oracle_row(planner, val, out / "eval" / "oracle")
+    forecast_scorer = Scorer(val, batch_size=16, workers=2)
+    persistence = forecast_scorer.score(PersistenceAgent(planner), out / "eval" / "persistence")
+    oracle = forecast_scorer.score(OracleAgent(planner, val), out / "eval" / "oracle")
     for key, r in (("persistence", persistence), ("oracle_future_codes", oracle)):
         rows[key] = {k: r[k] for k in ("nds", "map", "nds_frozen_head", "map_frozen_head") if k in r}
     base = run_baselines(lambda root, split: make_reader(cfg, root, split), str(dataroot), out / "eval" / "baselines",

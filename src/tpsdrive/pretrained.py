@@ -8,16 +8,18 @@ Written to `<dir>.tmp` and renamed into place (atomic).
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
+import torch
 from torch import nn
 
 from .fileio import atomic_dir, read_json, read_safetensors, unfinished_hint, write_safetensors
 
 
 def save_pretrained(module: nn.Module, config, directory: str | Path) -> Path:
-    from .config import to_dict
+    from .configio import to_dict
 
     directory = Path(directory)
     with atomic_dir(directory) as tmp:
@@ -30,7 +32,7 @@ def save_pretrained(module: nn.Module, config, directory: str | Path) -> Path:
 
 def load_pretrained(module_cls, config_cls, directory: str | Path):
     """Rebuild `module_cls(config)` from a save_pretrained directory and load its weights."""
-    from .config import build
+    from .configio import build
 
     directory = Path(directory)
     meta_path = directory / "config.json"
@@ -43,3 +45,13 @@ def load_pretrained(module_cls, config_cls, directory: str | Path):
     module = module_cls(build(config_cls, meta["config"]))
     module.load_state_dict(read_safetensors(directory / "model.safetensors"))
     return module
+
+
+def state_sha256(state: dict[str, torch.Tensor]) -> str:
+    """SHA-256 of a state_dict's names and tensor bytes (any dtype): which exact weights a run started from or
+    read, so that a resume or a cache is refused when they changed."""
+    h = hashlib.sha256()
+    for k in sorted(state):
+        h.update(k.encode())
+        h.update(state[k].detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()

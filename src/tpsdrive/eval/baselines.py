@@ -7,9 +7,15 @@ the GT trajectory and serves as the metric's reference point (L2 = 0, CR = 0 by 
 
 - ``constant_velocity``: straight line at the current ego-frame velocity.
 - ``constant_velocity_yaw_rate``: constant speed and yaw rate (the velocity vector turns at the
-  yaw rate), integrated exactly along the arc; straight when |yaw_rate| < ``YAW_RATE_EPS``.
+  yaw rate), integrated exactly along the arc; straight when |yaw_rate| < ``planner.kinematic.YAW_RATE_EPS``.
 - ``EgoStatusMLP``: the "ego status" MLP baseline (AD-MLP style), features
   [vx, vy, ax, ay, yaw_rate, one-hot command (3)] -> 6 × (x, y).
+
+As agents (eval/agent.py, scored by eval/score.py like TPS-Drive), each plans 8 poses (4 s, so that
+PDM scoring gets the full horizon), the headings of the model baselines from consecutive waypoints
+(``heading_from_waypoints``: 0 below 1 m of displacement), the expert's logged:
+``ConstantVelocityAgent(yaw_rate=False | True)``, ``EgoStatusMLPAgent.fitted(train_reader)``,
+``ExpertAgent()`` (privileged: it reads the targets). ``BASELINES`` names them in the tables' order.
 """
 
 from __future__ import annotations
@@ -18,59 +24,15 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from tpsdrive.constants import COMMANDS, KEYFRAME_DT_S, NUSCENES_FUTURE_STEPS
+from tpsdrive.constants import COMMANDS, NAVSIM_FUTURE_STEPS, NUSCENES_FUTURE_STEPS
+from tpsdrive.planner.kinematic import constant_velocity_batch, constant_velocity_yaw_rate_batch
 from tpsdrive.types import EgoKinematics, Sample, Targets
 
-YAW_RATE_EPS = 1e-6  # rad/s: below this |yaw rate| the arc is replaced by a straight line
+from .agent import Agent, AgentOutput
+from .planning import heading_from_waypoints
+
 N_FEATURES = 5 + len(COMMANDS)
-
-
-def waypoint_times(steps: int = NUSCENES_FUTURE_STEPS, dt: float = KEYFRAME_DT_S) -> np.ndarray:
-    """(steps,) times of the future waypoints, seconds: dt, 2 dt, ..."""
-    return dt * np.arange(1, steps + 1, dtype=np.float64)
-
-
-def _as_arrays(velocity, yaw_rate) -> tuple[np.ndarray, np.ndarray]:
-    v = np.asarray(velocity, dtype=np.float64)
-    w = np.asarray(yaw_rate, dtype=np.float64)
-    if v.shape[-1] != 2:
-        raise ValueError(f"velocity must end in 2 (vx, vy), got shape {v.shape}")
-    if w.shape != v.shape[:-1]:
-        raise ValueError(f"yaw_rate shape {w.shape} does not match velocity batch shape {v.shape[:-1]}")
-    return v, w
-
-
-def constant_velocity_batch(velocity, steps: int = NUSCENES_FUTURE_STEPS,
-                            dt: float = KEYFRAME_DT_S) -> np.ndarray:
-    """(..., 2) ego-frame velocities -> (..., steps, 2) waypoints p(t) = v t."""
-    v = np.asarray(velocity, dtype=np.float64)
-    if v.shape[-1] != 2:
-        raise ValueError(f"velocity must end in 2 (vx, vy), got shape {v.shape}")
-    t = waypoint_times(steps, dt)
-    return v[..., None, :] * t[:, None]
-
-
-def constant_velocity_yaw_rate_batch(velocity, yaw_rate, steps: int = NUSCENES_FUTURE_STEPS,
-                                     dt: float = KEYFRAME_DT_S, eps: float = YAW_RATE_EPS) -> np.ndarray:
-    """(..., 2) velocities and (...,) yaw rates -> (..., steps, 2) waypoints.
-
-    The velocity vector keeps its length and turns at rate w: v(t) = R(w t) v0, so
-    p(t) = ∫0^t R(w s) v0 ds = [sin(w t)/w, -(1 - cos(w t))/w; (1 - cos(w t))/w, sin(w t)/w] v0.
-    Entries with |w| < eps use the straight line p(t) = v0 t.
-    """
-    v, w = _as_arrays(velocity, yaw_rate)
-    t = waypoint_times(steps, dt)  # (T,)
-    straight = np.abs(w) < eps
-    w_safe = np.where(straight, 1.0, w)[..., None]  # (..., 1)
-    wt = w_safe * t  # (..., T)
-    a = np.sin(wt) / w_safe  # ∫ cos
-    b = (1.0 - np.cos(wt)) / w_safe  # ∫ sin
-    vx, vy = v[..., 0:1], v[..., 1:2]
-    x = a * vx - b * vy
-    y = b * vx + a * vy
-    arc = np.stack([x, y], axis=-1)
-    line = v[..., None, :] * t[:, None]
-    return np.where(straight[..., None, None], line, arc)
+BASELINES = ("Constant velocity", "Constant velocity + yaw rate", "Ego status MLP", "Human (expert)")
 
 
 def constant_velocity(kin: EgoKinematics) -> np.ndarray:
@@ -195,3 +157,76 @@ class EgoStatusMLP:
             out = self.net(torch.from_numpy((x - self.mean) / self.std)).numpy()
         out = out.reshape(len(x), self.steps_out, 2)
         return out[0] if single else out
+
+
+def with_heading(xy: np.ndarray) -> np.ndarray:
+    """(N, T, 2) waypoints -> (N, T, 3) poses, headings from consecutive waypoints (`heading_from_waypoints`)."""
+    return np.concatenate([xy, heading_from_waypoints(xy)[..., None]], axis=-1)
+
+
+def _outputs(samples: Sequence[Sample], poses: np.ndarray) -> list[AgentOutput]:
+    return [AgentOutput(s.token, p) for s, p in zip(samples, poses)]
+
+
+class ConstantVelocityAgent(Agent):
+    """Constant velocity (``yaw_rate=False``) or constant velocity + yaw rate, 8 poses."""
+
+    def __init__(self, yaw_rate: bool = False) -> None:
+        self.yaw_rate = yaw_rate
+        self.name = BASELINES[1] if yaw_rate else BASELINES[0]
+
+    def plan(self, samples, targets=None) -> list[AgentOutput]:
+        if not samples:
+            return []
+        v = np.stack([np.asarray(s.kinematics.velocity, np.float64) for s in samples])
+        if self.yaw_rate:
+            w = np.array([float(s.kinematics.yaw_rate) for s in samples])
+            xy = constant_velocity_yaw_rate_batch(v, w, steps=NAVSIM_FUTURE_STEPS)
+        else:
+            xy = constant_velocity_batch(v, steps=NAVSIM_FUTURE_STEPS)
+        return _outputs(samples, with_heading(xy))
+
+
+class EgoStatusMLPAgent(Agent):
+    """The ego-status MLP, 8 waypoints, fitted on a train split's keyframes with a full 4 s future."""
+
+    name = BASELINES[2]
+
+    def __init__(self, mlp: EgoStatusMLP) -> None:
+        if mlp.net is None:
+            raise ValueError("EgoStatusMLPAgent needs a fitted EgoStatusMLP (EgoStatusMLPAgent.fitted)")
+        self.mlp = mlp
+
+    @classmethod
+    def fitted(cls, train_reader, steps: int = 500, seed: int = 0) -> EgoStatusMLPAgent:
+        """Fit on every keyframe of `train_reader` whose 8 future poses are valid (GT reads, no BEV)."""
+        feats, gt = [], []
+        for i in range(len(train_reader)):
+            sample, targets = train_reader[i]
+            if targets.trajectory.valid[:NAVSIM_FUTURE_STEPS].all():
+                feats.append(ego_features(sample))
+                gt.append(np.asarray(targets.trajectory.poses[:NAVSIM_FUTURE_STEPS, :2], np.float64))
+        if not feats:
+            raise ValueError(f"split {getattr(train_reader, 'split', '?')!r} has no keyframe with a full 4 s future "
+                             "to fit the ego-status MLP on")
+        mlp = EgoStatusMLP(steps_out=NAVSIM_FUTURE_STEPS)
+        mlp.fit(np.stack(feats), np.stack(gt), steps=steps, seed=seed)
+        return cls(mlp)
+
+    def plan(self, samples, targets=None) -> list[AgentOutput]:
+        if not samples:
+            return []
+        return _outputs(samples, with_heading(self.mlp.predict(ego_features_batch(samples))))
+
+
+class ExpertAgent(Agent):
+    """The logged human trajectory (privileged: the metric's reference point, L2 = 0 by construction)."""
+
+    name = BASELINES[3]
+    requires_targets = True
+
+    def plan(self, samples, targets=None) -> list[AgentOutput]:
+        if targets is None:
+            raise ValueError("ExpertAgent.plan needs the targets (it replays the logged trajectory)")
+        return [AgentOutput(s.token, np.array(t.trajectory.poses[:NAVSIM_FUTURE_STEPS], dtype=np.float64))
+                for s, t in zip(samples, targets)]

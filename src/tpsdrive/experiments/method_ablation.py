@@ -166,9 +166,10 @@ def cached_score(out: Path, compute, source: Path | None = None) -> dict:
 
 
 def _score(planner, val, out: Path, reward_config) -> dict:
-    from ..eval.tpsdrive_eval import evaluate_tpsdrive
+    from ..eval.score import score
+    from ..rl.scene_rewards import reward_metric
 
-    r = evaluate_tpsdrive(planner, val, out, workers=2, reward_config=reward_config)
+    r = score(planner, val, out, workers=2, extra=[reward_metric(reward_config)])
     return {"nds": r["nds"], "l2": r["stp3"]["L2"]["avg"], "cr": r["stp3"]["CR"]["avg"], "epdms": r["epdms"],
             "reward": r["reward_mean"], "n_keyframes": r["n_keyframes"]}
 

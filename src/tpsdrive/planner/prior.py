@@ -8,7 +8,7 @@
     mlp.fit(ego_normalised, command, poses, valid, steps)                 full-batch Adam, then frozen
     prior = mlp(ego_normalised, command)                                  (B, T, 3)
 
-Positions are the constant-velocity + yaw-rate baseline's (`eval.baselines.
+Positions are the constant-velocity + yaw-rate baseline's (`planner.kinematic.
 constant_velocity_yaw_rate_batch`: the velocity vector keeps its length and turns at the yaw
 rate, integrated exactly along the arc), one function for both, so the planner's prior and the
 baseline it is compared with cannot disagree; the heading of pose k is yaw_rate * k dt (the ego
@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from ..constants import KEYFRAME_DT_S
-from ..eval.baselines import constant_velocity_yaw_rate_batch, waypoint_times
+from .kinematic import constant_velocity_yaw_rate_batch, waypoint_times
 
 EGO_VX, EGO_VY, EGO_YAW_RATE = 0, 1, 4  # columns of EgoKinematics.vector()
 

@@ -5,6 +5,7 @@
         plans (B, G, 8, 3), gt (B, 1, 8, 3), valid (B, 1, 8): as rl/rewards.py; tokens: the B sample tokens
     extra = scene(tokens, plans)                    # {"drivable", "pdm"}: (B, G), >= 0, 0 = perfect (pdm: below)
     boxes, ok = scene.agent_boxes(tokens, 8)        # (B, 1, 8, A, 5), (B, 1, 8, A) for the collision term
+    row = score(agent, reader, out, extra=[reward_metric(RewardConfig(...))])   # + "reward_mean", "reward_terms"
 
 The three optional terms of the reward (rl/rewards.py: off by default, weight 0) take their
 ground truth from the keyframe's PDM scene (eval/pdm/export.py), the scene the evaluation's
@@ -34,9 +35,9 @@ import torch
 from ..eval.pdm.evaluate import PDMEvalConfig, scene_reference, score_plans, simulate
 from ..eval.pdm.scene import PDM_DT_S, PDM_STEPS, PDMScene
 from ..eval.pdm.scorer import SceneGeometry, ego_areas
-from .rewards import reward
+from .rewards import RewardConfig, reward
 
-__all__ = ["SCENE_TERMS", "SceneRewards", "add_scene_terms", "full_reward"]
+__all__ = ["SCENE_TERMS", "SceneRewards", "add_scene_terms", "full_reward", "reward_metric"]
 
 SCENE_TERMS = ("drivable", "pdm")
 
@@ -53,7 +54,7 @@ class SceneRewards:
     def from_reader(cls, reader, cfg: PDMEvalConfig = PDMEvalConfig()) -> SceneRewards:
         """From the PDM scenes of every exportable keyframe of a NuScenesReader's split."""
         from ..eval.pdm.export import export_scenes
-        from ..eval.tpsdrive_eval import gt_reader
+        from ..eval.score import gt_reader
 
         return cls(export_scenes(reader.dataroot, reader.split, version=reader.version, reader=gt_reader(reader)), cfg)
 
@@ -142,3 +143,27 @@ def full_reward(plans: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, cfg,
     if cfg.drivable > 0 or cfg.pdm > 0:
         total = add_scene_terms(total, terms, scene(tokens, plans), cfg)
     return total, terms
+
+
+def reward_metric(cfg=None):
+    """Stage 3's offline reward of an agent's plans as an extra column of eval/score.py's row.
+
+    Returns a `RowMetric`: `ScoredPlans` -> ({"reward_mean": mean total reward, "reward_terms": {term: mean}},
+    skipped). The plans are scored against the GT trajectory (all 8 poses, the valid ones for L2), the scene
+    terms against the same PDM scenes the PDMS is scored in when their weights are on (skipped, with the
+    reason, when those scenes are missing). cfg: the RewardConfig (default RewardConfig()).
+    """
+    rcfg = cfg or RewardConfig()
+
+    def metric(scored) -> tuple[dict, dict]:
+        if rcfg.uses_scene() and scored.scenes is None:
+            return ({"reward_mean": None, "reward_terms": None},
+                    {"reward_mean": f"its scene terms need the PDM scenes: {scored.scenes_reason}"})
+        plans = torch.from_numpy(scored.plans).float()[:, None]  # (N, 1, 8, 3)
+        gt = torch.from_numpy(scored.gt).float()[:, None]
+        valid = torch.from_numpy(scored.gt_valid)[:, None]
+        total, terms = full_reward(plans, gt, valid, rcfg, list(scored.tokens),
+                                   SceneRewards(scored.scenes) if rcfg.uses_scene() else None)
+        return {"reward_mean": float(total.mean()), "reward_terms": {k: float(v.mean()) for k, v in terms.items()}}, {}
+
+    return metric

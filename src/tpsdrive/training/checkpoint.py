@@ -14,7 +14,6 @@ interrupted save never leaves a half-written checkpoint where a resume would fin
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -64,16 +63,6 @@ def _optimizer_from_flat(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
     for pid, entries in meta["scalars"].items():
         state.setdefault(int(pid), {}).update(entries)
     return {"state": state, "param_groups": meta["param_groups"]}
-
-
-def state_sha256(state: dict[str, torch.Tensor]) -> str:
-    """SHA-256 of a state_dict's names and tensor bytes (any dtype): which exact weights a run started from or
-    read, so that a resume or a cache is refused when they changed."""
-    h = hashlib.sha256()
-    for k in sorted(state):
-        h.update(k.encode())
-        h.update(state[k].detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
 
 
 def save_checkpoint(path: str | Path, model_state: dict[str, torch.Tensor], optimizer_state: dict | None,

@@ -25,7 +25,6 @@ import json
 import math
 import shutil
 from contextlib import nullcontext
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -34,50 +33,13 @@ import torch
 from torch import nn
 
 from .checkpoint import load_checkpoint, save_checkpoint
+from .configuration import TrainConfig
 
 LAST = "checkpoint-last"
-MIXED_PRECISION = ("fp32", "bf16", "fp16", "auto")  # fp32 = Accelerate's "no" (YAML reads a bare no as false)
 
 
 class CheckpointMismatchError(ValueError):
     """A checkpoint to resume from was made with a different configuration."""
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Optimisation budget and bookkeeping of one training run."""
-
-    steps: int = 200
-    batch_size: int = 8
-    lr: float = 1e-3
-    weight_decay: float = 0.0
-    grad_clip: float = 1.0  # max global grad norm; 0 = off
-    warmup_steps: int = 0  # linear warm-up, then cosine decay to 10 % of lr
-    log_every: int = 10
-    save_every: int = 0  # 0 = only at the end
-    seed: int = 0
-    grad_accum_steps: int = 1  # micro-batches per optimizer step (per process); batch_size stays the global batch
-    # "fp32" | "bf16" | "fp16" | "auto" (bf16 on a CUDA device that supports it, else fp32); Accelerate's
-    # autocast. The config wins over `accelerate launch --mixed_precision`.
-    mixed_precision: str = "fp32"
-
-    def __post_init__(self) -> None:
-        if self.steps < 1 or self.batch_size < 1:
-            raise ValueError(f"{self.steps=} and {self.batch_size=} must be >= 1")
-        if self.grad_accum_steps < 1 or self.batch_size < self.grad_accum_steps:
-            raise ValueError(f"{self.grad_accum_steps=} must lie in [1, batch_size={self.batch_size}]")
-        if self.mixed_precision not in MIXED_PRECISION:
-            raise ValueError(f"{self.mixed_precision=} must be one of {MIXED_PRECISION}")
-        if self.lr <= 0:
-            raise ValueError(f"{self.lr=} must be > 0")
-        if self.warmup_steps < 0 or self.warmup_steps > self.steps:
-            raise ValueError(f"{self.warmup_steps=} must lie in [0, steps={self.steps}]")
-        if self.log_every < 1:
-            raise ValueError(f"{self.log_every=} must be >= 1")
-        if self.save_every < 0:
-            raise ValueError(f"{self.save_every=} must be >= 0 (0 = only at the end)")
-        if self.weight_decay < 0 or self.grad_clip < 0:
-            raise ValueError(f"{self.weight_decay=} and {self.grad_clip=} must be >= 0")
 
 
 class StepBatchSampler(torch.utils.data.Sampler):

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -34,50 +33,15 @@ from torch import nn
 
 from ..fileio import FileFormatError, read_json, read_safetensors, write_safetensors
 from ..planner import OUT_LOSS
+from ..pretrained import state_sha256
 from ..vlm.decoding import DecodingConfig
 from ..vlm.prompt import ATTENTION_MASK, COND_MASK, COND_POSITIONS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
-from .checkpoint import state_sha256
-from .loop import LAST, TrainConfig, train
+from .configuration import PlannerFitConfig
+from .loop import LAST, train
 
-CONDITIONS = ("decoded", "teacher_forced")
 CACHE_NAME = "conditions.safetensors"
 # Keys of a cached batch
 COND, MASK, SEGMENTS, TRAJ, VALID, EGO, COMMAND = "cond", "mask", "segments", "trajectory", "valid", "ego", "command"
-
-
-@dataclass(frozen=True)
-class PlannerFitConfig(TrainConfig):
-    """The planner's own schedule after the SFT steps (module docstring); TrainConfig's fields.
-
-    condition: "decoded" (the states inference gives the planner) | "teacher_forced".
-    decode_batch_size: prompts per constrained decode while the cache is built.
-    noise_samples: noisings per trajectory per step here (the planner's train_noise_samples is
-        for the SFT steps, where the batch is small; here a larger batch does the same job).
-    max_conditions: 0 (every training sample) or at most this many samples, evenly spaced over the
-        split (`condition_subset`), get a cached condition and train the planner: the decoded cache
-        costs one constrained decode per sample (~0.6 s a prompt on 2 CPU cores for the learn preset),
-        the largest part of the fit.
-    """
-
-    steps: int = 2000
-    batch_size: int = 64
-    lr: float = 1e-3
-    warmup_steps: int = 50
-    log_every: int = 100
-    condition: str = "decoded"
-    decode_batch_size: int = 16
-    noise_samples: int = 1
-    max_conditions: int = 0
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.condition not in CONDITIONS:
-            raise ValueError(f"planner_fit.condition={self.condition!r} must be one of {CONDITIONS}")
-        if self.max_conditions < 0:
-            raise ValueError(f"planner_fit.max_conditions={self.max_conditions} must be >= 0 (0 = every sample)")
-        for name in ("decode_batch_size", "noise_samples"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"planner_fit.{name}={getattr(self, name)} must be >= 1")
 
 
 def condition_subset(n: int, max_conditions: int) -> list[int]:

@@ -25,8 +25,8 @@ from torch import nn
 from ..config import Stage1Config, TPSDriveConfig, to_dict
 from ..data.datasets import BEV, BOXES, BEVFrames, collate_bev
 from ..perception.centerpoint import LOSS_BOX, LOSS_HEATMAP, CenterPointHead
+from ..pretrained import state_sha256
 from ..tokenizer.model import OUT_LOSS, OUT_PERPLEXITY, OUT_REC_LOSS, OUT_RECONSTRUCTION, AgentCentricTokenizer
-from .checkpoint import state_sha256
 from .loop import dataset_record, train
 from .stage0_detector import load_detector
 

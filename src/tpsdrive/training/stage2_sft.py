@@ -34,11 +34,11 @@ import torch
 
 from ..config import ConfigError, TPSDriveConfig, to_dict
 from ..data.sft_dataset import SFTDataset, SFTSamples, load_or_encode
+from ..pretrained import state_sha256
 from ..tokenizer.model import AgentCentricTokenizer
 from ..vlm.backbone import VISUAL
 from ..vlm.inference import relative_dirs
 from ..vlm.model import TPSDriveModel, WorldModelConfig
-from .checkpoint import state_sha256
 from .loop import dataset_record, train
 from .planner_fit import fit_planner
 from .scalars import ScalarLog
@@ -71,9 +71,10 @@ def check_code_sizes(model_cfg: WorldModelConfig, tokenizer: AgentCentricTokeniz
         want["residual_codebook_size"] = t.residual_codebook_size
     bad = {k: v for k, v in want.items() if getattr(model_cfg, k) != v}
     if bad:
-        fix = " ".join(f"stage2.model.{k}={v}" for k, v in bad.items())
-        raise ConfigError(f"stage2.model disagrees with the tokenizer ({h} x {w} cells, K_1={t.codebook_size}, "
-                          f"L={levels}): set {fix}")
+        have = " ".join(f"stage2.model.{k}={getattr(model_cfg, k)}" for k in bad)
+        raise ConfigError(f"the trained tokenizer ({h} x {w} cells, K_1={t.codebook_size}, L={levels}) is not the "
+                          f"one the config describes ({have}): set tokenizer.* (and bev.grid) to the trained "
+                          "tokenizer's, from which the world model's sizes follow")
     if h != w and (model_cfg.persistence_shifts != (0,) or model_cfg.persistence_gate):
         raise ConfigError(f"stage2.model.persistence_shifts / persistence_gate read the map as a square grid; the "
                           f"tokenizer's is {h} x {w}: set persistence_shifts=[0] and persistence_gate=false")

@@ -53,6 +53,7 @@ from ..data.datasets import INDEX
 from ..data.sft_dataset import SFTSamples
 from ..fileio import read_json
 from ..planner import OUT_LOSS as PLANNER_LOSS
+from ..pretrained import state_sha256
 from ..rl.objective import clipped_ratio_loss, group_advantages, k3_kl, reward_weights
 from ..rl.reference import SnapshotReference
 from ..rl.scene_rewards import SceneRewards, full_reward
@@ -61,7 +62,6 @@ from ..vlm.decoding import DecodingConfig
 from ..vlm.inference import RECORDED_DIRS, default_detector_dir, recorded_dir, relative_dirs
 from ..vlm.model import TPSDriveModel
 from ..vlm.prompt import TRAJECTORY, TRAJECTORY_VALID
-from .checkpoint import state_sha256
 from .loop import dataset_record, train
 from .scalars import ScalarLog
 from .stage2_sft import MODEL_DIR, RUN_CONFIG, freeze_unfed_parts, sft_samples

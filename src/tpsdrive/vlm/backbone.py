@@ -251,7 +251,7 @@ class Backbone(nn.Module):
             adapter/        peft adapter: LoRA, modules_to_save, token-row deltas (when any trains)
             base/           tiny models only: the random base weights (real ones stay at pretrained_path)
         """
-        from ..config import to_dict
+        from ..configio import to_dict
 
         directory = Path(directory)
         with atomic_dir(directory) as tmp:  # (it also fixes the 0600 modes transformers / peft write)
@@ -272,7 +272,7 @@ class Backbone(nn.Module):
         """Rebuild a saved backbone; `trainable` keeps the adapter trainable; `pretrained_path` relocates the checkpoint."""
         from transformers import AutoImageProcessor, AutoTokenizer
 
-        from ..config import build
+        from ..configio import build
 
         directory = Path(directory)
         meta_path = directory / "backbone.json"

@@ -46,11 +46,13 @@ import numpy as np
 import torch
 
 from ..data.scene_labels import SceneStruct
+from ..eval.agent import Agent
 from ..fileio import read_json, unfinished_hint
 from ..frames import Pose
-from ..perception.centerpoint import CenterPointHead
+from ..perception.centerpoint import CenterPointConfig, CenterPointHead
+from ..pretrained import load_pretrained, state_sha256
 from ..tokenizer.model import AgentCentricTokenizer
-from ..types import Boxes, Sample
+from ..types import Boxes, Sample, Targets
 from .decoding import DecodingConfig
 from .model import META_NAME, TPSDriveModel
 from .prompt import ATTENTION_MASK, EGO_STATUS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
@@ -115,8 +117,10 @@ def reader_of_run(run_config: dict, dataroot: str | Path, split: str | None, ver
     version: the dataset version folder (e.g. v1.0-mini); default the run config's data.version
     (DataConfig's default, v1.0-synthetic, when the run config names none).
     """
-    from ..config import BEVConfig, ConfigError, DataConfig, build
+    from ..configio import build
+    from ..data.configuration import BEVConfig, DataConfig
     from ..data.datasets import make_reader
+    from ..errors import ConfigError
 
     if "bev" not in run_config:  # a default BEV would be another input than the one the model was trained on
         raise ConfigError(f"the checkpoint's run config has no BEV settings (run_config.json missing or from another "
@@ -170,21 +174,25 @@ def _detector_dir(d: Path) -> Path:
 
 
 def _load_head(d: Path) -> CenterPointHead:
-    from ..training.stage0_detector import load_detector
-
-    head = load_detector(_detector_dir(d))
+    head = load_pretrained(CenterPointHead, CenterPointConfig, _detector_dir(d))
     head.freeze()
     return head.eval()
 
 
-class TPSDrive:
+class TPSDrive(Agent):
     """The inference pipeline (module docstring). Build it with `from_pretrained`, or from parts.
 
     model: TPSDriveModel; tokenizer: the Stage-1 AgentCentricTokenizer its codes come from;
     frozen_head: the Stage-0 CenterPoint head; head: a head fine-tuned on decoded features (None:
     the frozen head scores the forecast). run_config: the Stage-2 run config (bev / data for
     `make_reader`). decoding: the DecodingConfig (its `greedy` is overridden per `plan` call).
+
+    As an `Agent` (eval/agent.py, scored by eval/score.py): it reads the BEV, plans a trajectory and
+    forecasts world codes, which it decodes itself (`forecast_decoder` is the pipeline).
     """
+
+    name = "TPS-Drive"
+    reads_bev = True
 
     def __init__(self, model: TPSDriveModel, tokenizer: AgentCentricTokenizer, frozen_head: CenterPointHead,
                  head: CenterPointHead | None = None, run_config: dict | None = None,
@@ -206,6 +214,13 @@ class TPSDrive:
         self.builder = model.builder
         self.decoder = model.decoder()
         self.grid_shape = (tc.input_size[0] // tc.downsample, tc.input_size[1] // tc.downsample)
+
+    @property
+    def forecast_decoder(self) -> TPSDrive:
+        return self
+
+    def describe(self) -> dict:
+        return {"head": self.head_kind}
 
     @classmethod
     def from_pretrained(cls, model_dir: str | Path, tokenizer_dir: str | Path | None = None,
@@ -235,8 +250,6 @@ class TPSDrive:
         tokenizer = AgentCentricTokenizer.from_pretrained(str(_tokenizer_dir(Path(tokenizer_dir))))
         trained_with = rc.get("tokenizer_sha256") or (rc.get("upstream_sha256") if rc.get("stage") == "sft" else None)
         if trained_with:  # the codes the model reads must be the ones it was trained on
-            from ..training.checkpoint import state_sha256
-
             now = state_sha256(tokenizer.state_dict())
             if now != trained_with:
                 raise ValueError(f"{_tokenizer_dir(Path(tokenizer_dir))}: tokenizer sha256 {now[:12]}… is not the one "
@@ -252,7 +265,8 @@ class TPSDrive:
         The run config's ``bev`` decides the channels (grid, noise, history; a run saved before
         ``bev.history`` existed reads without history); they must match the tokenizer's in_channels.
         """
-        from ..config import BEVConfig, build
+        from ..configio import build
+        from ..data.configuration import BEVConfig
 
         bev = build(BEVConfig, self.run_config.get("bev", {}))
         c, tc = len(bev.channel_names), self.tokenizer.config.in_channels
@@ -300,9 +314,14 @@ class TPSDrive:
     # -- the plan -------------------------------------------------------------------------------
 
     @torch.no_grad()
-    def plan(self, samples: Sequence[Sample], generator: torch.Generator | None = None, greedy: bool = True,
+    def plan(self, samples: Sequence[Sample], targets: Sequence[Targets] | None = None, *,
+             generator: torch.Generator | None = None, greedy: bool = True,
              future_poses: Sequence[Pose | None] | None = None) -> list[PlanOutput]:
-        """Plan a batch of samples (module docstring). future_poses: ego -> global at t+dt per sample (or None)."""
+        """Plan a batch of samples (module docstring); the `Agent` interface of eval/agent.py.
+
+        targets: unused (TPS-Drive is not privileged; the argument is the interface's).
+        future_poses: ego -> global at t+dt per sample (or None), for `PlanOutput.future_boxes_global`.
+        """
         if not samples:
             return []
         missing = [s.token for s in samples if s.bev is None]

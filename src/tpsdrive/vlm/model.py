@@ -139,6 +139,9 @@ class WorldModelConfig:
     num_cells: N = H' x W' primary codes per BEV map (25 x 25 = 625 in the paper and demo).
     num_residual_levels: L - 1, residual codebooks V_2..V_L (0: no residual heads).
     residual_codebook_size: K_l of every residual codebook.
+        The four code sizes are the tokenizer's: left unset (0, and -1 for num_residual_levels) they are
+        derived from it by `TPSDriveConfig` (config.py), so a preset never repeats them; a model is only
+        built from a config whose sizes are resolved (`resolved`).
     residual_head_hidden: width of the hidden layer of each g_l (GELU MLP); 0 = a linear head.
     lambda_scene / lambda_world / lambda_plan / lambda_markers: weights of the total loss.
     lambda_res: weight of the residual CE inside L_world (Eq. 3).
@@ -181,10 +184,10 @@ class WorldModelConfig:
     vlm: VLMConfig = field(default_factory=VLMConfig)
     prompt: PromptConfig = field(default_factory=PromptConfig)
     planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(cond_dim=256))
-    num_codes: int = 512
-    num_cells: int = 625
-    num_residual_levels: int = 3
-    residual_codebook_size: int = 512
+    num_codes: int = 0  # 0 / -1: follow the tokenizer (docstring)
+    num_cells: int = 0
+    num_residual_levels: int = -1
+    residual_codebook_size: int = 0
     residual_head_hidden: int = 0
     lambda_scene: float = 1.0
     lambda_world: float = 1.0
@@ -202,13 +205,20 @@ class WorldModelConfig:
     scheduled_sampling: float = 0.0
     seed: int = 0
 
+    @property
+    def resolved(self) -> bool:
+        """The code sizes are set (not left to follow the tokenizer)."""
+        return min(self.num_codes, self.num_cells, self.residual_codebook_size) > 0 and self.num_residual_levels >= 0
+
     def __post_init__(self) -> None:
         for name in ("num_codes", "num_cells", "residual_codebook_size"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"WorldModelConfig: {name}={getattr(self, name)} must be >= 1")
-        for name in ("num_residual_levels", "residual_head_hidden"):
             if getattr(self, name) < 0:
-                raise ValueError(f"WorldModelConfig: {name}={getattr(self, name)} must be >= 0")
+                raise ValueError(f"WorldModelConfig: {name}={getattr(self, name)} must be >= 1 (0: the tokenizer's)")
+        if self.num_residual_levels < -1:
+            raise ValueError(f"WorldModelConfig: num_residual_levels={self.num_residual_levels} must be >= 0 "
+                             "(-1: the tokenizer's L - 1)")
+        if self.residual_head_hidden < 0:
+            raise ValueError(f"WorldModelConfig: residual_head_hidden={self.residual_head_hidden} must be >= 0")
         for name in ("lambda_scene", "lambda_world", "lambda_res", "lambda_plan", "lambda_markers"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
@@ -217,11 +227,12 @@ class WorldModelConfig:
         if (self.persistence_shifts != (0,) or self.persistence_gate) and not self.persistence_prior:
             raise ValueError(f"WorldModelConfig: persistence_shifts={self.persistence_shifts} / persistence_gate="
                              f"{self.persistence_gate} need persistence_prior: true")
+        # the checks against the cell grid wait until num_cells is resolved (0: it follows the tokenizer)
         side = math.isqrt(self.num_cells)
-        if (self.persistence_shifts != (0,) or self.persistence_gate) and side * side != self.num_cells:
+        if self.num_cells and (self.persistence_shifts != (0,) or self.persistence_gate) and side * side != self.num_cells:
             raise ValueError(f"WorldModelConfig: persistence_shifts need a square map, num_cells={self.num_cells}")
         if not self.persistence_shifts or len(set(self.persistence_shifts)) != len(self.persistence_shifts) or (
-                min(self.persistence_shifts) < 0 or max(self.persistence_shifts) >= max(side, 1)):
+                min(self.persistence_shifts) < 0 or (self.num_cells and max(self.persistence_shifts) >= max(side, 1))):
             raise ValueError(f"WorldModelConfig: persistence_shifts={self.persistence_shifts} must be distinct rows "
                              f"in [0, {side})")
         if not (0.0 <= self.scheduled_sampling < 1.0):
@@ -236,7 +247,7 @@ class WorldModelConfig:
                 self.planner, detach_condition=self.detach_planner_condition))
         ego_dim = EGO_DIM if (self.prompt.ego_status and self.planner_ego_status) else 0
         grid = (0, 0)
-        if self.planner_memory_layout:
+        if self.planner_memory_layout and self.num_cells:
             side = math.isqrt(self.num_cells)
             if side * side != self.num_cells:
                 raise ValueError(f"WorldModelConfig: planner_memory_layout needs a square cell grid, num_cells="
@@ -299,6 +310,11 @@ class TPSDriveModel(nn.Module):
                  planner: DiffusionPlanner | None = None) -> None:
         super().__init__()
         cfg = config or WorldModelConfig()
+        if not cfg.resolved:
+            raise ValueError(f"TPSDriveModel: the code sizes are unresolved (num_codes={cfg.num_codes}, num_cells="
+                             f"{cfg.num_cells}, num_residual_levels={cfg.num_residual_levels}, residual_codebook_size="
+                             f"{cfg.residual_codebook_size}): build the config through TPSDriveConfig, which derives "
+                             "them from the tokenizer, or set them")
         self.config = cfg
         self.backbone = backbone if backbone is not None else build_backbone(cfg.vlm, num_codes=cfg.num_codes)
         vocab = self.backbone.vocab
@@ -588,7 +604,7 @@ class TPSDriveModel(nn.Module):
             persistence_prior.safetensors  beta (and beta_l of the residual levels) of the persistence prior
             planner/                    DiffusionPlanner.save_pretrained (weights + normaliser + config)
         """
-        from ..config import to_dict
+        from ..configio import to_dict
 
         directory = Path(directory)
         with atomic_dir(directory) as tmp:
@@ -610,7 +626,7 @@ class TPSDriveModel(nn.Module):
                         pretrained_path: str | None = None) -> TPSDriveModel:
         """Rebuild a saved model; `trainable` keeps every trained part trainable (else eval mode, all frozen);
         `pretrained_path` relocates the backbone's checkpoint."""
-        from ..config import build
+        from ..configio import build
 
         directory = Path(directory)
         meta_path = directory / META_NAME

@@ -17,7 +17,7 @@ def ensure_world(cfg, dataroot: str | Path) -> float:
     The stamp is removed before (re)generating and written atomically after success, so an
     interrupted run is never mistaken for a finished one.
     """
-    from ...config import to_dict
+    from ...configio import to_dict
     from .generate import generate
 
     dataroot = Path(dataroot)

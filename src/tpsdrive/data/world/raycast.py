@@ -25,7 +25,7 @@ from tpsdrive.frames import Pose, box_corners_2d
 
 from .sensors import CameraSpec, LidarConfig, lidar_rays
 
-if TYPE_CHECKING:  # render imports this module; avoid the cycle at run time
+if TYPE_CHECKING:  # annotation only: render imports this module
     from .render import GroundRaster
 
 # Box faces as corner indices into ``box_corners_3d`` (bottom face skipped) and their
@@ -284,11 +284,9 @@ def simulate_lidar(
     cos_inc = np.abs(dirs[:, 2]).copy()  # ground normal is +z
     refl = np.full(num_rays, 0.12)  # asphalt
     if ground is not None:
-        from .render import GROUND_LIDAR_REFLECTIVITY
-
         gk = np.flatnonzero(keep & ~is_box)
         hit_xy = origin[None, :2] + t[gk, None] * dirs[gk, :2]
-        refl[gk] = GROUND_LIDAR_REFLECTIVITY[ground.lookup(hit_xy)]
+        refl[gk] = ground.lidar_reflectivity(hit_xy)
     bk = np.flatnonzero(keep & is_box)
     if len(bk):
         b = hit_box[bk]

@@ -127,6 +127,10 @@ class GroundRaster:
         row, col, inside = self.cell_of(xy)
         return np.where(inside, self.labels[row, col], OFFROAD).astype(np.uint8)
 
+    def lidar_reflectivity(self, xy: np.ndarray) -> np.ndarray:
+        """Lidar reflectivity (...,) in [0, 1] of the ground at (..., 2) global points (GROUND_LIDAR_REFLECTIVITY)."""
+        return GROUND_LIDAR_REFLECTIVITY[self.lookup(xy)]
+
     def lookup_zebra(self, xy: np.ndarray) -> np.ndarray:
         """(...,) bool: on a crosswalk's white bar."""
         if self.zebra is None:
