@@ -40,12 +40,9 @@ import torch
 from PIL import Image
 
 from tpsdrive.vlm import IMAGE_PLACEHOLDER, VLMConfig, bev_token, build_backbone
-from tpsdrive.vlm.decoding import (
-    ConstrainedDecoder,
-    DecodingConfig,
-    _MergedLoRA,
-    _RecomputeStepper,
-)
+from tpsdrive.vlm.decoding import ConstrainedDecoder, DecodingConfig
+from tpsdrive.vlm.decoding.fast_paths import MergedLoRA
+from tpsdrive.vlm.decoding.steppers import RecomputeStepper
 
 ROWS = {"demo": 512, "paper": 8192}
 N_WORLD = 625
@@ -78,13 +75,13 @@ def no_cache_estimate(dec, batch, out, cfg: DecodingConfig, points: int = 5) -> 
     start = positions.masked_fill(~mask[:, :t].bool()[None], 0).amax(dim=(0, 2)) + 1
     g = ids.shape[1] - t
     positions = torch.cat([positions, (start[:, None] + torch.arange(g))[None].expand(3, ids.shape[0], -1)], 2)
-    stepper = _RecomputeStepper(bb, ids[:, :t], mask[:, :t], positions, batch["pixel_values"], batch["image_grid_thw"],
+    stepper = RecomputeStepper(bb, ids[:, :t], mask[:, :t], positions, batch["pixel_values"], batch["image_grid_thw"],
                                 None, g)
     stepper.ids[:, t:] = ids[:, t:]
     first, last = t + s + 2, t + s + 2 + dec.num_world_tokens  # prefix lengths of the first and the last world step
     lengths = np.linspace(first, last, points).round().astype(int)
     costs = []
-    with torch.no_grad(), _MergedLoRA(bb.hf_model.model.language_model, cfg.merge_lora):
+    with torch.no_grad(), MergedLoRA(bb.hf_model.model.language_model, cfg.merge_lora):
         bb.eval()
         stepper._run(int(lengths[0]))  # warm-up
         for n in lengths:

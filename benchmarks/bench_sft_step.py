@@ -34,7 +34,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from tpsdrive.config import load_config
-from tpsdrive.data.scene_labels import SceneStruct, SceneTemplate
+from tpsdrive.data.scene.template import SceneStruct, SceneTemplate
 from tpsdrive.types import EgoKinematics
 from tpsdrive.vlm.model import OUT_LOSS, TPSDriveModel
 

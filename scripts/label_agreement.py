@@ -37,13 +37,8 @@ from dataclasses import replace
 import numpy as np
 
 from tpsdrive.data.nuscenes import NuScenesReader
-from tpsdrive.data.scene_labels import (
-    LabelInputs,
-    RuleLabeler,
-    SceneStruct,
-    SceneTemplate,
-    scene_description,
-)
+from tpsdrive.data.scene.rules import LabelInputs, RuleLabeler, scene_description
+from tpsdrive.data.scene.template import SceneStruct, SceneTemplate
 from tpsdrive.data.world.writer import VERSION
 from tpsdrive.eval.pdm.export import load_world_states
 from tpsdrive.frames import global_to_ego

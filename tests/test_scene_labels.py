@@ -1,4 +1,4 @@
-"""Scene understanding s_t (`data/scene_labels.py`): template, grammar, rule labeler, VLM labeler, review file.
+"""Scene understanding s_t (`data/scene/`): template, grammar, rule labeler, VLM labeler, review file.
 
 The rule labeler reads what the reader returns from the synthetic world; its facts are checked
 against ground truth computed here independently, from the simulator's own state (the
@@ -30,34 +30,40 @@ from shapely.geometry import Point
 
 from tpsdrive.constants import CAMERA_CHANNELS, LIGHT_STATES_FILE
 from tpsdrive.data.nuscenes import NuScenesReader
-from tpsdrive.data.scene_labels import (
-    DISTANCE_EDGES_M,
-    EGO_FRONT_S_M,
-    LEAD_CLASSES,
-    RIDERLESS_ATTRIBUTE,
-    HTTPChatBackend,
-    HTTPEndpointConfig,
-    LabelInputs,
+from tpsdrive.data.scene.review import (
     ReviewRecord,
+    build_review_records,
+    label_reader,
+    load_reviewed,
+    read_review_file,
+    write_review_file,
+)
+from tpsdrive.data.scene.rules import (
+    EGO_FRONT_S_M,
+    LabelInputs,
     RuleConfig,
     RuleLabeler,
     SceneFacts,
+    scene_description,
+    stopping_distance_m,
+)
+from tpsdrive.data.scene.template import (
+    DISTANCE_EDGES_M,
+    LEAD_CLASSES,
+    RIDERLESS_ATTRIBUTE,
     SceneParseError,
     SceneStruct,
     SceneTemplate,
+)
+from tpsdrive.data.scene.vlm_labeler import (
+    HTTPChatBackend,
+    HTTPEndpointConfig,
     TransformersBackend,
     VLMLabeler,
     VLMLabelerConfig,
     VLMResult,
-    build_review_records,
     context_metadata,
     extract_scene_line,
-    label_reader,
-    load_reviewed,
-    read_review_file,
-    scene_description,
-    stopping_distance_m,
-    write_review_file,
 )
 from tpsdrive.data.world.layout import LAYOUT_CENTRE
 from tpsdrive.data.world.writer import VERSION, token

@@ -12,7 +12,7 @@ import pytest
 import torch
 from PIL import Image
 
-from tpsdrive.data.scene_labels import SceneTemplate
+from tpsdrive.data.scene.template import SceneTemplate
 from tpsdrive.vlm import (
     ACTION,
     IMAGE_PLACEHOLDER,

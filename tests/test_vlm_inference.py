@@ -58,7 +58,7 @@ def items(reader):
 
 
 def test_plan_outputs_parse_and_have_the_right_shapes(planner, items):
-    from tpsdrive.data.scene_labels import SceneStruct
+    from tpsdrive.data.scene.template import SceneStruct
     from tpsdrive.vlm.inference import HEAD_FROZEN
 
     samples = [s for s, _ in items]

@@ -17,7 +17,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from tpsdrive.data.scene_labels import TEMPLATE_FIELDS, SceneTemplate
+from tpsdrive.data.scene.template import SceneTemplate, TEMPLATE_FIELDS
 from tpsdrive.planner import PlannerConfig
 from tpsdrive.types import EgoKinematics
 from tpsdrive.vlm import LoRASettings, TinyVLMConfig, VLMConfig

@@ -183,7 +183,6 @@ def _write_json_atomic(path: Path, doc: dict) -> None:
     non-finite floats become null (strict JSON)."""
     import json
     import math
-    import os
 
     def strict(v):
         if isinstance(v, dict):

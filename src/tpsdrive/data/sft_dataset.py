@@ -137,7 +137,7 @@ def encode_split(reader, tokenizer, labeler=None, labels: Mapping[str, object] |
     labeler: a RuleLabeler (default one when None) giving s_t; `labels` (token -> SceneStruct or
         template text, e.g. reviewed VLM labels) takes precedence where it has the token.
     """
-    from .scene_labels import LabelInputs, RuleLabeler, scene_description
+    from .scene.rules import LabelInputs, RuleLabeler, scene_description
 
     labeler = labeler or RuleLabeler()
     was_training = tokenizer.training

@@ -21,7 +21,7 @@ the rollout sequences (M-RoPE grid positions included, `Backbone.forward`), the 
 of each sampled code under the distribution the decoder drew it from inside `<world>`:
 log softmax over the K `<bev_k>` logits (with the persistence prior's beta at each cell's
 current code when the model has one) / temperature (the constraint there is the `<bev_*>`
-range itself; the nucleus truncation of top-p < 1 is not part of it, as in decoding.py). The
+range itself; the nucleus truncation of top-p < 1 is not part of it, as in vlm/decoding/decoder.py). The
 state at the position before z_n predicts z_n. The backbone runs in eval mode for this pass
 (no LoRA dropout), so the policy that is scored is the policy that sampled.
 """

@@ -116,7 +116,7 @@ def sft_samples(cfg: TPSDriveConfig, reader, tokenizer_dir: str | Path, cache_di
     tokenizer = AgentCentricTokenizer.from_pretrained(str(resolve_tokenizer_dir(tokenizer_dir)))
     check_code_sizes(cfg.stage2.model, tokenizer)
     tok_hash = state_sha256(tokenizer.state_dict())
-    from ..data.scene_labels import RULES_VERSION, RuleLabeler
+    from ..data.scene.rules import RULES_VERSION, RuleLabeler
 
     labeler = RuleLabeler()
     # the data by content (`NuScenesReader.fingerprint`), not by path: a moved dataset keeps its cache, another world

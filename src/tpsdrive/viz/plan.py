@@ -23,7 +23,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Polygon as MplPolygon
 
 from ..data.bev import CHANNELS, BEVGridConfig
-from ..data.scene_labels import FIELD_SEP
+from ..data.scene.template import FIELD_SEP
 from ..frames import box_corners_2d, ego_footprint
 from ..types import Boxes, Sample, Targets
 from .sample import CAMERA_GRID, _to_plot, bev_composite, class_colour, save_figure

@@ -45,7 +45,7 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
-from ..data.scene_labels import SceneStruct
+from ..data.scene.template import SceneStruct
 from ..eval.agent import Agent
 from ..fileio import read_json, unfinished_hint
 from ..frames import Pose

@@ -474,7 +474,6 @@ class TPSDriveModel(nn.Module):
     def world_argmax(self, batch: dict[str, torch.Tensor], input_ids: torch.Tensor | None = None) -> torch.Tensor:
         """(B, N) teacher-forced argmax codes (0..K-1) of the future primary codes given the inputs
         (default batch[INPUT_IDS]); each from the state one position before the code."""
-        vocab = self.backbone.vocab
         hidden = self.backbone(input_ids=batch[INPUT_IDS] if input_ids is None else input_ids,
                                attention_mask=batch[ATTENTION_MASK], pixel_values=batch.get(PIXEL_VALUES),
                                image_grid_thw=batch.get(IMAGE_GRID_THW), compute_logits=False).hidden_states

@@ -88,7 +88,7 @@ import torch
 from PIL import Image
 
 from ..constants import CAMERA_CHANNELS, COMMANDS
-from ..data.scene_labels import STRUCT_VALUES, SceneStruct, SceneTemplate
+from ..data.scene.template import STRUCT_VALUES, SceneStruct, SceneTemplate
 from ..types import CameraImage, EgoKinematics, Sample
 from .positions import BEV_POSITIONS
 from .tiny_tokenizer import IM_END, IM_START
