@@ -56,6 +56,15 @@ def test_cli_stage0_then_stage1_primary_then_residual(root, tmp_path):
     bev = torch.zeros(1, 22, 32, 32)
     assert head.predict(bev)[0][0] is not None
     assert residual.decode(residual.encode(bev)).shape == (1, 22, 32, 32)
+    # the head that scores forecasts: a fine-tuned copy; the frozen Stage-0 head on disk is untouched
+    frozen_before = {k: v.clone() for k, v in load_detector(s0 / "detector").state_dict().items()}
+    assert main(["train", "head", "--detector", str(s0), "--tokenizer", str(s1r), "--out", str(tmp_path / "head"),
+                 *common, "--set", "head_finetune.steps=2", "--set", "head_finetune.batch_size=2"]) == 0
+    tuned = load_detector(tmp_path / "head" / "detector").state_dict()
+    frozen_after = load_detector(s0 / "detector").state_dict()
+    assert all(torch.equal(frozen_before[k], frozen_after[k]) for k in frozen_before)
+    assert any(not torch.equal(frozen_before[k], tuned[k]) for k in tuned if tuned[k].is_floating_point())
+    assert len((tmp_path / "head" / "metrics.jsonl").read_text().splitlines()) == 2
 
 
 def test_resume_reproduces_the_losses(frames, tmp_path):

@@ -83,6 +83,31 @@ def _cmd_train(args) -> int:
         frames = _frames(cfg, dataroot, cfg.data.train_split)
         train_detector(cfg, frames, out, resume=not args.restart)
         print(f"wrote {out}/detector")
+    elif args.stage == "all":
+        from .training.pipeline import Pipeline
+
+        if not dataroot:
+            raise ConfigError("no dataset: pass --dataroot DIR or set data.dataroot in the config")
+        if args.restart:
+            raise ConfigError("--restart: `train all` resumes every stage; remove a stage's directory to retrain it")
+        for step in Pipeline(cfg, dataroot, out).steps():
+            print(f"[train all] {step.title} -> {step.out}")
+            step.run()
+        print(f"wrote {out}")
+    elif args.stage == "head":
+        from .perception.centerpoint import CenterPointConfig, CenterPointHead
+        from .pretrained import load_pretrained
+        from .tokenizer.model import AgentCentricTokenizer
+        from .training.head_finetune import finetune_head
+        from .training.stage0_detector import DETECTOR_DIR
+        from .training.stage1_tokenizer import TOKENIZER_DIR
+
+        det, tok = Path(args.detector), Path(args.tokenizer)
+        head = load_pretrained(CenterPointHead, CenterPointConfig, det / DETECTOR_DIR if (det / DETECTOR_DIR).is_dir() else det)
+        tokenizer = AgentCentricTokenizer.from_pretrained(str(tok / TOKENIZER_DIR if (tok / TOKENIZER_DIR).is_dir() else tok))
+        frames = _frames(cfg, dataroot, cfg.data.train_split)
+        finetune_head(cfg, head.freeze(), frames, out, tokenizer, resume=not args.restart)
+        print(f"wrote {out}/{DETECTOR_DIR}")
     elif args.stage == "sft":
         from .data.datasets import make_reader
         from .training.stage2_sft import MODEL_DIR, train_sft
@@ -313,13 +338,19 @@ def build_parser() -> argparse.ArgumentParser:
     tt.add_argument("--phase", choices=("primary", "residual"), required=True)
     tt.add_argument("--detector", default=None, help="Stage-0 detector dir (phase primary with task guidance)")
     tt.add_argument("--primary", default=None, help="phase-primary output dir (phase residual)")
+    tall = tsub.add_parser("all", help="every stage in order (training/pipeline.py), into the demo's run-directory "
+                                       "layout; no evaluation")
+    th = tsub.add_parser("head", help="a copy of the Stage-0 head fine-tuned on the tokenizer's decoded BEV (it scores "
+                                      "the forecasts)")
+    th.add_argument("--detector", required=True, help="Stage-0 output dir (or its detector/ dir)")
+    th.add_argument("--tokenizer", required=True, help="Stage-1 output dir (or its tokenizer/ dir)")
     ts = tsub.add_parser("sft", help="Stage 2: SFT of the VLM world model and diffusion planner")
     ts.add_argument("--tokenizer", required=True, help="Stage-1 output dir (phase residual), or its tokenizer/ dir")
     ts.add_argument("--detector", default=None, help="Stage-0 detector dir that inference reads (run_config.json)")
     ts.add_argument("--head", default=None, help="head fine-tuned on decoded features, for the forecast boxes")
     tg = tsub.add_parser("grpo", help="Stage 3: reward-driven refinement (GRPO) of a Stage-2 model")
     tg.add_argument("--sft", required=True, help="the `train sft` output dir to refine (its model and run_config)")
-    for q in (td, tt, ts, tg):
+    for q in (tall, td, tt, th, ts, tg):
         q.add_argument("--out", required=True)
         q.add_argument("--dataroot", default=None, help="default: data.dataroot of the config")
         q.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")

@@ -16,8 +16,6 @@ resumes from its checkpoint, so a second run reuses what the first one trained. 
 from __future__ import annotations
 
 import collections
-import copy
-import dataclasses
 import json
 import time
 from pathlib import Path
@@ -87,56 +85,57 @@ def run_demo(cfg: TPSDriveConfig, out: Path) -> Path:
         "(static background dominates, as in real BEV features).", "",
         "Pictures: " + ", ".join(p.name for p in pictures), "",
     ]
-    lines += _stages(cfg, dataroot, out)
-    report.write_text("\n".join(lines))  # Stage 0 / 1 results are kept even if a later stage fails
-    lines += _stage2(cfg, dataroot, out, out / HEAD_DIR)
+    lines += _train_and_evaluate(cfg, dataroot, out, on_report=lambda more: report.write_text("\n".join(lines + more)))
     report.write_text("\n".join(lines))
     print(f"[demo] wrote {report} and {len(pictures)} pictures")
     return report
 
 
-def _stages(cfg: TPSDriveConfig, dataroot: Path, out: Path) -> list[str]:
-    """Stage 0 and Stage 1 on the demo world; returns the report's lines."""
-    from nuscenes.nuscenes import NuScenes
+class _Stage1Report:
+    """The Stage 0 / 1 part of the report: the frozen head on raw and on tokenized val BEV, then the fine-tuned head."""
 
-    from .data.datasets import BEVFrames, make_reader
-    from .experiments.tokenizer_ablation import DecodedFrames, code_statistics, decode_all, score_head, stack_bev
-    from .training.stage0_detector import train_detector
-    from .training.stage1_tokenizer import train_tokenizer
+    def __init__(self, cfg: TPSDriveConfig, dataroot: Path, out: Path) -> None:
+        from nuscenes.nuscenes import NuScenes
 
-    train_frames = BEVFrames(make_reader(cfg, dataroot, cfg.data.train_split), progress=True)
-    val_frames = BEVFrames(make_reader(cfg, dataroot, cfg.data.val_split), progress=True)
-    print("[demo] Stage 0: CenterPoint head on current-frame BEV")
-    head = train_detector(cfg, train_frames, out / "stage0")
-    head.freeze()
-    print("[demo] Stage 1: task-guided primary codebook, then residual codebooks")
-    train_tokenizer(cfg, train_frames, out / "stage1_primary", "primary", head=head)
-    tokenizer = train_tokenizer(cfg, train_frames, out / "stage1_residual", "residual", primary_dir=out / "stage1_primary")
-    nusc = NuScenes(version=cfg.data.version, dataroot=str(dataroot), verbose=False)
-    val_bev = stack_bev(val_frames)
-    raw = score_head(nusc, cfg.data.val_split, head, val_frames, val_bev, out / "eval" / "raw_bev")
-    rows = [("raw BEV", raw)]
-    for levels in (1, cfg.tokenizer.num_levels):
-        dec = decode_all(tokenizer, val_bev, levels)
-        rows.append((f"tokenized, {levels} level(s)", score_head(nusc, cfg.data.val_split, head, val_frames, dec,
-                                                               out / "eval" / f"tokenized_L{levels}")))
-    # the head that scores forecasts: a copy of the frozen one, fine-tuned on decoded (all-level) training maps
-    print("[demo] fine-tuning a copy of the head on decoded training features (it scores the forecasts)")
-    levels = cfg.tokenizer.num_levels
-    tuned = copy.deepcopy(head).unfreeze()
-    train_detector(cfg, DecodedFrames(train_frames, decode_all(tokenizer, stack_bev(train_frames), levels)),
-                   out / HEAD_DIR, head=tuned, train_cfg=cfg.head_finetune)
-    rows.append((f"tokenized, {levels} level(s), head fine-tuned on decoded features",
-                 score_head(nusc, cfg.data.val_split, tuned, val_frames, dec, out / "eval" / f"tokenized_L{levels}_finetuned")))
-    codes = tokenizer.encode(val_bev, levels=1)[:, 0]
-    usage, perplexity = code_statistics(codes, cfg.tokenizer.codebook_size)
-    lines = ["## Stage 0 and Stage 1", "",
-             f"Stage-0 head on {cfg.data.val_split} ({len(val_frames)} keyframes), devkit DetectionEval (frozen unless "
-             "the row says otherwise):", "",
-             "| input | NDS | mAP |", "|---|---|---|", *[f"| {n} | {r['nds']:.4f} | {r['map']:.4f} |" for n, r in rows], "",
-             f"Primary codebook on val: {usage:.1%} of {cfg.tokenizer.codebook_size} codes used, perplexity {perplexity:.1f}. "
-             f"Tokens per frame: {codes.shape[1]} x {codes.shape[2]}.", ""]
-    return lines
+        from .data.datasets import BEVFrames, make_reader
+        from .training.head_finetune import stack_bev
+
+        self.cfg, self.out = cfg, out
+        self.val_frames = BEVFrames(make_reader(cfg, dataroot, cfg.data.val_split), progress=True)
+        self.nusc = NuScenes(version=cfg.data.version, dataroot=str(dataroot), verbose=False)
+        self.val_bev = stack_bev(self.val_frames)
+        self.rows: list[tuple[str, dict]] = []
+
+    def tokenizer_rows(self, head, tokenizer) -> None:
+        """After Stage 1: the frozen head on raw BEV and on the tokenizer's decode with 1 and L levels."""
+        from .experiments.tokenizer_ablation import score_head
+        from .training.head_finetune import decode_all
+
+        cfg, split = self.cfg, self.cfg.data.val_split
+        self.rows.append(("raw BEV", score_head(self.nusc, split, head, self.val_frames, self.val_bev,
+                                                self.out / "eval" / "raw_bev")))
+        for levels in (1, cfg.tokenizer.num_levels):
+            self.decoded = decode_all(tokenizer, self.val_bev, levels)
+            self.rows.append((f"tokenized, {levels} level(s)", score_head(
+                self.nusc, split, head, self.val_frames, self.decoded, self.out / "eval" / f"tokenized_L{levels}")))
+
+    def lines(self, tuned, tokenizer) -> list[str]:
+        """After the head fine-tune: its row, the code statistics; the report's lines."""
+        from .experiments.tokenizer_ablation import code_statistics, score_head
+
+        cfg, levels = self.cfg, self.cfg.tokenizer.num_levels
+        self.rows.append((f"tokenized, {levels} level(s), head fine-tuned on decoded features", score_head(
+            self.nusc, cfg.data.val_split, tuned, self.val_frames, self.decoded,
+            self.out / "eval" / f"tokenized_L{levels}_finetuned")))
+        codes = tokenizer.encode(self.val_bev, levels=1)[:, 0]
+        usage, perplexity = code_statistics(codes, cfg.tokenizer.codebook_size)
+        return ["## Stage 0 and Stage 1", "",
+                f"Stage-0 head on {cfg.data.val_split} ({len(self.val_frames)} keyframes), devkit DetectionEval (frozen "
+                "unless the row says otherwise):", "",
+                "| input | NDS | mAP |", "|---|---|---|",
+                *[f"| {n} | {r['nds']:.4f} | {r['map']:.4f} |" for n, r in self.rows], "",
+                f"Primary codebook on val: {usage:.1%} of {cfg.tokenizer.codebook_size} codes used, perplexity "
+                f"{perplexity:.1f}. Tokens per frame: {codes.shape[1]} x {codes.shape[2]}.", ""]
 
 
 def _num(value, fmt: str = "{:.4f}") -> str:
@@ -144,9 +143,6 @@ def _num(value, fmt: str = "{:.4f}") -> str:
     return "—" if value is None else fmt.format(value)
 
 
-HEAD_DIR = "stage1_head"  # the head fine-tuned on decoded features
-STAGE2_DIRS = {"tps_drive": "stage2", "tps_drive_ego": "stage2_ego"}
-STAGE3_DIRS = {"tps_drive": "stage3", "tps_drive_ego": "stage3_ego"}
 # a variant's metrics.json row: eval/score.py's ROW_KEYS (what `tpsdrive eval model` writes) and these
 ROW_EXTRA_KEYS = ("nds_frozen_head", "map_frozen_head", "reward_mean")
 
@@ -154,22 +150,20 @@ BASELINE_KEYS = {"Constant velocity": "constant_velocity", "Constant velocity + 
                  "Ego status MLP": "ego_status_mlp", "Human (expert)": "expert"}
 
 
-VARIANTS = (("tps_drive", "TPS-Drive", False), ("tps_drive_ego", "TPS-Drive*", True))  # key, name, ego status
-
-
-def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> list[str]:
-    """Stage 2 SFT of the variants, Stage 3 of the first; all of them, persistence and the baselines on val."""
+def _train_and_evaluate(cfg: TPSDriveConfig, dataroot: Path, out: Path, on_report) -> list[str]:
+    """The stages in the pipeline's order (training/pipeline.py), each scored where the report wants it: the
+    Stage 0 / 1 rows after Stage 1 and the head fine-tune, each Stage-2 / 3 variant after it trains; then
+    persistence, the oracle and the baselines on val. `on_report(lines)` writes the report so far (Stage 0 / 1
+    results are kept even if a later stage fails). Returns the report's lines."""
     from .data.datasets import make_reader
     from .eval.baseline_tables import run_baselines
-    from .eval.report import pdm_table, planning_table
     from .eval.forecasting import OracleAgent, PersistenceAgent
+    from .eval.report import pdm_table, planning_table
     from .eval.score import ROW_KEYS, Scorer
     from .rl.scene_rewards import reward_metric
-    from .training.stage2_sft import train_sft
-    from .training.stage3_grpo import train_grpo
+    from .training.pipeline import Pipeline
     from .vlm.inference import TPSDrive
 
-    train = make_reader(cfg, dataroot, cfg.data.train_split)
     rows, names, results, runtime, trained = {}, {}, {}, {}, []
     planner = val = None
 
@@ -190,24 +184,25 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
         (out / "metrics.json").write_text(json.dumps({"rows": rows, "runtime_s": runtime, "complete": complete},
                                                      indent=1, default=float))
 
-    variants = [v for v in VARIANTS if v[0] in cfg.stage2.variants]
-    for i, (key, name, ego) in enumerate(variants):
-        vcfg = dataclasses.replace(cfg, stage2=dataclasses.replace(cfg.stage2, model=dataclasses.replace(
-            cfg.stage2.model, prompt=dataclasses.replace(cfg.stage2.model.prompt, ego_status=ego))))
+    pipe = Pipeline(cfg, dataroot, out)
+    stage1 = _Stage1Report(cfg, dataroot, out)
+    stage1_lines: list[str] = []
+    for step in pipe.steps():
+        print(f"[demo] {step.title}")
         t0 = time.perf_counter()
-        print(f"[demo] Stage 2: SFT of {name} (the VLM world model and the diffusion planner)")
-        train_sft(vcfg, train, out / "stage1_residual", out / STAGE2_DIRS[key], detector_dir=out / "stage0",
-                  head_dir=head_dir)
-        runtime[f"stage2_sft_{key}"] = time.perf_counter() - t0
-        trained.append((key, f"Stage 2 SFT of {name}", cfg.stage2.steps, f"stage2_sft_{key}"))
-        evaluate(key, name, out / STAGE2_DIRS[key])
-        if i == 0 and cfg.stage3.in_demo:  # Stage 3 refines the first variant
-            t0 = time.perf_counter()
-            print(f"[demo] Stage 3: reward-driven refinement of {name}")
-            train_grpo(vcfg, train, out / STAGE2_DIRS[key], out / STAGE3_DIRS[key])
-            runtime[f"stage3_grpo_{key}"] = time.perf_counter() - t0
-            trained.append((f"{key}_stage3", f"Stage 3 GRPO of {name}", cfg.stage3.steps, f"stage3_grpo_{key}"))
-            evaluate(f"{key}_stage3", f"{name} + Stage 3", out / STAGE3_DIRS[key])
+        step.run()
+        runtime[step.key] = time.perf_counter() - t0
+        if step.key == "stage1_residual":
+            stage1.tokenizer_rows(pipe.head, pipe.tokenizer)
+        elif step.key == "head_finetune":
+            stage1_lines = stage1.lines(pipe.tuned_head, pipe.tokenizer)
+            on_report(stage1_lines)
+        elif step.variant is not None:  # a Stage-2 / 3 model: score it now (a stopped run keeps what it scored)
+            stage3 = step.key.startswith("stage3")
+            key = f"{step.variant}_stage3" if stage3 else step.variant
+            what = f"Stage {3 if stage3 else 2} {'GRPO' if stage3 else 'SFT'} of {step.name.split(' + ')[0]}"
+            trained.append((key, what, step.steps, step.key))
+            evaluate(key, step.name, step.out)
     t0 = time.perf_counter()
     forecast_scorer = Scorer(val, batch_size=16, workers=2)
     persistence = forecast_scorer.score(PersistenceAgent(planner), out / "eval" / "persistence")
@@ -227,8 +222,9 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
     pdm_rows = [(n, r["pdm_v1"], r["pdm_v2"]) for n, r in tps] + [(r["name"], r["v1"], r["v2"]) for r in base["rows"]]
     forecasts = [*tps, ("Persistence (current codes)", persistence),
                  ("Oracle (tokenizer codes of the true B_t+Δt: the ceiling)", oracle)]
-    first = results[variants[0][0]]
-    k2, k3 = variants[0][0], f"{variants[0][0]}_stage3"
+    first_variant = next(step.variant for step in pipe.steps() if step.variant is not None)
+    first = results[first_variant]
+    k2, k3 = first_variant, f"{first_variant}_stage3"
     compare = [("mean reward (val, deterministic policy)", "reward_mean", "{:.3f}"),
                ("L2 ST-P3 Avg (m)", ("stp3", "L2"), "{:.2f}"), ("CR ST-P3 Avg (%)", ("stp3", "CR"), "{:.2f}"),
                ("EPDMS", "epdms", "{:.3f}"), ("future NDS", "nds", "{:.4f}")]
@@ -241,7 +237,7 @@ def _stage2(cfg: TPSDriveConfig, dataroot: Path, out: Path, head_dir: Path) -> l
                     *[f"| {label} | {_num(value(results[k2], key), fmt)} | {_num(value(results[k3], key), fmt)} |"
                       for label, key, fmt in compare], ""] if k3 in results else []
 
-    return ["## Stage 2, Stage 3 and the evaluation", "",
+    return [*stage1_lines, "## Stage 2, Stage 3 and the evaluation", "",
             *[f"{what}: {steps} steps in {runtime[rt]:.0f} s (0 = reused); evaluation {runtime[f'evaluation_{k}']:.0f} s, "
               f"planning latency {results[k]['latency_s_per_sample']:.2f} s per sample." for k, what, steps, rt in trained],
             "",

@@ -43,7 +43,6 @@ process or machine each); `--collect` then writes results.json / table.md from t
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
 import time
@@ -183,7 +182,7 @@ def _one_seed(cfg: TPSDriveConfig, dataroot: Path, out: Path, progress: bool,
     from ..training.stage2_sft import train_sft
     from ..training.stage3_grpo import train_grpo
     from ..vlm.inference import TPSDrive
-    from .tokenizer_ablation import DecodedFrames, decode_all, stack_bev
+    from ..training.head_finetune import finetune_head, stack_bev
 
     train_reader = make_reader(cfg, dataroot, cfg.data.train_split)
     frames = BEVFrames(train_reader, progress=progress)
@@ -207,9 +206,7 @@ def _one_seed(cfg: TPSDriveConfig, dataroot: Path, out: Path, progress: bool,
 
     for name, tok in tokenizers.items():
         levels = tok.default_levels
-        tuned = copy.deepcopy(head).unfreeze()
-        train_detector(cfg, DecodedFrames(frames, decode_all(tok, bev, levels)), out / name / "head", head=tuned,
-                       train_cfg=cfg.head_finetune, progress=progress)
+        finetune_head(cfg, head, frames, out / name / "head", tok, levels, bev=bev, progress=progress)
         rcfg = _no_ego(cfg, levels - 1)
         train_sft(rcfg, train_reader, out / name / "stage1", out / name / "stage2", progress=progress,
                   detector_dir=out / "stage0", head_dir=out / name / "head")

@@ -20,7 +20,6 @@ simulated raster (see README).
 
 from __future__ import annotations
 
-import copy
 import json
 import time
 from pathlib import Path
@@ -29,47 +28,24 @@ import numpy as np
 import torch
 
 from ..config import Stage1Config, TPSDriveConfig, to_dict
-from ..data.datasets import BEV, BEVFrames, make_reader
+from ..data.datasets import BEVFrames, make_reader
 from ..data.world.ensure import ensure_world
 from ..eval.detection import evaluate_split
 from ..perception.centerpoint import CenterPointHead
 from ..tokenizer.losses import split_error, squared_error_map
 from ..tokenizer.model import AgentCentricTokenizer
 from ..training.stage0_detector import train_detector
+from ..training.head_finetune import decode_all, finetune_head, stack_bev
 from ..training.stage1_tokenizer import train_tokenizer
 from .agent_mask import agent_masks
 
 VARIANTS = ("recon_only", "task_guided", "task_guided_residual")
 
 
-class DecodedFrames(torch.utils.data.Dataset):
-    """The same frames with the BEV replaced by a tokenizer's decode(encode(BEV))."""
-
-    def __init__(self, frames: BEVFrames, decoded: torch.Tensor) -> None:
-        self.frames, self.decoded = frames, decoded
-
-    def __len__(self) -> int:
-        return len(self.frames)
-
-    def __getitem__(self, i: int) -> dict:
-        return {**self.frames[i], BEV: self.decoded[i]}
-
-
-@torch.no_grad()
-def decode_all(tokenizer: AgentCentricTokenizer, bev: torch.Tensor, levels: int, batch: int = 16) -> torch.Tensor:
-    tokenizer.eval()
-    return torch.cat([tokenizer.decode(tokenizer.encode(bev[i:i + batch], levels=levels), levels=levels)
-                      for i in range(0, len(bev), batch)])
-
-
 @torch.no_grad()
 def predict_all(head: CenterPointHead, bev: torch.Tensor, batch: int = 16) -> list:
     head.eval()
     return [p for i in range(0, len(bev), batch) for p in head.predict(bev[i:i + batch])]
-
-
-def stack_bev(frames: BEVFrames) -> torch.Tensor:
-    return torch.stack([f.bev for f in frames.frames])
 
 
 def score_head(nusc, split: str, head: CenterPointHead, frames: BEVFrames, bev: torch.Tensor, out: Path) -> dict:
@@ -99,9 +75,7 @@ def run_tokenizer_ablation(cfg: TPSDriveConfig, out: Path, progress: bool = True
     rows = []
     ref = score_head(nusc, cfg.data.val_split, head, val_frames, val_bev, out / "eval" / "raw_bev")
     # the reference gets the same fine-tuning budget as every variant
-    raw_tuned = copy.deepcopy(head).unfreeze()
-    train_detector(cfg, train_frames, out / "raw_bev" / "head_finetune", head=raw_tuned, progress=progress,
-                   train_cfg=cfg.head_finetune)
+    raw_tuned = finetune_head(cfg, head, train_frames, out / "raw_bev" / "head_finetune", progress=progress)
     ref_tuned = score_head(nusc, cfg.data.val_split, raw_tuned, val_frames, val_bev, out / "eval" / "raw_bev_finetuned")
     reference = {"name": "raw_bev", "nds": ref_tuned["nds"], "nds_frozen_head": ref["nds"], "map": ref_tuned["map"],
                  "map_frozen_head": ref["map"]}
@@ -120,11 +94,9 @@ def run_tokenizer_ablation(cfg: TPSDriveConfig, out: Path, progress: bool = True
     for name in VARIANTS:
         tok, levels = tokenizers[name]
         dec_val = decode_all(tok, val_bev, levels)
-        dec_train = decode_all(tok, train_bev, levels)
         frozen = score_head(nusc, cfg.data.val_split, head, val_frames, dec_val, out / "eval" / name / "frozen_head")
-        tuned_head = copy.deepcopy(head).unfreeze()
-        train_detector(cfg, DecodedFrames(train_frames, dec_train), out / name / "head_finetune", head=tuned_head,
-                       progress=progress, train_cfg=cfg.head_finetune)
+        tuned_head = finetune_head(cfg, head, train_frames, out / name / "head_finetune", tok, levels, bev=train_bev,
+                                   progress=progress)
         tuned = score_head(nusc, cfg.data.val_split, tuned_head, val_frames, dec_val, out / "eval" / name / "finetuned_head")
         err = squared_error_map(dec_val, val_bev)
         agent_err, bg_err = split_error(err, val_agent)
