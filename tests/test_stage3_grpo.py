@@ -188,14 +188,13 @@ def test_stage3_seeds_experiment_scores_stage2_once_and_every_seed(world, sft_di
     """`tpsdrive experiment stage3`: results.json's form, the verdicts follow the numbers, a re-run reads the scores."""
     from tpsdrive.experiments import method_ablation, stage3_seeds
     from tpsdrive.perception.centerpoint import CenterPointHead
-    from tpsdrive.pretrained import save_pretrained
 
     cfg = load_config(None, TINY + MODEL + STEPS + GRPO)
     stage0 = sft_dir.parent / "stage0" / "detector"  # the detector TPSDrive.from_pretrained looks for
     if not stage0.is_dir():
         torch.manual_seed(0)
         head = CenterPointHead(cfg.detector)
-        save_pretrained(head, head.config, stage0)
+        head.save_pretrained(stage0)
     out = tmp_path / "s3seeds"
     args = ["experiment", "stage3", "--sft", str(sft_dir), "--out", str(out),  # no --dataroot: the SFT run's
             "--seeds", "0", "1", *sets(TINY + MODEL + STEPS + GRPO)]

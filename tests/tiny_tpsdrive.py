@@ -32,7 +32,6 @@ def build_tiny_run(cfg, root: Path) -> Path:
 
     from tpsdrive.config import to_dict
     from tpsdrive.perception.centerpoint import CenterPointHead
-    from tpsdrive.pretrained import save_pretrained
     from tpsdrive.tokenizer.model import AgentCentricTokenizer
     from tpsdrive.vlm.model import TPSDriveModel
 
@@ -40,7 +39,7 @@ def build_tiny_run(cfg, root: Path) -> Path:
     AgentCentricTokenizer(cfg.tokenizer).set_phase("residual").save_pretrained(  # a finished Stage 1: all L levels
         str(root / "stage1" / "tokenizer"))
     head = CenterPointHead(cfg.detector)
-    save_pretrained(head, head.config, root / "stage0" / "detector")
+    head.save_pretrained(root / "stage0" / "detector")
     model = TPSDriveModel(cfg.stage2.model)
     g = torch.Generator().manual_seed(1)
     traj = torch.cumsum(torch.rand(32, 8, 3, generator=g) * torch.tensor([2.0, 0.2, 0.05]), 1)

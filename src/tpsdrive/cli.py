@@ -95,15 +95,14 @@ def _cmd_train(args) -> int:
             step.run()
         print(f"wrote {out}")
     elif args.stage == "head":
-        from .perception.centerpoint import CenterPointConfig, CenterPointHead
-        from .pretrained import load_pretrained
+        from .perception.centerpoint import CenterPointHead
         from .tokenizer.model import AgentCentricTokenizer
         from .training.head_finetune import finetune_head
         from .training.stage0_detector import DETECTOR_DIR
         from .training.stage1_tokenizer import TOKENIZER_DIR
 
         det, tok = Path(args.detector), Path(args.tokenizer)
-        head = load_pretrained(CenterPointHead, CenterPointConfig, det / DETECTOR_DIR if (det / DETECTOR_DIR).is_dir() else det)
+        head = CenterPointHead.from_pretrained(det / DETECTOR_DIR if (det / DETECTOR_DIR).is_dir() else det)
         tokenizer = AgentCentricTokenizer.from_pretrained(str(tok / TOKENIZER_DIR if (tok / TOKENIZER_DIR).is_dir() else tok))
         frames = _frames(cfg, dataroot, cfg.data.train_split)
         finetune_head(cfg, head.freeze(), frames, out, tokenizer, resume=not args.restart)

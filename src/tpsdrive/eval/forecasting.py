@@ -41,22 +41,13 @@ def _encode(planner, bevs: list) -> np.ndarray:
     return planner.encode(bevs).numpy()  # (B, L, H', W')
 
 
-class PersistenceAgent(Agent):
-    """Persistence: B_t's codes stand in for B_{t+dt}.
-
-    compensate: ego-motion-compensated persistence: the codes moved back by round(max(v_x, 0) * dt / token
-        size) rows (`shift_rows`; constant velocity from the kinematics at t, so a baseline WITH ego status).
-        Needs `grid` (the BEV grid, for the token size) and `delta_keyframes` (dt = delta_keyframes * 0.5 s).
-    """
+class _ForecastBaseline(Agent):
+    """A forecast made from `planner`'s tokenizer, decoded and detected by `planner` (module docstring)."""
 
     reads_bev = True
 
-    def __init__(self, planner, compensate: bool = False, grid=None, delta_keyframes: int = 1) -> None:
-        if compensate and grid is None:
-            raise ValueError("PersistenceAgent(compensate=True) needs the BEV grid (reader.bev_source.grid)")
-        self.planner, self.compensate, self.grid = planner, compensate, grid
-        self.dt_s = delta_keyframes * KEYFRAME_DT_S
-        self.name = "Persistence (ego-motion compensated)" if compensate else "Persistence (current codes)"
+    def __init__(self, planner) -> None:
+        self.planner = planner
 
     @property
     def forecast_decoder(self):
@@ -64,6 +55,23 @@ class PersistenceAgent(Agent):
 
     def describe(self) -> dict:
         return {"head": self.planner.head_kind}
+
+
+class PersistenceAgent(_ForecastBaseline):
+    """Persistence: B_t's codes stand in for B_{t+dt}.
+
+    compensate: ego-motion-compensated persistence: the codes moved back by round(max(v_x, 0) * dt / token
+        size) rows (`shift_rows`; constant velocity from the kinematics at t, so a baseline WITH ego status).
+        Needs `grid` (the BEV grid, for the token size) and `delta_keyframes` (dt = delta_keyframes * 0.5 s).
+    """
+
+    def __init__(self, planner, compensate: bool = False, grid=None, delta_keyframes: int = 1) -> None:
+        if compensate and grid is None:
+            raise ValueError("PersistenceAgent(compensate=True) needs the BEV grid (reader.bev_source.grid)")
+        super().__init__(planner)
+        self.compensate, self.grid = compensate, grid
+        self.dt_s = delta_keyframes * KEYFRAME_DT_S
+        self.name = "Persistence (ego-motion compensated)" if compensate else "Persistence (current codes)"
 
     def plan(self, samples: Sequence[Sample], targets: Sequence[Targets] | None = None) -> list[AgentOutput]:
         if not samples:
@@ -76,24 +84,17 @@ class PersistenceAgent(Agent):
         return [AgentOutput(s.token, world_codes=c) for s, c in zip(samples, codes)]
 
 
-class OracleAgent(Agent):
+class OracleAgent(_ForecastBaseline):
     """The forecast ceiling: the tokenizer's codes of the true B_{t+dt} (privileged: it reads the future
     keyframe through `reader`, the reader the scorer reads, with its BEV source)."""
 
     name = "Oracle (tokenizer codes of the true B_t+Δt: the ceiling)"
-    reads_bev = True
     requires_targets = True
 
     def __init__(self, planner, reader) -> None:
-        self.planner, self.reader = planner, reader
+        super().__init__(planner)
+        self.reader = reader
         self._index = {tok: i for i, tok in enumerate(reader.sample_tokens)}
-
-    @property
-    def forecast_decoder(self):
-        return self.planner
-
-    def describe(self) -> dict:
-        return {"head": self.planner.head_kind}
 
     def plan(self, samples: Sequence[Sample], targets: Sequence[Targets] | None = None) -> list[AgentOutput]:
         if targets is None:

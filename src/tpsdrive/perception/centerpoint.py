@@ -43,6 +43,7 @@ from torch import nn
 
 from ..constants import DETECTION_CLASSES
 from ..data.bev import CHANNELS, BEVGridConfig, cell_to_xy, xy_to_cell
+from ..pretrained import PreTrained
 from ..types import Boxes
 
 REGRESSION_CHANNELS = ("d_row", "d_col", "z", "log_l", "log_w", "log_h", "sin_yaw", "cos_yaw", "vx", "vy")
@@ -207,14 +208,17 @@ def _block(c_in: int, c_out: int, stride: int, config: CenterPointConfig) -> nn.
     return nn.Sequential(nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1, bias=False), norm, nn.ReLU(inplace=True))
 
 
-class CenterPointHead(nn.Module):
+class CenterPointHead(PreTrained, nn.Module):
     """BEV (B, C, H, W) -> heatmap logits (B, K, H', W') and box regression (B, 10, H', W').
 
     Architecture: a shared trunk of ``num_blocks`` (3x3 conv + norm + ReLU) blocks (the first with
     stride ``out_stride``), then two branches, each one such block and a 1x1 conv: the class heatmap
     (bias initialised to -2.19) and the box regression (`REGRESSION_CHANNELS`). (H', W') is
-    ``config.output_grid.shape``.
+    ``config.output_grid.shape``. Saved with `save_pretrained` / `from_pretrained` (pretrained.py).
     """
+
+    config_class = CenterPointConfig
+    legacy_formats = (None,)  # written before the one format: {"class", "config"}
 
     def __init__(self, config: CenterPointConfig | None = None) -> None:
         super().__init__()

@@ -50,7 +50,7 @@ from diffusers.models.embeddings import TimestepEmbedding, Timesteps
 from diffusers.utils.torch_utils import randn_tensor
 from torch import nn
 
-from ..pretrained import load_pretrained, save_pretrained
+from ..pretrained import PreTrained
 from .configuration import PlannerConfig
 from .normalizer import TrajectoryNormalizer
 from .prior import EgoPriorMLP, cv_yaw_rate_prior, from_residual, to_residual
@@ -166,7 +166,7 @@ class DenoisingTransformer(nn.Module):
         return self.out_proj(self.out_norm(h))  # (B, T, F)
 
 
-class DiffusionPlanner(nn.Module):
+class DiffusionPlanner(PreTrained, nn.Module):
     """The planner: denoising loss for training (`forward`), trajectories by sampling (`sample`).
 
     Fit the normaliser on the training trajectories first (`fit_normalizer`); its statistics
@@ -428,11 +428,11 @@ class DiffusionPlanner(nn.Module):
         return poses if prior is None else from_residual(poses, prior)
 
     # --- checkpoints -----------------------------------------------------------------------------
-    def save_pretrained(self, directory: str | Path) -> Path:
-        """<dir>/model.safetensors (weights + normaliser statistics) + <dir>/config.json; atomic."""
-        return save_pretrained(self, self.config, directory)
+    # (PreTrained: <dir>/model.safetensors holds the weights and the normaliser statistics, <dir>/config.json)
+    config_class = PlannerConfig
+    legacy_formats = (None,)  # written before the one format: {"class", "config"}
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, map_location: str | torch.device = "cpu") -> DiffusionPlanner:
         """Inverse of `save_pretrained`; the planner comes back in eval mode."""
-        return load_pretrained(cls, PlannerConfig, directory).to(map_location).eval()
+        return super().from_pretrained(directory).to(map_location).eval()

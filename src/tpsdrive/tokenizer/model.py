@@ -13,21 +13,18 @@ Two training phases (`set_phase`, Stage 1 of the paper):
 
 from __future__ import annotations
 
-import json
-import os
+from pathlib import Path
 
 import torch
 from torch import nn
 
-from ..fileio import read_json, read_safetensors, unfinished_hint, write_safetensors
+from ..pretrained import PreTrained
 from .configuration import TokenizerConfig
 from .losses import reconstruction_loss
 from .quantizer import ResidualQuantizer
 
 PHASES = ("primary", "residual")
-WEIGHTS_NAME = "model.safetensors"
-CONFIG_NAME = "config.json"
-CHECKPOINT_FORMAT = "tpsdrive.tokenizer/1"
+LEGACY_FORMAT = "tpsdrive.tokenizer/1"  # its own format before pretrained.py's
 
 # Keys of the dict `AgentCentricTokenizer.forward` returns (l = levels used).
 OUT_RECONSTRUCTION = "reconstruction"  # (B, C, H, W)
@@ -81,7 +78,7 @@ class Decoder(nn.Module):
         return self.net(q)
 
 
-class AgentCentricTokenizer(nn.Module):
+class AgentCentricTokenizer(PreTrained, nn.Module):
     """BEV map <-> L token maps. See the module docstring for the phases."""
 
     def __init__(self, config: TokenizerConfig | None = None) -> None:
@@ -196,29 +193,17 @@ class AgentCentricTokenizer(nn.Module):
             OUT_RESTARTED: qo.restarted,
         }
 
-    # --- checkpoints -------------------------------------------------------------------------
-    def save_pretrained(self, directory: str) -> None:
-        """safetensors weights (incl. EMA buffers) + config JSON (config, phase), atomic writes."""
-        os.makedirs(directory, exist_ok=True)
-        state = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
-        wpath = os.path.join(directory, WEIGHTS_NAME)
-        write_safetensors(state, wpath + ".tmp", metadata={"format": CHECKPOINT_FORMAT})
-        os.replace(wpath + ".tmp", wpath)
-        cpath = os.path.join(directory, CONFIG_NAME)
-        with open(cpath + ".tmp", "w") as f:
-            json.dump({"format": CHECKPOINT_FORMAT, "config": self.config.to_dict(), "phase": self.phase},
-                      f, indent=2)
-        os.replace(cpath + ".tmp", cpath)
+    # --- checkpoints (PreTrained: config.json + model.safetensors, incl. the EMA buffers; the phase) ------
+    config_class = TokenizerConfig
+    legacy_formats = (LEGACY_FORMAT,)
+
+    def pretrained_extra(self) -> dict:
+        return {"phase": self.phase}
+
+    def load_parts(self, directory, meta: dict, **kwargs) -> None:
+        self.set_phase(meta["phase"])
 
     @classmethod
-    def from_pretrained(cls, directory: str, map_location: str | torch.device = "cpu") -> "AgentCentricTokenizer":
+    def from_pretrained(cls, directory: str | Path, map_location: str | torch.device = "cpu") -> AgentCentricTokenizer:
         """Inverse of `save_pretrained`; the model comes back in eval mode in its saved phase."""
-        if not os.path.isfile(os.path.join(directory, CONFIG_NAME)):
-            raise FileNotFoundError(f"{directory}: not a saved tokenizer (no {CONFIG_NAME}){unfinished_hint(directory)}")
-        meta = read_json(os.path.join(directory, CONFIG_NAME), dict)
-        if meta.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"{directory}: format {meta.get('format')!r} is not {CHECKPOINT_FORMAT!r}")
-        model = cls(TokenizerConfig(**meta["config"]))
-        model.load_state_dict(read_safetensors(os.path.join(directory, WEIGHTS_NAME), device=str(map_location)))
-        model.set_phase(meta["phase"])
-        return model.to(map_location).eval()
+        return super().from_pretrained(directory).to(map_location).eval()

@@ -14,8 +14,7 @@ from torch import nn
 
 from ..config import TPSDriveConfig, to_dict
 from ..data.datasets import BEV, BOXES, BEVFrames, collate_bev
-from ..perception.centerpoint import CenterPointConfig, CenterPointHead
-from ..pretrained import load_pretrained, save_pretrained
+from ..perception.centerpoint import CenterPointHead
 from .loop import dataset_record, train
 
 DETECTOR_DIR = "detector"
@@ -39,7 +38,7 @@ def build_head(cfg: TPSDriveConfig) -> CenterPointHead:
 
 
 def load_detector(directory: str | Path) -> CenterPointHead:
-    return load_pretrained(CenterPointHead, CenterPointConfig, directory)
+    return CenterPointHead.from_pretrained(directory)
 
 
 def train_detector(cfg: TPSDriveConfig, frames: BEVFrames, out: str | Path, head: CenterPointHead | None = None,
@@ -55,6 +54,6 @@ def train_detector(cfg: TPSDriveConfig, frames: BEVFrames, out: str | Path, head
     run_config = {"data": to_dict(cfg.data), "bev": to_dict(cfg.bev), "detector": to_dict(head.config),
                   "train": to_dict(train_cfg), **dataset_record(frames)}
     train(module, frames, train_cfg, out, run_config, collate=collate_bev, resume=resume, progress=progress,
-          stop_at=stop_at, on_save=lambda ckpt: save_pretrained(head, head.config, out / DETECTOR_DIR),
+          stop_at=stop_at, on_save=lambda ckpt: head.save_pretrained(out / DETECTOR_DIR),
           data_source=getattr(frames, "source", None), export=out / DETECTOR_DIR)
     return head

@@ -36,14 +36,14 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from ..fileio import atomic_dir, read_json
+from ..fileio import read_json
+from ..pretrained import PreTrained
 from .configuration import VLMConfig
 from .positions import grid_position_ids
 from .processor import VLMProcessor, load_processor, tiny_image_processor
@@ -60,7 +60,7 @@ LM_LAYERS = "model.language_model.layers."
 VISION_BLOCKS = "model.visual.blocks."
 VISUAL = "model.visual"
 PROJECTOR_NAMES = ("merger", "deepstack_merger_list")  # children of model.visual that map vision -> LM
-FORMAT_VERSION = 1
+LEGACY_FORMAT = 1  # backbone.json's format before pretrained.py's
 
 
 @dataclass(frozen=True)
@@ -102,7 +102,7 @@ class BackboneOutput:
     cache: object | None = None
 
 
-class Backbone(nn.Module):
+class Backbone(PreTrained, nn.Module):
     """A (peft-wrapped) Qwen VL model with its tokenizer, processor and spatial vocabulary.
 
     model: the transformers model, or the PeftModel around it when anything trains.
@@ -243,45 +243,45 @@ class Backbone(nn.Module):
 
     # -- persistence --------------------------------------------------------------------------
 
-    def save_pretrained(self, directory: str | Path) -> Path:
-        """Write the backbone (atomic: `<dir>.tmp` renamed into place).
+    # PreTrained (pretrained.py), atomic: <dir>.tmp renamed into place (it also fixes the 0600 modes
+    # transformers / peft write):
+    #     backbone.json   {"format", "class", "config": VLMConfig, "vocab": SpatialVocab | null}
+    #     processor/      tokenizer (with the added tokens) + image processor
+    #     adapter/        peft adapter: LoRA, modules_to_save, token-row deltas (when any trains)
+    #     base/           tiny models only: the random base weights (real ones stay at pretrained_path)
+    config_class = VLMConfig
+    meta_name = "backbone.json"
+    legacy_formats = (LEGACY_FORMAT,)
 
-            backbone.json   {"format", "config": VLMConfig, "vocab": SpatialVocab | null}
-            processor/      tokenizer (with the added tokens) + image processor
-            adapter/        peft adapter: LoRA, modules_to_save, token-row deltas (when any trains)
-            base/           tiny models only: the random base weights (real ones stay at pretrained_path)
-        """
-        from ..configio import to_dict
+    @property
+    def config(self) -> VLMConfig:
+        return self.cfg
 
-        directory = Path(directory)
-        with atomic_dir(directory) as tmp:  # (it also fixes the 0600 modes transformers / peft write)
-            meta = {"format": FORMAT_VERSION, "config": to_dict(self.cfg),
-                    "vocab": self.vocab.to_dict() if self.vocab is not None else None}
-            (tmp / "backbone.json").write_text(json.dumps(meta, indent=1))
-            self.processor.save_pretrained(tmp / "processor")
-            if self.is_peft:
-                self.model.save_pretrained(str(tmp / "adapter"), save_embedding_layers=False)
-            if self.cfg.is_tiny:
-                base = copy.deepcopy(self.model).unload() if self.is_peft else self.model
-                base.save_pretrained(str(tmp / "base"))
-        return directory
+    def pretrained_state(self) -> None:
+        return None  # the weights are the adapter's and the base's (parts)
+
+    def pretrained_extra(self) -> dict:
+        return {"vocab": self.vocab.to_dict() if self.vocab is not None else None}
+
+    def save_parts(self, directory: Path) -> None:
+        self.processor.save_pretrained(directory / "processor")
+        if self.is_peft:
+            self.model.save_pretrained(str(directory / "adapter"), save_embedding_layers=False)
+        if self.cfg.is_tiny:
+            base = copy.deepcopy(self.model).unload() if self.is_peft else self.model
+            base.save_pretrained(str(directory / "base"))
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, trainable: bool = False,
                         pretrained_path: str | None = None) -> Backbone:
         """Rebuild a saved backbone; `trainable` keeps the adapter trainable; `pretrained_path` relocates the checkpoint."""
+        return super().from_pretrained(directory, trainable=trainable, pretrained_path=pretrained_path)
+
+    @classmethod
+    def from_config(cls, cfg: VLMConfig, meta: dict, directory: Path, trainable: bool = False,
+                    pretrained_path: str | None = None) -> Backbone:
         from transformers import AutoImageProcessor, AutoTokenizer
 
-        from ..configio import build
-
-        directory = Path(directory)
-        meta_path = directory / "backbone.json"
-        if not meta_path.is_file():
-            raise FileNotFoundError(f"{directory}: not a saved backbone (no backbone.json)")
-        meta = read_json(meta_path, dict)
-        if meta.get("format") != FORMAT_VERSION:
-            raise ValueError(f"{meta_path}: format {meta.get('format')!r}, expected {FORMAT_VERSION}")
-        cfg = build(VLMConfig, meta["config"])
         if pretrained_path is not None:
             cfg = dataclasses.replace(cfg, pretrained_path=pretrained_path)
         tokenizer = AutoTokenizer.from_pretrained(str(directory / "processor"), local_files_only=True)
@@ -294,7 +294,7 @@ class Backbone(nn.Module):
             model = _from_pretrained(cfg, Path(cfg.pretrained_path))
             processor = load_processor(cfg.pretrained_path, tokenizer, cfg.image_min_pixels, cfg.image_max_pixels)
         vocab = None
-        if meta["vocab"] is not None:
+        if meta.get("vocab") is not None:
             v = meta["vocab"]
             vocab = SpatialVocab.from_tokenizer(tokenizer, v["num_codes"], v["base_vocab_size"], list(v["markers"]))
             if vocab.to_dict() != v:

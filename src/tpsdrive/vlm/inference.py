@@ -49,8 +49,8 @@ from ..data.scene.template import SceneStruct
 from ..eval.agent import Agent
 from ..fileio import read_json, unfinished_hint
 from ..frames import Pose
-from ..perception.centerpoint import CenterPointConfig, CenterPointHead
-from ..pretrained import load_pretrained, state_sha256
+from ..perception.centerpoint import CenterPointHead
+from ..pretrained import state_sha256
 from ..tokenizer.model import AgentCentricTokenizer
 from ..types import Boxes, Sample, Targets
 from .decoding import DecodingConfig
@@ -174,7 +174,7 @@ def _detector_dir(d: Path) -> Path:
 
 
 def _load_head(d: Path) -> CenterPointHead:
-    head = load_pretrained(CenterPointHead, CenterPointConfig, _detector_dir(d))
+    head = CenterPointHead.from_pretrained(_detector_dir(d))
     head.freeze()
     return head.eval()
 

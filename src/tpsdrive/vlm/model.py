@@ -65,7 +65,6 @@ in the backbone pass): the forward never computes (B, T, V) logits.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,9 +74,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..constants import COMMANDS
-from ..fileio import atomic_dir, read_json, read_safetensors, write_safetensors
+from ..fileio import read_safetensors, write_safetensors
 from ..planner import OUT_LOSS as PLANNER_LOSS
 from ..planner import SEGMENT_ACTION, SEGMENT_SCENE, SEGMENT_WORLD, DiffusionPlanner, PlannerConfig
+from ..pretrained import PreTrained
 from .backbone import Backbone, _effective_weight, build_backbone
 from .configuration import VLMConfig
 from .persistence_prior import PersistencePrior, ShiftedPersistencePrior, current_codes
@@ -107,7 +107,7 @@ from .prompt import (
 
 PRIMARY_LOGITS = ("spatial", "full")
 EGO_DIM = 5  # vx, vy, ax, ay, yaw rate (EgoKinematics.vector)
-FORMAT = "tpsdrive.world_model/1"
+LEGACY_FORMAT = "tpsdrive.world_model/1"  # world_model.json's format before pretrained.py's
 META_NAME = "world_model.json"
 HEADS_NAME = "residual_heads.safetensors"
 PRIOR_NAME = "persistence_prior.safetensors"
@@ -300,7 +300,7 @@ def _select(hidden: torch.Tensor, positions: torch.Tensor, mask: torch.Tensor | 
     return out
 
 
-class TPSDriveModel(nn.Module):
+class TPSDriveModel(PreTrained, nn.Module):
     """Backbone + residual heads g_l + diffusion planner; `forward(batch)` returns the Stage-2 losses.
 
     backbone / planner: pass pre-built parts (from_pretrained does); None builds them from the config.
@@ -594,70 +594,66 @@ class TPSDriveModel(nn.Module):
 
     # -- persistence --------------------------------------------------------------------------
 
-    def save_pretrained(self, directory: str | Path) -> Path:
-        """Write the whole model (atomic: `<dir>.tmp` renamed into place).
+    # PreTrained (pretrained.py), atomic: <dir>.tmp renamed into place:
+    #     world_model.json               {"format", "class", "config": WorldModelConfig}
+    #     backbone/                      Backbone.save_pretrained (adapter, tokenizer, tiny base)
+    #     residual_heads.safetensors     g_l weights
+    #     persistence_prior.safetensors  beta (and beta_l of the residual levels) of the persistence prior
+    #     planner/                       DiffusionPlanner.save_pretrained (weights + normaliser + config)
+    config_class = WorldModelConfig
+    meta_name = META_NAME
+    legacy_formats = (LEGACY_FORMAT,)
 
-            world_model.json            {"format", "config": WorldModelConfig}
-            backbone/                   Backbone.save_pretrained (adapter, tokenizer, tiny base)
-            residual_heads.safetensors  g_l weights
-            persistence_prior.safetensors  beta (and beta_l of the residual levels) of the persistence prior
-            planner/                    DiffusionPlanner.save_pretrained (weights + normaliser + config)
-        """
-        from ..configio import to_dict
+    def pretrained_state(self) -> None:
+        return None  # every part has its own file (above)
 
-        directory = Path(directory)
-        with atomic_dir(directory) as tmp:
-            (tmp / META_NAME).write_text(json.dumps({"format": FORMAT, "config": to_dict(self.config)}, indent=1))
-            self.backbone.save_pretrained(tmp / "backbone")
-            write_safetensors({k: v.detach().cpu().contiguous() for k, v in self.residual_heads.state_dict().items()},
-                              tmp / HEADS_NAME)
-            self.planner.save_pretrained(tmp / "planner")
-            if self.persistence is not None:
-                tensors = {f"primary_{k}" if k != "beta" else k: v.detach().cpu().reshape(-1 if k == "beta" else v.shape)
-                           .contiguous() for k, v in self.persistence.state_dict().items()}
-                if self.residual_persistence is not None:
-                    tensors["residual_beta"] = self.residual_persistence.beta.detach().cpu().contiguous()
-                write_safetensors(tensors, tmp / PRIOR_NAME)
-        return directory
+    def save_parts(self, directory: Path) -> None:
+        self.backbone.save_pretrained(directory / "backbone")
+        write_safetensors({k: v.detach().cpu().contiguous() for k, v in self.residual_heads.state_dict().items()},
+                          directory / HEADS_NAME)
+        self.planner.save_pretrained(directory / "planner")
+        if self.persistence is not None:
+            tensors = {f"primary_{k}" if k != "beta" else k: v.detach().cpu().reshape(-1 if k == "beta" else v.shape)
+                       .contiguous() for k, v in self.persistence.state_dict().items()}
+            if self.residual_persistence is not None:
+                tensors["residual_beta"] = self.residual_persistence.beta.detach().cpu().contiguous()
+            write_safetensors(tensors, directory / PRIOR_NAME)
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, trainable: bool = False,
                         pretrained_path: str | None = None) -> TPSDriveModel:
         """Rebuild a saved model; `trainable` keeps every trained part trainable (else eval mode, all frozen);
         `pretrained_path` relocates the backbone's checkpoint."""
-        from ..configio import build
+        return super().from_pretrained(directory, trainable=trainable, pretrained_path=pretrained_path)
 
-        directory = Path(directory)
-        meta_path = directory / META_NAME
-        if not meta_path.is_file():
-            raise FileNotFoundError(f"{directory}: not a saved TPSDriveModel (no {META_NAME})")
-        meta = read_json(meta_path, dict)
-        if meta.get("format") != FORMAT:
-            raise ValueError(f"{meta_path}: format {meta.get('format')!r}, expected {FORMAT!r}")
-        cfg = build(WorldModelConfig, meta["config"])
+    @classmethod
+    def from_config(cls, cfg: WorldModelConfig, meta: dict, directory: Path, trainable: bool = False,
+                    pretrained_path: str | None = None) -> TPSDriveModel:
         if pretrained_path is not None:
             cfg = dataclasses.replace(cfg, vlm=dataclasses.replace(cfg.vlm, pretrained_path=pretrained_path))
         backbone = Backbone.from_pretrained(directory / "backbone", trainable=trainable, pretrained_path=pretrained_path)
         planner = DiffusionPlanner.from_pretrained(directory / "planner")
-        model = cls(cfg, backbone=backbone, planner=planner)
-        model.residual_heads.load_state_dict(read_safetensors(directory / HEADS_NAME))
-        if model.persistence is not None:
+        return cls(cfg, backbone=backbone, planner=planner)
+
+    def load_parts(self, directory: Path, meta: dict, trainable: bool = False, pretrained_path: str | None = None) -> None:
+        self.residual_heads.load_state_dict(read_safetensors(directory / HEADS_NAME))
+        if self.persistence is not None:
             if not (directory / PRIOR_NAME).is_file():
-                raise FileNotFoundError(f"{directory}: config.persistence_prior={cfg.persistence_prior} but no {PRIOR_NAME}")
+                raise FileNotFoundError(f"{directory}: config.persistence_prior={self.config.persistence_prior} but no "
+                                        f"{PRIOR_NAME}")
             saved = read_safetensors(directory / PRIOR_NAME)
             with torch.no_grad():
-                model.persistence.beta.copy_(saved["beta"].reshape(model.persistence.beta.shape))
-                if getattr(model.persistence, "gate", None) is not None:
-                    model.persistence.gate.load_state_dict({k: saved[f"primary_gate.{k}"] for k in ("weight", "bias")})
-                if model.residual_persistence is not None:
-                    model.residual_persistence.beta.copy_(saved["residual_beta"])
+                self.persistence.beta.copy_(saved["beta"].reshape(self.persistence.beta.shape))
+                if getattr(self.persistence, "gate", None) is not None:
+                    self.persistence.gate.load_state_dict({k: saved[f"primary_gate.{k}"] for k in ("weight", "bias")})
+                if self.residual_persistence is not None:
+                    self.residual_persistence.beta.copy_(saved["residual_beta"])
         if trainable:
-            model.train()
+            self.train()
         else:
-            model.residual_heads.requires_grad_(False)
-            for prior in (model.persistence, model.residual_persistence):
+            self.residual_heads.requires_grad_(False)
+            for prior in (self.persistence, self.residual_persistence):
                 if prior is not None:
                     prior.requires_grad_(False)
-            model.planner.requires_grad_(False)
-            model.eval()
-        return model
+            self.planner.requires_grad_(False)
+            self.eval()

@@ -32,7 +32,29 @@ def effective_rows(module: torch.nn.Module, ids: torch.Tensor) -> torch.Tensor:
     return rows
 
 
-class MergedLoRA:
+class _ForwardPatches:
+    """A context that sets instance-level `forward` overrides on entry (subclasses: `patch`) and removes every
+    one on exit, so the modules are exactly as before (their weights are never touched)."""
+
+    def __init__(self, root: torch.nn.Module, enabled: bool = True) -> None:
+        self.root, self.enabled = root, enabled
+        self.patched: list[torch.nn.Module] = []
+
+    def __enter__(self):
+        if self.enabled:
+            self.patch()
+        return self
+
+    def patch(self) -> None:
+        raise NotImplementedError
+
+    def __exit__(self, *exc) -> None:
+        for m in self.patched:
+            del m.forward
+        self.patched.clear()
+
+
+class MergedLoRA(_ForwardPatches):
     """Context: every vanilla peft LoRA linear under `root` forwards as F.linear(x, W + sum_a delta_a, b).
 
     The merged weights are computed on entry (one copy per adapted linear); on exit the
@@ -41,17 +63,11 @@ class MergedLoRA:
     (DoRA, ...) keep their own forward.
     """
 
-    def __init__(self, root: torch.nn.Module, enabled: bool = True) -> None:
-        self.patched: list[torch.nn.Module] = []
-        self.root, self.enabled = root, enabled
-
-    def __enter__(self) -> MergedLoRA:
-        if not self.enabled:
-            return self
+    def patch(self) -> None:
         try:
             from peft.tuners.lora import LoraLayer
         except ImportError:  # pragma: no cover - peft is a dependency
-            return self
+            return
         for m in self.root.modules():
             if not isinstance(m, LoraLayer) or not isinstance(getattr(m, "base_layer", None), torch.nn.Linear):
                 continue
@@ -64,31 +80,20 @@ class MergedLoRA:
                 w = w + sum(m.get_delta_weight(a) for a in active).to(w.dtype)
             m.forward = functools.partial(F.linear, weight=w.detach(), bias=base.bias)
             self.patched.append(m)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for m in self.patched:
-            del m.forward
-        self.patched.clear()
 
 
 # RMSNorm classes of the LM -> whether the scale is (1 + weight) (Qwen3.5) or weight (Qwen3-VL, Qwen2.5-VL)
 RMS_NORMS = {"Qwen3_5RMSNorm": True, "Qwen3VLTextRMSNorm": False, "Qwen2RMSNorm": False}
 
 
-class FusedNorms:
+class FusedNorms(_ForwardPatches):
     """Context: the LM's float32 RMSNorm modules forward as one `F.rms_norm` (scale precomputed) instead of 7 ops.
 
     Same math as the transformers classes in `RMS_NORMS` (float32 throughout); other dtypes and
     classes keep their own forward. Instance-level overrides, removed on exit.
     """
 
-    def __init__(self, root: torch.nn.Module, enabled: bool = True) -> None:
-        self.root, self.enabled, self.patched = root, enabled, []
-
-    def __enter__(self) -> FusedNorms:
-        if not self.enabled:
-            return self
+    def patch(self) -> None:
         for m in self.root.modules():
             offset = RMS_NORMS.get(type(m).__name__)
             w = getattr(m, "weight", None)
@@ -98,12 +103,6 @@ class FusedNorms:
             scale = (1.0 + w.detach()) if offset else w.detach()
             m.forward = functools.partial(F.rms_norm, normalized_shape=(w.shape[0],), weight=scale, eps=float(eps))
             self.patched.append(m)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for m in self.patched:
-            del m.forward
-        self.patched.clear()
 
 
 def gated_deltanet_step(m: torch.nn.Module, cache, hidden_states: torch.Tensor, **kwargs) -> torch.Tensor:
