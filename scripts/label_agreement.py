@@ -40,7 +40,7 @@ from tpsdrive.data.nuscenes import NuScenesReader
 from tpsdrive.data.scene.rules import LabelInputs, RuleLabeler, scene_description
 from tpsdrive.data.scene.template import SceneStruct, SceneTemplate
 from tpsdrive.data.world.writer import VERSION
-from tpsdrive.eval.pdm.export import load_world_states
+from tpsdrive.data.world.world_states import load_world_states
 from tpsdrive.frames import global_to_ego
 from tpsdrive.types import EgoKinematics
 

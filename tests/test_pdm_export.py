@@ -17,8 +17,11 @@ import shapely
 from shapely.geometry import LineString, Point, Polygon
 
 from tpsdrive.constants import LIGHT_STATES_FILE, NAVSIM_FUTURE_STEPS
-from tpsdrive.data.nuscenes import DatasetError, NuScenesReader
+from tpsdrive.data import map_matching as mm
+from tpsdrive.data.nuscenes import NuScenesReader
+from tpsdrive.data.world import world_states as wst
 from tpsdrive.data.world.writer import VERSION
+from tpsdrive.errors import DatasetError
 from tpsdrive.eval.pdm import export as ex
 from tpsdrive.eval.pdm.scene import PDM_STEPS, load_scenes, save_scenes
 from tpsdrive.frames import wrap_angle
@@ -164,14 +167,14 @@ def test_route_centerline_follows_human(exported):
 @pytest.fixture(scope="module")
 def routes(world, reader) -> dict[str, list[str]]:
     """scene name -> the lane tokens the ego traverses (``route_lanes`` on the world states)."""
-    return {sc.name: [r.token for r in ex.route_lanes(*_map_and_ego_poses(world, sc))] for sc in reader._scenes}
+    return {sc.name: [r.token for r in mm.route_lanes(*_map_and_ego_poses(world, sc))] for sc in reader._scenes}
 
 
-def _map_and_ego_poses(world, scene) -> tuple[ex.MapInfo, np.ndarray]:
+def _map_and_ego_poses(world, scene) -> tuple[mm.MapInfo, np.ndarray]:
     """The scene's MapInfo and its (T, 3) global ego states x, y, yaw from the world-state sidecar."""
-    ws = ex.load_world_states(os.path.join(world.dataroot, VERSION, "world_states", f"{scene.name}.npz"))
-    info = ex.map_info(os.path.join(world.dataroot, "maps", "expansion", f"{scene.location}.json"))
-    return info, ex.ego_series(ws)[:, :3].copy()
+    ws = wst.load_world_states(os.path.join(world.dataroot, VERSION, "world_states", f"{scene.name}.npz"))
+    info = mm.map_info(os.path.join(world.dataroot, "maps", "expansion", f"{scene.location}.json"))
+    return info, wst.ego_series(ws)[:, :3].copy()
 
 
 def test_route_lanes_follow_generator_route(world, routes):
@@ -181,7 +184,7 @@ def test_route_lanes_follow_generator_route(world, routes):
         gt = list(scenario.agents[0].route.lanes)
         i = gt.index(got[0])
         assert got == gt[i: i + len(got)], name
-        info = ex.map_info(os.path.join(world.dataroot, "maps", "expansion", f"synthetic-{name}.json"))
+        info = mm.map_info(os.path.join(world.dataroot, "maps", "expansion", f"synthetic-{name}.json"))
         h = scenario.history
         for step, lane in ((0, got[0]), (-1, got[-1])):
             assert info.lanes[info.index[lane]].polygon.buffer(1e-6).contains(Point(h.x[step, 0], h.y[step, 0])), name
@@ -280,11 +283,11 @@ def test_malformed_sidecar_is_one_line_error(tmp_path):
     path = str(tmp_path / "bad.npz")
     np.savez(path, x=np.zeros((3, 2)))
     with pytest.raises(DatasetError, match="lacks arrays") as e:
-        ex.load_world_states(path)
+        wst.load_world_states(path)
     assert "\n" not in str(e.value) and path in str(e.value)
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     with pytest.raises(DatasetError, match="cannot read"):
-        ex.load_world_states(str(tmp_path / "junk.npz"))
+        wst.load_world_states(str(tmp_path / "junk.npz"))
 
 
 def test_route_lanes_robust_to_position_noise(world, reader, routes):
@@ -295,4 +298,4 @@ def test_route_lanes_robust_to_position_noise(world, reader, routes):
         lateral = rng.uniform(-0.4, 0.4, len(poses))
         poses[:, 0] -= lateral * np.sin(poses[:, 2])
         poses[:, 1] += lateral * np.cos(poses[:, 2])
-        assert [r.token for r in ex.route_lanes(info, poses)] == routes[sc.name], sc.name
+        assert [r.token for r in mm.route_lanes(info, poses)] == routes[sc.name], sc.name

@@ -19,7 +19,8 @@ from fixtures import real_layout as W
 from tpsdrive.constants import CAMERA_CHANNELS, COMMANDS
 from tpsdrive.data.bev import PerceptionNoiseConfig, RasterBEVSource
 from tpsdrive.data.map_expansion import ExpansionMap, load_expansion_map
-from tpsdrive.data.nuscenes import DatasetError, NuScenesReader, ego_pose_kinematics, navigation_command
+from tpsdrive.data.nuscenes import NuScenesReader, ego_pose_kinematics, navigation_command
+from tpsdrive.errors import DatasetError
 from tpsdrive.frames import Pose, ego_footprint, wrap_angle
 from tpsdrive.types import Trajectory, VectorMap
 

@@ -11,4 +11,8 @@ class ConfigError(ValueError):
     """A bad config file, key or value (the message is one line)."""
 
 
-__all__ = ["ConfigError"]
+class DatasetError(ValueError):
+    """A dataset file is missing or malformed; the message is one line naming the file and what was expected."""
+
+
+__all__ = ["ConfigError", "DatasetError"]

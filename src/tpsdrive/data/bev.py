@@ -1,5 +1,7 @@
 """BEV sources: the raster (privileged, simulated perception) source, its temporal wrapper, the interface.
 
+One concept over ~640 lines: the BEV a model reads (its grid, channels, noise model, history and sources).
+
 The raster BEV is a PRIVILEGED, SIMULATED perception output: it is drawn from the ground-truth
 vector map and GT boxes of ONE frame, passed through a perception-noise model
 (`PerceptionNoiseConfig`). It stands in for BEVFormer features, which cannot be had here;

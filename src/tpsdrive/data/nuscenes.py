@@ -1,5 +1,8 @@
 """The ONE nuScenes reader: real nuScenes and our synthetic world (nuScenes format) alike.
 
+One concept over ~640 lines: `NuScenesReader` and the per-keyframe fields it assembles (the table checks are in
+nuscenes_tables.py, the map in map_expansion.py).
+
 Built on the devkit's ``NuScenes`` tables. ``reader[i]`` returns ``(Sample, Targets)`` for the
 i-th keyframe; order = scene order (the ``scene`` table's order, filtered by the split), then
 keyframes in time order.
@@ -76,7 +79,7 @@ Rules (each stated once, here):
 Bad input raises ``DatasetError`` (a ValueError) with a one-line message naming the file (or
 token) and what was expected. At construction every calibrated_sensor (translation, rotation;
 camera_intrinsic (3, 3) for camera sensors), ego_pose (translation, rotation) and
-sample_annotation (translation, size, rotation) record is checked by ``_finite``: field present,
+sample_annotation (translation, size, rotation) record is checked by ``check_finite``: field present,
 numeric of the right shape, finite, quaternions of non-zero norm; the message names the table
 file, the record token, the field and the bad value.
 """
@@ -86,12 +89,10 @@ from __future__ import annotations
 import bisect
 import collections
 import hashlib
-import json
 import os
 import re
 import warnings
 import zlib
-from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -111,10 +112,21 @@ from ..constants import (
     NUSCENES_FUTURE_STEPS,
     VISIBILITY_LEVELS,
 )
+from ..errors import DatasetError
 from ..frames import Pose, global_to_ego, quaternion_yaw, wrap_angle
 from ..types import Boxes, CameraImage, EgoKinematics, Sample, Targets, Trajectory, VectorMap
 from .bev import TemporalBEVSource
 from .map_expansion import ExpansionMap, MapFormatError, load_expansion_map
+from .nuscenes_tables import (
+    check_finite,
+    check_finite_table,
+    check_tables,
+    make_nuscenes,
+    one_line,
+    read_table,
+    record_field,
+    short_repr,
+)
 
 TABLE_NAMES = NUSCENES_TABLES
 REAL_VERSIONS = ("v1.0-mini", "v1.0-trainval", "v1.0-test")
@@ -122,141 +134,6 @@ CAN_MAX_GAP_S = 0.5
 BEV_VELOCITY_MAX_GAP_S = 1.5  # the devkit's box_velocity max_time_diff
 _VIS_LEVEL_TO_INT = {level: int(tok) for tok, (level, _, _) in VISIBILITY_LEVELS.items()}
 _SCENE_NAME = re.compile(r"scene-\d{4}")
-
-# Numeric record fields the reader checks, with their shapes; quaternions must also have non-zero norm.
-_FIELD_SHAPES = {
-    "translation": (3,), "rotation": (4,), "size": (3,), "camera_intrinsic": (3, 3), "timestamp": (),
-    "utime": (), "vel": (3,), "accel": (3,), "rotation_rate": (3,),
-}
-_QUATERNION_FIELDS = ("rotation",)
-
-
-class DatasetError(ValueError):
-    """A dataset file is missing or malformed; the message is one line naming the file and what was expected."""
-
-
-def _one_line(text: str) -> str:
-    return " ".join(str(text).split())
-
-
-def _read_json(path: str, kind: type, expected: str):
-    """Parse a JSON file that must hold a `kind` (list / dict); DatasetError naming the file otherwise."""
-    try:
-        with open(path) as f:
-            data = json.load(f)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DatasetError(_one_line(f"{path}: not valid JSON ({e}); expected {expected} (truncated file?)")) from None
-    if not isinstance(data, kind):
-        raise DatasetError(f"{path}: expected {expected}, got a JSON {type(data).__name__}")
-    return data
-
-
-def _short(value, limit: int = 120) -> str:
-    text = _one_line(repr(value))
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _label(record, label: str | None) -> str:
-    if label is not None:
-        return label
-    return f"record {record.get('token')!r}" if isinstance(record, dict) else f"record {_short(record)}"
-
-
-def _field(path: str, record, name: str, label: str | None = None):
-    """``record[name]``, or DatasetError naming the file, the record and the missing field."""
-    if not isinstance(record, dict) or name not in record:
-        raise DatasetError(f"{path}: {_label(record, label)}: required field {name!r} is missing")
-    return record[name]
-
-
-def _finite(path: str, record, fields: Iterable[str], label: str | None = None) -> None:
-    """Check numeric fields of one record: present, of the shape in ``_FIELD_SHAPES``, finite, quaternions non-zero.
-
-    Raises DatasetError with one line naming ``path`` (the table file), the record (its token, or
-    ``label``), the field and the bad value.
-    """
-    for name in fields:
-        value = _field(path, record, name, label)
-        shape = _FIELD_SHAPES[name]
-        try:
-            arr = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError):
-            arr = None
-        if arr is None or arr.shape != shape:
-            raise DatasetError(f"{path}: {_label(record, label)}: field {name!r} = {_short(value)}, expected {shape or 'a'} number(s)")
-        if not np.all(np.isfinite(arr)):
-            raise DatasetError(f"{path}: {_label(record, label)}: field {name!r} = {_short(value)} holds NaN/inf, expected finite numbers")
-        if name in _QUATERNION_FIELDS and not np.linalg.norm(arr) > 1e-9:
-            raise DatasetError(f"{path}: {_label(record, label)}: field {name!r} = {_short(value)} is a zero-norm quaternion, expected a unit (w, x, y, z)")
-
-
-def _finite_all(path: str, records: Sequence, fields: Sequence[str], labels=None) -> None:
-    """``_finite`` over a whole table: one vectorised pass; on any problem, a per-record pass names the first bad record."""
-    try:
-        ok = True
-        for name in fields:
-            arr = np.array([r[name] for r in records], dtype=np.float64).reshape((len(records), *_FIELD_SHAPES[name]))
-            ok = ok and bool(np.all(np.isfinite(arr)))
-            if name in _QUATERNION_FIELDS and len(records):
-                ok = ok and bool(np.all(np.linalg.norm(arr, axis=1) > 1e-9))
-        if ok:
-            return
-    except (TypeError, ValueError, KeyError, IndexError):
-        pass
-    for i, record in enumerate(records):
-        _finite(path, record, fields, None if labels is None else labels(i, record))
-    raise DatasetError(f"{path}: malformed {'/'.join(fields)} values (expected numbers of shapes {[_FIELD_SHAPES[f] for f in fields]})")
-
-
-def check_tables(dataroot: str, version: str) -> dict[str, list]:
-    """Parse the 13 nuScenes tables of ``<dataroot>/<version>/``; raise DatasetError on a missing / bad one.
-
-    Also checks the numeric fields of calibrated_sensor, ego_pose and sample_annotation records
-    (module docstring). Returns table name -> parsed list (handed to the devkit so nothing is
-    parsed twice).
-    """
-    if not os.path.isdir(dataroot):
-        raise DatasetError(f"{dataroot}: dataroot folder not found (expected a nuScenes dataroot)")
-    table_root = os.path.join(dataroot, version)
-    if not os.path.isdir(table_root):
-        raise DatasetError(f"{table_root}: version folder not found (expected <dataroot>/{version}/ holding the 13 nuScenes tables)")
-    tables = {}
-    for name in TABLE_NAMES:
-        path = os.path.join(table_root, f"{name}.json")
-        if not os.path.isfile(path):
-            raise DatasetError(f"{path}: missing nuScenes table (expected a JSON list of {name} records)")
-        tables[name] = _read_json(path, list, f"a JSON list of {name} records")
-    if not tables["map"]:
-        raise DatasetError(f"{os.path.join(table_root, 'map.json')}: expected at least one map record (with log_tokens)")
-
-    def path_of(name: str) -> str:
-        return os.path.join(table_root, f"{name}.json")
-
-    calibrated = tables["calibrated_sensor"]
-    _finite_all(path_of("calibrated_sensor"), calibrated, ("translation", "rotation"))
-    modality = {s.get("token"): s.get("modality") for s in tables["sensor"] if isinstance(s, dict)}
-    cameras = [cs for cs in calibrated if modality.get(cs.get("sensor_token")) == "camera"]
-    _finite_all(path_of("calibrated_sensor"), cameras, ("camera_intrinsic",))
-    _finite_all(path_of("ego_pose"), tables["ego_pose"], ("translation", "rotation"))
-    _finite_all(path_of("sample_annotation"), tables["sample_annotation"], ("translation", "size", "rotation"))
-    return tables
-
-
-def _make_nuscenes(dataroot: str, version: str, tables: dict[str, list]):
-    """A devkit NuScenes over already-parsed tables (the devkit's own loader, fed from memory)."""
-    from nuscenes.nuscenes import NuScenes
-
-    class _Preloaded(NuScenes):
-        def __load_table__(self, table_name):  # noqa: N802 - devkit hook name (not name-mangled: ends with __)
-            if table_name in tables:
-                return tables.pop(table_name)
-            return super().__load_table__(table_name)
-
-    try:
-        return _Preloaded(version=version, dataroot=dataroot, verbose=False)
-    except Exception as e:  # the devkit raises bare asserts / KeyErrors on broken links
-        raise DatasetError(_one_line(f"{os.path.join(dataroot, version)}: the devkit could not index the tables ({type(e).__name__}: {e})")) from None
-
 
 @dataclass
 class _Scene:
@@ -309,7 +186,7 @@ class NuScenesReader:
         self.require_maps = bool(require_maps)
 
         tables = check_tables(self.dataroot, version)
-        self.nusc = _make_nuscenes(self.dataroot, version, tables)
+        self.nusc = make_nuscenes(self.dataroot, version, tables)
         self._vis_level = {v["token"]: _VIS_LEVEL_TO_INT.get(v.get("level", ""), 0) for v in self.nusc.visibility}
 
         scene_names = self._split_scene_names(split)
@@ -352,12 +229,12 @@ class NuScenesReader:
 
     def _linked(self, table: str, record: dict, field: str, target: str) -> dict:
         """The ``target`` record that ``record[field]`` names; DatasetError (file, token, field, value) if none."""
-        tok = _field(self._table_path(table), record, field)
+        tok = record_field(self._table_path(table), record, field)
         try:
             return self.nusc.get(target, tok)
         except (KeyError, TypeError):
             raise DatasetError(
-                f"{self._table_path(table)}: record {record.get('token')!r}: field {field!r} = {_short(tok)} is not a token of {target}.json"
+                f"{self._table_path(table)}: record {record.get('token')!r}: field {field!r} = {short_repr(tok)} is not a token of {target}.json"
             ) from None
 
     # --- construction ---
@@ -367,11 +244,11 @@ class NuScenesReader:
         path = os.path.join(self.dataroot, self.version, "splits.json")
         splits = None
         if os.path.isfile(path):
-            splits = _read_json(path, dict, "a JSON object {split name: [scene names]}")
+            splits = read_table(path, dict, "a JSON object {split name: [scene names]}")
         if splits is not None and split in splits:
             names = splits[split]
             if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
-                raise DatasetError(f"{path}: expected a list of scene names under {split!r}, got {_short(names)}")
+                raise DatasetError(f"{path}: expected a list of scene names under {split!r}, got {short_repr(names)}")
             known = {s["name"] for s in self.nusc.scene}
             missing = [n for n in names if n not in known]
             if missing:
@@ -390,9 +267,9 @@ class NuScenesReader:
         nusc = self.nusc
         scene_path, sample_path = self._table_path("scene"), self._table_path("sample")
         log = self._linked("scene", rec, "log_token", "log")
-        limit = _field(scene_path, rec, "nbr_samples")
+        limit = record_field(scene_path, rec, "nbr_samples")
         if not isinstance(limit, int) or isinstance(limit, bool) or limit < 1:
-            raise DatasetError(f"{scene_path}: record {rec['token']!r}: field 'nbr_samples' = {_short(limit)}, expected an int >= 1")
+            raise DatasetError(f"{scene_path}: record {rec['token']!r}: field 'nbr_samples' = {short_repr(limit)}, expected an int >= 1")
         tokens: list[str] = []
         times: list[int] = []
         cur = self._linked("scene", rec, "first_sample_token", "sample")
@@ -405,15 +282,15 @@ class NuScenesReader:
                     f"{scene_path}: record {rec['token']!r}: field 'nbr_samples' = {limit}, but the sample chain from "
                     f"first_sample_token continues past it (record {tokens[-1]!r} has 'next' = {tok!r})"
                 )
-            if _field(sample_path, cur, "scene_token") != rec["token"]:
-                raise DatasetError(f"{sample_path}: record {tok!r}: field 'scene_token' = {_short(cur['scene_token'])}, expected {rec['token']!r} (reached along the sample chain of scene {rec['name']})")
-            _finite(sample_path, cur, ("timestamp",))
+            if record_field(sample_path, cur, "scene_token") != rec["token"]:
+                raise DatasetError(f"{sample_path}: record {tok!r}: field 'scene_token' = {short_repr(cur['scene_token'])}, expected {rec['token']!r} (reached along the sample chain of scene {rec['name']})")
+            check_finite(sample_path, cur, ("timestamp",))
             ts = int(cur["timestamp"])
             if times and ts <= times[-1]:
                 raise DatasetError(f"{sample_path}: record {tok!r}: field 'timestamp' = {ts}, expected > {times[-1]} (timestamp of the previous keyframe {tokens[-1]!r})")
             tokens.append(tok)
             times.append(ts)
-            if _field(sample_path, cur, "next") == "":
+            if record_field(sample_path, cur, "next") == "":
                 break
             cur = self._linked("sample", cur, "next", "sample")
         if len(tokens) != limit:
@@ -435,7 +312,7 @@ class NuScenesReader:
         path = os.path.join(self.dataroot, self.version, LIGHT_STATES_FILE)
         if not os.path.isfile(path):
             return {}
-        data = _read_json(path, dict, f"a JSON object of format {LIGHT_STATES_FORMAT!r}")
+        data = read_table(path, dict, f"a JSON object of format {LIGHT_STATES_FORMAT!r}")
         if data.get("format") != LIGHT_STATES_FORMAT or not isinstance(data.get("scenes"), dict):
             raise DatasetError(f"{path}: expected {{'format': {LIGHT_STATES_FORMAT!r}, 'scenes': {{scene: {{light: [[t_us, state], ...]}}}}}}")
         out = {}
@@ -567,7 +444,7 @@ class NuScenesReader:
         cs = self._linked("sample_data", sd, "calibrated_sensor_token", "calibrated_sensor")
         intrinsic = np.asarray(cs["camera_intrinsic"], dtype=np.float64)  # checked in check_tables (camera sensors)
         if intrinsic.shape != (3, 3):
-            raise DatasetError(f"{self._table_path('calibrated_sensor')}: record {cs['token']!r} ({channel}): field 'camera_intrinsic' = {_short(cs['camera_intrinsic'])}, expected (3, 3) (is its sensor a camera?)")
+            raise DatasetError(f"{self._table_path('calibrated_sensor')}: record {cs['token']!r} ({channel}): field 'camera_intrinsic' = {short_repr(cs['camera_intrinsic'])}, expected (3, 3) (is its sensor a camera?)")
         cam_ego = self._ego_pose_of(sd_token)
         sensor_to_ego = ego.inverse().compose(cam_ego).compose(Pose.from_record(cs))
         path = os.path.join(self.dataroot, sd["filename"])
@@ -577,7 +454,7 @@ class NuScenesReader:
             with Image.open(path) as im:
                 image = np.array(im.convert("RGB"), dtype=np.uint8)
         except OSError as e:
-            raise DatasetError(_one_line(f"{path}: cannot read image ({e}); expected an RGB image file")) from None
+            raise DatasetError(one_line(f"{path}: cannot read image ({e}); expected an RGB image file")) from None
         return CameraImage(channel, image, intrinsic, sensor_to_ego)
 
     def _boxes(self, sample: dict, ego: Pose, backward_velocity: bool = False) -> Boxes:
@@ -621,7 +498,7 @@ class NuScenesReader:
 
     def _backward_velocity(self, ann: dict) -> np.ndarray:
         """(3,) global velocity (p_t - p_prev) / (t - t_prev) from the previous annotation; 0 if none or gap out of (0, 1.5 s]."""
-        if not _field(self._table_path("sample_annotation"), ann, "prev"):
+        if not record_field(self._table_path("sample_annotation"), ann, "prev"):
             return np.zeros(3)
         prev = self._linked("sample_annotation", ann, "prev", "sample_annotation")
         t = self._linked("sample_annotation", ann, "sample_token", "sample")["timestamp"]
@@ -659,9 +536,9 @@ class NuScenesReader:
         msgs = None
         path = os.path.join(self._can_dir, f"{scene_name}_pose.json")
         if _SCENE_NAME.fullmatch(scene_name) and int(scene_name[-4:]) not in self._can_blacklist and os.path.isfile(path):
-            raw = _read_json(path, list, "a JSON list of CAN 'pose' messages")
+            raw = read_table(path, list, "a JSON list of CAN 'pose' messages")
             fields = ("utime", "vel", "accel", "rotation_rate")
-            _finite_all(path, raw, fields, labels=lambda i, m: f"message {i}" + (f" (utime {m['utime']})" if isinstance(m, dict) and "utime" in m else ""))
+            check_finite_table(path, raw, fields, labels=lambda i, m: f"message {i}" + (f" (utime {m['utime']})" if isinstance(m, dict) and "utime" in m else ""))
             raw = sorted(raw, key=lambda m: m["utime"])
             msgs = {"utime": np.array([int(m["utime"]) for m in raw], dtype=np.int64)}
             msgs.update({name: np.array([m[name] for m in raw], dtype=np.float64).reshape(-1, 3) for name in fields[1:]})

@@ -49,10 +49,11 @@ from pathlib import Path
 import numpy as np
 
 from ..constants import NUSCENES_FUTURE_STEPS
+from ..data.world.world_states import missing_world_states
 from .agent import Agent
 from .detection import evaluate_tokens
 from .pdm.evaluate import SCORE_NAME, PDMEvalConfig, references, score_scenes
-from .pdm.export import export_scenes, missing_world_states
+from .pdm.export import export_scenes
 from .planning import PlanningInputs, build_planning_npz, evaluate_planning
 
 __all__ = ["ROW_KEYS", "RowMetric", "ScoredPlans", "Scorer", "gt_reader", "score"]

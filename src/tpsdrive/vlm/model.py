@@ -1,6 +1,10 @@
 """The decoupled TPS-Drive model at training time (paper Sec. 3.3, Eq. 3 and 5; Stage 2 of Sec. 3.4).
 
+One concept over ~650 lines: `TPSDriveModel` (its config, the residual heads, the losses of Eq. 3 / 5, save /
+load); the sequence is prompt.py's, the decode decoding/, the planner planner/.
+
     cfg = WorldModelConfig(num_codes=K, num_cells=N, num_residual_levels=L - 1, planner=PlannerConfig(cond_dim=D))
+        # (built through TPSDriveConfig the four code sizes follow the tokenizer)
     model = TPSDriveModel(cfg)                        # builds the backbone with K spatial tokens
     model.fit_planner_normalizer(train_trajectories)  # (M, 8, 3), once, before L_plan
     batch = model.builder.collate(seqs, residual_codes=res, trajectory=traj)

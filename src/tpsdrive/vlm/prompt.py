@@ -1,5 +1,7 @@
 """The token sequence of one TPS-Drive sample (paper Sec. 3.3), built, batched and parsed back.
 
+One concept over ~610 lines: `SequenceBuilder` and the batch keys of the sequence it builds.
+
     builder = SequenceBuilder.from_backbone(bb, PromptConfig(), num_cells=N)
     seq = builder.build(images, current_codes, command, kinematics, scene, future_codes)   # training
     pre = builder.build_prefix(images, current_codes, command, kinematics)                  # inference
