@@ -22,9 +22,12 @@ def test_seeded_sets_every_training_seed_and_nothing_else():
     cfg = load_config("configs/demo.yaml")
     s = seeded(cfg, 7)
     seeds = [s.stage0.seed, s.stage1_primary.seed, s.stage1_residual.seed, s.head_finetune.seed, s.stage2.seed,
-             s.stage2.model.seed, s.stage2.model.vlm.seed, s.stage3.seed]
-    assert seeds == [7] * len(seeds)
+             s.stage2.model.seed, s.stage2.model.vlm.seed, s.stage2.planner_fit.seed, s.stage3.seed]
+    assert seeds == [7] * len(seeds) and s.seed == 7
     assert s.data == cfg.data and s.stage2.steps == cfg.stage2.steps and s.tokenizer == cfg.tokenizer
+    # the run seed from a preset or --set, and a later replace of it, reach every stage the same way
+    assert load_config("configs/demo.yaml", ["seed=7"]) == s
+    assert seeded(s, 3).stage2.model.vlm.seed == 3 and cfg.seed is None and cfg.stage0.seed == 0
 
 
 def test_summary_is_mean_population_std_and_every_seed():

@@ -198,8 +198,13 @@ class TPSDriveConfig:
     head_finetune: TrainConfig = field(default_factory=lambda: TrainConfig(steps=150, batch_size=8, lr=1e-3))
     stage2: Stage2Config = field(default_factory=Stage2Config)
     stage3: Stage3Config = field(default_factory=Stage3Config)
+    # One run seed: when set, every training seed follows it (`_apply_run_seed`); None keeps each section's own.
+    # The world's seed (data.seed) is the data's, not the run's.
+    seed: int | None = None
 
     def __post_init__(self) -> None:
+        if self.seed is not None:
+            self._apply_run_seed(self.seed)
         # One BEV grid: the detector reads bev.grid (a detector.grid of its own must agree).
         if self.detector.grid != self.bev.grid:
             if self.detector.grid != BEVGridConfig():
@@ -227,6 +232,19 @@ class TPSDriveConfig:
             if values:
                 object.__setattr__(self, "tokenizer", dataclasses.replace(self.tokenizer, **{resolved: values}))
 
+
+    def _apply_run_seed(self, seed: int) -> None:
+        """Every training seed = `seed`: Stage 0, Stage 1 (both phases), the head fine-tune, Stage 2 (its data
+        order, the heads' and the backbone's initialisation, the planner fit) and Stage 3."""
+        r = dataclasses.replace
+        s2 = self.stage2
+        model = r(s2.model, seed=seed, vlm=r(s2.model.vlm, seed=seed))
+        for name, value in (("stage0", r(self.stage0, seed=seed)), ("stage1_primary", r(self.stage1_primary, seed=seed)),
+                            ("stage1_residual", r(self.stage1_residual, seed=seed)),
+                            ("head_finetune", r(self.head_finetune, seed=seed)),
+                            ("stage2", r(s2, seed=seed, model=model, planner_fit=r(s2.planner_fit, seed=seed))),
+                            ("stage3", r(self.stage3, seed=seed))):
+            object.__setattr__(self, name, value)
 
     def _derive_code_sizes(self) -> None:
         """One set of code sizes: the world model reads the tokenizer's (K_1, K_l, its H' x W' token grid, L - 1).

@@ -68,13 +68,8 @@ __all__ = ["LABELS", "METRICS", "ROWS", "SCENE_ROW", "add_runtime", "collect_abl
 
 
 def seeded(cfg: TPSDriveConfig, seed: int) -> TPSDriveConfig:
-    """`cfg` with every training seed (and the backbone / heads initialisation) set to `seed`."""
-    r = dataclasses.replace
-    s2 = cfg.stage2
-    model = r(s2.model, seed=seed, vlm=r(s2.model.vlm, seed=seed))
-    return r(cfg, stage0=r(cfg.stage0, seed=seed), stage1_primary=r(cfg.stage1_primary, seed=seed),
-             stage1_residual=r(cfg.stage1_residual, seed=seed), head_finetune=r(cfg.head_finetune, seed=seed),
-             stage2=r(s2, seed=seed, model=model), stage3=r(cfg.stage3, seed=seed))
+    """`cfg` with every training seed (and the backbone / heads initialisation) set to `seed` (the run seed)."""
+    return dataclasses.replace(cfg, seed=seed)
 
 
 def _no_ego(cfg: TPSDriveConfig, residual_levels: int) -> TPSDriveConfig:
