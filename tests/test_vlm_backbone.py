@@ -346,7 +346,7 @@ def test_missing_checkpoint_is_a_one_line_error_naming_the_path(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match="no config.json"):
         build_backbone(VLMConfig(pretrained_path=str(tmp_path / "empty")))
-    with pytest.raises(FileNotFoundError, match="not a saved backbone"):
+    with pytest.raises(FileNotFoundError, match="not a saved Backbone"):
         Backbone.from_pretrained(tmp_path / "empty")
 
 
