@@ -26,6 +26,20 @@ MODEL = ["stage2.model.prompt.cameras=[]",
          "num_train_timesteps: 20, num_inference_steps: 4}"]
 
 
+# The Stage-2 / 3 tests' setup: a tiny tokenizer on a 32 x 32 BEV trained on synthetic_val (4 scenes, 156
+# keyframes with a keyframe 0.5 s later), and 2-step budgets.
+SFT_SPLIT = "synthetic_val"
+SFT_TINY = ["bev.grid.resolution_m=3.2", "tokenizer.downsample=8", "tokenizer.hidden_channels=8",
+            "tokenizer.latent_dim=8", "tokenizer.codebook_size=16", "tokenizer.residual_codebook_size=16",
+            "tokenizer.num_levels=3", f"data.train_split={SFT_SPLIT}"]
+SFT_STEPS = ["stage2.steps=2", "stage2.batch_size=2", "stage2.lr=0.001", "stage2.mixed_precision=fp32"]
+
+
+def sets(overrides: list[str]) -> list[str]:
+    """`--set` arguments of a list of overrides."""
+    return [a for o in overrides for a in ("--set", o)]
+
+
 def build_tiny_run(cfg, root: Path) -> Path:
     """Random-init parts saved under `root` (module docstring); returns `root`."""
     import torch

@@ -89,7 +89,7 @@ def test_scene_terms_parse_and_name_a_bad_item():
 @pytest.mark.slow
 def test_ablation_end_to_end_on_a_tiny_setup(tmp_path):
     """Two seeds of the four rows on a 5-scene world with tiny models: results.json has the documented form."""
-    from test_stage2_sft import MODEL, TINY
+    from tiny_tpsdrive import MODEL, SFT_TINY as TINY
 
     from tpsdrive.cli import main
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from tiny_tpsdrive import MODEL  # the tiny model of every Stage-2 test
+from tiny_tpsdrive import MODEL, SFT_SPLIT as SPLIT, SFT_STEPS as STEPS, SFT_TINY as TINY, sets
 from tpsdrive.cli import main
 from tpsdrive.config import ConfigError, load_config
 from tpsdrive.data.sft_dataset import SFTDataset, SFTSamples
@@ -42,18 +42,9 @@ from tpsdrive.vlm.prompt import (
     WORLD_POSITIONS,
 )
 
-SPLIT = "synthetic_val"  # 4 scenes, 156 keyframes with a keyframe 0.5 s later
-TINY = ["bev.grid.resolution_m=3.2", "tokenizer.downsample=8", "tokenizer.hidden_channels=8", "tokenizer.latent_dim=8",
-        "tokenizer.codebook_size=16", "tokenizer.residual_codebook_size=16", "tokenizer.num_levels=3",
-        f"data.train_split={SPLIT}"]
-STEPS = ["stage2.steps=2", "stage2.batch_size=2", "stage2.lr=0.001", "stage2.mixed_precision=fp32"]
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: tiny models, one intra-op thread
-
-
-def sets(overrides: list[str]) -> list[str]:
-    return [a for o in overrides for a in ("--set", o)]
 
 
 @pytest.fixture(scope="module")
@@ -210,8 +201,8 @@ def test_two_processes_equal_one_with_two_micro_batches(world, samples, cfg, tok
     common = ["train", "sft", "--tokenizer", str(tok_dir), "--dataroot", world.dataroot,
               *sets(TINY + MODEL + STEPS + ["stage2.steps=3", "stage2.batch_size=4"])]
     dump = tmp_path / "dump"
-    worker = Path(__file__).with_name("sft_ddp_worker.py")
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1] / "src"),
+    worker = Path(__file__).parents[1] / "sft_ddp_worker.py"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[2] / "src"),
                                                         os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
                            str(worker), str(dump), "--", *common, "--out", str(tmp_path / "two")],

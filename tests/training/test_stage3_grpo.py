@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_stage2_sft import MODEL, SPLIT, STEPS, TINY, sets
+from tiny_tpsdrive import MODEL, SFT_SPLIT as SPLIT, SFT_STEPS as STEPS, SFT_TINY as TINY, sets
 
 from tpsdrive.cli import main
 from tpsdrive.config import load_config

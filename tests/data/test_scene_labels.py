@@ -697,10 +697,8 @@ def test_rules_on_the_real_nuscenes_layout(tmp_path):
     L-shaped corner (two arms: no junction).
     """
     import math
-    import sys
 
-    sys.path.insert(0, os.path.dirname(__file__))
-    from fixtures import real_layout as W
+    from fixtures import real_layout as W  # tests/ is on sys.path (conftest.py)
 
     rule = RuleLabeler(CFG)
     reader = NuScenesReader(W.build_real_layout(str(tmp_path / "real")), W.VERSION)

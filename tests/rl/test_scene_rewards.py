@@ -1,4 +1,4 @@
-"""Stage 3's scene reward terms (rl/scene_rewards.py) on test_pdm_rules.py's hand-built road.
+"""Stage 3's scene reward terms (rl/scene_rewards.py) on the hand-built road of tests/pdm_scenes.py.
 
 The road: a straight two-lane road along x, the ego's lane centred on y = 0, the drivable area
 y in [-1.75, 5.25] m; speed limit 10 m/s; plans of 8 poses at 0.5 s.
@@ -11,7 +11,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from test_pdm_rules import LIMIT, PLAN_T, agent, cruise, make_scene, score
+from pdm_scenes import LIMIT, PLAN_T, agent, cruise, make_scene, score
 
 from tpsdrive.rl.rewards import RewardConfig, reward
 from tpsdrive.rl.scene_rewards import SceneRewards, full_reward
