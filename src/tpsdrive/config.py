@@ -198,13 +198,14 @@ class TPSDriveConfig:
     head_finetune: TrainConfig = field(default_factory=lambda: TrainConfig(steps=150, batch_size=8, lr=1e-3))
     stage2: Stage2Config = field(default_factory=Stage2Config)
     stage3: Stage3Config = field(default_factory=Stage3Config)
-    # One run seed: when set, every training seed follows it (`_apply_run_seed`); None keeps each section's own.
-    # The world's seed (data.seed) is the data's, not the run's.
+    # One run seed: when set, every training seed is set from it once (`_apply_run_seed`), and the field reads
+    # None again, so a later replace of one section's seed is kept. The world's seed (data.seed) is the data's.
     seed: int | None = None
 
     def __post_init__(self) -> None:
         if self.seed is not None:
             self._apply_run_seed(self.seed)
+            object.__setattr__(self, "seed", None)
         # One BEV grid: the detector reads bev.grid (a detector.grid of its own must agree).
         if self.detector.grid != self.bev.grid:
             if self.detector.grid != BEVGridConfig():
@@ -235,15 +236,24 @@ class TPSDriveConfig:
 
     def _apply_run_seed(self, seed: int) -> None:
         """Every training seed = `seed`: Stage 0, Stage 1 (both phases), the head fine-tune, Stage 2 (its data
-        order, the heads' and the backbone's initialisation, the planner fit) and Stage 3."""
+        order, the heads' and the backbone's initialisation) and Stage 3. The planner fit keeps its own
+        (`stage2.planner_fit.seed`), as the ablation's seeds always did, so its earlier runs still resume.
+        A section seed set to another value than its default beside the run seed is an error (which one wins?).
+        """
         r = dataclasses.replace
         s2 = self.stage2
+        sections = {"stage0": self.stage0, "stage1_primary": self.stage1_primary,
+                    "stage1_residual": self.stage1_residual, "head_finetune": self.head_finetune, "stage2": s2,
+                    "stage2.model": s2.model, "stage2.model.vlm": s2.model.vlm, "stage3": self.stage3}
+        for name, section in sections.items():  # every section seed defaults to 0
+            if section.seed not in (0, seed):
+                raise ValueError(f"seed={seed} and {name}.seed={section.seed}: set the run seed or the section's, "
+                                 "not both")
         model = r(s2.model, seed=seed, vlm=r(s2.model.vlm, seed=seed))
         for name, value in (("stage0", r(self.stage0, seed=seed)), ("stage1_primary", r(self.stage1_primary, seed=seed)),
                             ("stage1_residual", r(self.stage1_residual, seed=seed)),
                             ("head_finetune", r(self.head_finetune, seed=seed)),
-                            ("stage2", r(s2, seed=seed, model=model, planner_fit=r(s2.planner_fit, seed=seed))),
-                            ("stage3", r(self.stage3, seed=seed))):
+                            ("stage2", r(s2, seed=seed, model=model)), ("stage3", r(self.stage3, seed=seed))):
             object.__setattr__(self, name, value)
 
     def _derive_code_sizes(self) -> None:

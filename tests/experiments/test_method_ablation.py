@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -22,12 +23,17 @@ def test_seeded_sets_every_training_seed_and_nothing_else():
     cfg = load_config("configs/demo.yaml")
     s = seeded(cfg, 7)
     seeds = [s.stage0.seed, s.stage1_primary.seed, s.stage1_residual.seed, s.head_finetune.seed, s.stage2.seed,
-             s.stage2.model.seed, s.stage2.model.vlm.seed, s.stage2.planner_fit.seed, s.stage3.seed]
-    assert seeds == [7] * len(seeds) and s.seed == 7
+             s.stage2.model.seed, s.stage2.model.vlm.seed, s.stage3.seed]
+    assert seeds == [7] * len(seeds)
+    assert s.stage2.planner_fit.seed == cfg.stage2.planner_fit.seed  # the planner fit keeps its own (as before)
     assert s.data == cfg.data and s.stage2.steps == cfg.stage2.steps and s.tokenizer == cfg.tokenizer
-    # the run seed from a preset or --set, and a later replace of it, reach every stage the same way
-    assert load_config("configs/demo.yaml", ["seed=7"]) == s
-    assert seeded(s, 3).stage2.model.vlm.seed == 3 and cfg.seed is None and cfg.stage0.seed == 0
+    # the run seed from --set is the same; it is applied once, so a later replace of one section's seed is kept
+    assert load_config("configs/demo.yaml", ["seed=7"]) == s and s.seed is None
+    later = dataclasses.replace(s, stage3=dataclasses.replace(s.stage3, seed=9))
+    assert later.stage3.seed == 9 and later.stage0.seed == 7
+    assert load_config("configs/paper.yaml", ["seed=3"]).stage2.model.vlm.seed == 3  # no planner fit there
+    with pytest.raises(ConfigError, match="seed=5 and stage0.seed=3"):
+        load_config("configs/demo.yaml", ["seed=5", "stage0.seed=3"])
 
 
 def test_summary_is_mean_population_std_and_every_seed():

@@ -181,8 +181,8 @@ def test_compensated_persistence_moves_the_current_codes_back_by_the_ego_motion(
         assert same.trajectory is None and comp.token == sample.token
         shifted += rows > 0
     assert shifted, "no keyframe of the fixture moved a token: the test checks nothing"
-    with pytest.raises(ValueError, match="needs the BEV grid"):
-        PersistenceAgent(planner, compensate=True)
+    with pytest.raises(ValueError, match="needs the BEV grid and dt"):
+        PersistenceAgent(planner, compensate=True, grid=grid)
 
 
 def test_the_oracle_forecasts_the_codes_of_the_true_future_map(planner, reader):

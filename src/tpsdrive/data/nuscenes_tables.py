@@ -34,9 +34,12 @@ def read_table(path: str, kind: type, expected: str):
     """A JSON file that must hold a `kind` (list / dict) (fileio.read_json); DatasetError naming the file and
     `expected` otherwise."""
     try:
-        return read_json(path, kind)
+        data = read_json(path)
     except FileFormatError as e:
         raise DatasetError(one_line(f"{e}; expected {expected}")) from None
+    if not isinstance(data, kind):
+        raise DatasetError(f"{path}: expected {expected}, got a JSON {type(data).__name__}")
+    return data
 
 
 def short_repr(value, limit: int = 120) -> str:

@@ -65,12 +65,13 @@ class PersistenceAgent(_ForecastBaseline):
         Needs `grid` (the BEV grid, for the token size) and `delta_keyframes` (dt = delta_keyframes * 0.5 s).
     """
 
-    def __init__(self, planner, compensate: bool = False, grid=None, delta_keyframes: int = 1) -> None:
-        if compensate and grid is None:
-            raise ValueError("PersistenceAgent(compensate=True) needs the BEV grid (reader.bev_source.grid)")
+    def __init__(self, planner, compensate: bool = False, grid=None, delta_keyframes: int | None = None) -> None:
+        if compensate and (grid is None or delta_keyframes is None):
+            raise ValueError("PersistenceAgent(compensate=True) needs the BEV grid and dt (reader.bev_source.grid, "
+                             "reader.delta_keyframes)")
         super().__init__(planner)
         self.compensate, self.grid = compensate, grid
-        self.dt_s = delta_keyframes * KEYFRAME_DT_S
+        self.dt_s = (delta_keyframes or 0) * KEYFRAME_DT_S
         self.name = "Persistence (ego-motion compensated)" if compensate else "Persistence (current codes)"
 
     def plan(self, samples: Sequence[Sample], targets: Sequence[Targets] | None = None) -> list[AgentOutput]:

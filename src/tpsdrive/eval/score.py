@@ -170,10 +170,9 @@ class Scorer:
 
     def score(self, agent: Agent, out_dir: str | Path, name: str | None = None,
               extra: Sequence[RowMetric] = ()) -> dict:
-        """The metrics row of `agent` (module docstring); detection files go under `out_dir`."""
+        """The metrics row of `agent` (module docstring); the devkit's detection files go under `out_dir`."""
         t0 = time.perf_counter()
         out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
         name = name or agent.name
         outputs, targets, plan_s = self._predict(agent)
         n = len(self.indices)
@@ -241,10 +240,12 @@ class Scorer:
                  if t.future_token is not None and o.world_codes is not None}
         poses = {t.future_token: t.future_ego_pose for t in targets if t.future_token in codes}
         reason = None
-        if decoder is None or not any(o.world_codes is not None for o in outputs):
+        if decoder is None:
             reason = f"{name} forecasts no world codes"
-        elif not codes:
+        elif not any(t.future_token is not None for t in targets):
             reason = f"none of the {len(outputs)} keyframes has a keyframe {self.reader.delta_keyframes} later in its scene"
+        elif not codes:
+            reason = f"{name} forecasts no world codes"
         elif not any(self.reader.nusc.get("sample", t)["anns"] for t in codes):
             reason = (f"the {len(codes)} future keyframes of split {self.reader.split!r} carry no annotations "
                       "(a test split?)")
@@ -259,6 +260,7 @@ class Scorer:
                 chunk = tokens[i:i + DETECTION_CHUNK]
                 batch = torch.from_numpy(np.stack([codes[t] for t in chunk]))
                 forecasts.update(zip(chunk, decoder.detect(batch, head=head)))
+            (out_dir / f"detection{suffix}").mkdir(parents=True, exist_ok=True)
             res = evaluate_tokens(self.reader.nusc, forecasts, poses, out_dir / f"detection{suffix}")
             row[f"nds{suffix}"], row[f"map{suffix}"] = res["nds"], res["map"]
         row["n_forecast"] = len(tokens)

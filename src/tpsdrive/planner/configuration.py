@@ -90,7 +90,7 @@ class PlannerConfig:
     prior: "none" (the network denoises the trajectory itself), or "cv_yaw_rate" (used only
         with ego_dim > 0, i.e. by the ego-status variant; without kinematics there is nothing to
         roll out and the planner denoises the trajectory itself): it denoises the RESIDUAL tau - tau_prior to the constant-velocity +
-        yaw-rate rollout of the current kinematics (the baseline of eval/baselines.py:
+        yaw-rate rollout of the current kinematics (planner/kinematic.py, which the baseline uses too:
         positions on the arc, heading = yaw rate x t), so an untrained planner already plans
         the ego-status prior and training learns the corrections (issue 13's "a residual to
         the ego-status prior"). The normaliser is fitted on the residuals. "ego_mlp" (also with

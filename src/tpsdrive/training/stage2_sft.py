@@ -70,6 +70,9 @@ def check_code_sizes(model_cfg: WorldModelConfig, tokenizer: AgentCentricTokeniz
     if levels > 1:
         want["residual_codebook_size"] = t.residual_codebook_size
     bad = {k: v for k, v in want.items() if getattr(model_cfg, k) != v}
+    if set(bad) == {"num_residual_levels"}:  # e.g. a primary-phase tokenizer: the model reads fewer levels
+        raise ConfigError(f"the tokenizer has L={levels} trained level(s) but stage2.model.num_residual_levels="
+                          f"{model_cfg.num_residual_levels}: set stage2.model.num_residual_levels={levels - 1}")
     if bad:
         have = " ".join(f"stage2.model.{k}={getattr(model_cfg, k)}" for k in bad)
         raise ConfigError(f"the trained tokenizer ({h} x {w} cells, K_1={t.codebook_size}, L={levels}) is not the "

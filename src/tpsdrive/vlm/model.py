@@ -3,8 +3,8 @@
 One concept over ~650 lines: `TPSDriveModel` (its config, the residual heads, the losses of Eq. 3 / 5, save /
 load); the sequence is prompt.py's, the decode decoding/, the planner planner/.
 
-    cfg = WorldModelConfig(num_codes=K, num_cells=N, num_residual_levels=L - 1, planner=PlannerConfig(cond_dim=D))
-        # (built through TPSDriveConfig the four code sizes follow the tokenizer)
+    cfg = WorldModelConfig(num_codes=K, num_cells=N, num_residual_levels=L - 1, residual_codebook_size=K_l,
+                           planner=PlannerConfig(cond_dim=D))   # through TPSDriveConfig the sizes follow the tokenizer
     model = TPSDriveModel(cfg)                        # builds the backbone with K spatial tokens
     model.fit_planner_normalizer(train_trajectories)  # (M, 8, 3), once, before L_plan
     batch = model.builder.collate(seqs, residual_codes=res, trajectory=traj)
