@@ -126,11 +126,24 @@ def _cmd_train(args) -> int:
         train_grpo(cfg, make_reader(cfg, dataroot, cfg.data.train_split), args.sft, out, resume=not args.restart)
         print(f"wrote {out}/{MODEL_DIR}")
     else:
-        from .training.stage1_tokenizer import train_tokenizer
+        from .training.stage0_detector import DETECTOR_DIR, load_detector
+        from .training.stage1_tokenizer import TOKENIZER_DIR, train_tokenizer
 
+        # the upstream part is read before the BEV frames are built, so a bad one is reported before that work
+        head = primary = None
+        if args.phase == "primary" and (cfg.stage1.heatmap_weight or cfg.stage1.box_weight):
+            if args.detector is None:
+                raise ConfigError("train tokenizer --phase primary with task guidance needs the Stage-0 run (--detector DIR)")
+            head = load_detector(Path(args.detector) / DETECTOR_DIR)
+        elif args.phase == "residual":
+            if args.primary is None:
+                raise ConfigError("train tokenizer --phase residual needs the phase-primary run (--primary DIR)")
+            from .tokenizer.model import AgentCentricTokenizer
+
+            primary = AgentCentricTokenizer.from_pretrained(str(Path(args.primary) / TOKENIZER_DIR))
         frames = _frames(cfg, dataroot, cfg.data.train_split)
         train_tokenizer(cfg, frames, out, phase=args.phase, detector_dir=args.detector, primary_dir=args.primary,
-                        resume=not args.restart)
+                        head=head, primary=primary, resume=not args.restart)
         print(f"wrote {out}/tokenizer")
     return 0
 

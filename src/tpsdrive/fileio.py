@@ -85,6 +85,28 @@ def safetensors_metadata(path: str | Path) -> dict[str, str]:
         raise FileFormatError(f"{path}: not a readable safetensors file ({_one_line(e)})") from None
 
 
+def check_library_dir(directory: str | Path, required: tuple[str, ...] = ()) -> Path:
+    """Check a directory a library loads itself (transformers' model / tokenizer, peft's adapter) before it does.
+
+    Each name in ``required`` must be a file in ``directory``; every ``*.json`` file directly in it must parse
+    and every ``*.safetensors`` file's header must read (headers only: cheap for multi-GB shards). Their
+    loaders' own errors name no file ("Expecting value: line 1 column 1", "Error while deserializing
+    header"), or try the Hub for a missing one; these name it: FileNotFoundError / FileFormatError.
+    Returns ``directory`` as a Path.
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise FileNotFoundError(f"{directory}: no such directory")
+    for name in required:
+        _check_file(directory / name, Path(name).suffix.lstrip(".") or name)
+    for path in sorted(directory.iterdir()):
+        if path.suffix == ".json":
+            read_json(path)
+        elif path.suffix == ".safetensors":
+            safetensors_metadata(path)
+    return directory
+
+
 def read_npz(path: str | Path) -> dict[str, np.ndarray]:
     """All arrays of an ``.npz`` file, loaded (no pickles)."""
     path = Path(path)
@@ -199,6 +221,6 @@ def _one_line(error: BaseException) -> str:
     return text[:200] or type(error).__name__
 
 
-__all__ = ["FileFormatError", "atomic_dir", "atomic_json", "atomic_text", "default_modes", "tree_stamp",
+__all__ = ["FileFormatError", "atomic_dir", "check_library_dir", "atomic_json", "atomic_text", "default_modes", "tree_stamp",
            "unfinished_hint", "read_json", "read_npz", "read_safetensors", "safetensors_metadata",
            "write_safetensors"]

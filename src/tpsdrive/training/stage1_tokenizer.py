@@ -69,11 +69,14 @@ def build_tokenizer(cfg: TPSDriveConfig) -> AgentCentricTokenizer:
 def train_tokenizer(cfg: TPSDriveConfig, frames: BEVFrames, out: str | Path, phase: str,
                     detector_dir: str | Path | None = None, primary_dir: str | Path | None = None,
                     head: CenterPointHead | None = None, guidance: Stage1Config | None = None,
-                    resume: bool = True, progress: bool = True, stop_at: int | None = None) -> AgentCentricTokenizer:
+                    resume: bool = True, progress: bool = True, stop_at: int | None = None,
+                    primary: AgentCentricTokenizer | None = None) -> AgentCentricTokenizer:
     """Train one phase; saves `<out>/tokenizer` (save_pretrained) and returns the tokenizer.
 
     phase 'primary': a new tokenizer; guided by `head` (or the one in `detector_dir`) unless the
-    guidance weights are 0. phase 'residual': continues the tokenizer saved in `primary_dir`.
+    guidance weights are 0. phase 'residual': continues `primary` (or the tokenizer saved in `primary_dir`).
+    (The CLI loads the upstream part before it builds the BEV frames and passes it, so a bad file is
+    reported before that work.)
     """
     out = Path(out)
     guidance = guidance or cfg.stage1
@@ -89,12 +92,14 @@ def train_tokenizer(cfg: TPSDriveConfig, frames: BEVFrames, out: str | Path, pha
         if head is not None and (guidance.heatmap_weight or guidance.box_weight):
             upstream = state_sha256(head.state_dict())
     elif phase == "residual":
-        if primary_dir is None:
+        if primary is None and primary_dir is None:
             raise ValueError("phase residual needs the phase-primary output (--primary DIR)")
         if cfg.tokenizer.codebook_update == "ema":
             raise ValueError("phase residual with tokenizer.codebook_update='ema' has no gradient-trained parameters; "
                              "use 'grad' (the measured better choice)")
-        tokenizer = AgentCentricTokenizer.from_pretrained(str(Path(primary_dir) / TOKENIZER_DIR)).set_phase("residual")
+        if primary is None:
+            primary = AgentCentricTokenizer.from_pretrained(str(Path(primary_dir) / TOKENIZER_DIR))
+        tokenizer = primary.set_phase("residual")
         head, train_cfg = None, cfg.stage1_residual
         upstream = state_sha256(tokenizer.state_dict())
     else:

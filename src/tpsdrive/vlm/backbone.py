@@ -42,7 +42,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..fileio import read_json
+from ..fileio import check_library_dir, read_json
 from ..pretrained import PreTrained
 from .configuration import VLMConfig
 from .positions import grid_position_ids
@@ -55,6 +55,9 @@ from .tiny_tokenizer import (
     build_tiny_tokenizer,
 )
 from .vocab import BEV_OPEN, WORLD_OPEN, SpatialVocab, add_spatial_tokens, init_new_rows
+
+# what a saved backbone's processor/ must hold for AutoTokenizer (a fast tokenizer: Qwen's and the tiny one)
+TOKENIZER_FILES = ("tokenizer_config.json", "tokenizer.json")
 
 LM_LAYERS = "model.language_model.layers."
 VISION_BLOCKS = "model.visual.blocks."
@@ -284,7 +287,8 @@ class Backbone(PreTrained, nn.Module):
 
         if pretrained_path is not None:
             cfg = dataclasses.replace(cfg, pretrained_path=pretrained_path)
-        tokenizer = AutoTokenizer.from_pretrained(str(directory / "processor"), local_files_only=True)
+        tokenizer = AutoTokenizer.from_pretrained(str(check_library_dir(directory / "processor", TOKENIZER_FILES)),
+                                                  local_files_only=True)
         if cfg.is_tiny:
             model = _from_pretrained(cfg, directory / "base")
             image_processor = AutoImageProcessor.from_pretrained(str(directory / "processor"), local_files_only=True,
@@ -307,7 +311,8 @@ class Backbone(PreTrained, nn.Module):
 
             if trainable:
                 _enable_gradient_checkpointing(model, cfg)
-            model = PeftModel.from_pretrained(model, str(directory / "adapter"), is_trainable=trainable)
+            adapter = check_library_dir(directory / "adapter", ("adapter_config.json", "adapter_model.safetensors"))
+            model = PeftModel.from_pretrained(model, str(adapter), is_trainable=trainable)
             if trainable:
                 unfreeze_full_lm(model, cfg)
         if not trainable:
@@ -385,6 +390,7 @@ def _from_pretrained(cfg: VLMConfig, path: Path):
         what = "no such directory" if not path.is_dir() else "no config.json in it"
         raise FileNotFoundError(f"VLM checkpoint {str(path)!r}: {what} (weights load from local disk only, "
                                 "nothing is downloaded)")
+    check_library_dir(path)  # its JSON files and safetensors headers, which transformers reports without a file name
     model_type = read_json(config_file, dict).get("model_type")
     if model_type != FAMILIES[cfg.family].model_type:
         raise ValueError(f"VLM checkpoint {str(path)!r} is a {model_type!r} model, but VLMConfig.family="

@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ...fileio import atomic_json
+from ...fileio import FileFormatError, atomic_json, read_json
 
 PDM_SCENES_FORMAT = "tpsdrive.pdm_scenes/1"
 PDM_TRAJECTORIES_FORMAT = "tpsdrive.pdm_trajectories/1"
@@ -271,13 +271,13 @@ class _Parser:
 
 # --- files ---
 def _read_json(path: str, what: str) -> dict:
-    if not os.path.isfile(path):
-        raise SceneFormatError(f"{path}: no such file (expected {what})")
+    """The parsed JSON of a scene / trajectory file; SceneFormatError naming it and `what` it should be."""
     try:
-        with open(path) as f:
-            return json.load(f)
-    except json.JSONDecodeError as e:
-        raise SceneFormatError(f"{path}: not valid JSON ({e.msg}, line {e.lineno}); expected {what}") from None
+        return read_json(path)
+    except FileNotFoundError:
+        raise SceneFormatError(f"{path}: no such file (expected {what})") from None
+    except FileFormatError as e:
+        raise SceneFormatError(f"{' '.join(str(e).split())}; expected {what}") from None
 
 
 def load_scenes(path: str) -> list[PDMScene]:
