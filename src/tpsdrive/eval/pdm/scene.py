@@ -41,9 +41,7 @@ scene, the field and what was expected.
 
 from __future__ import annotations
 
-import json
 import math
-import os
 from dataclasses import dataclass, field
 
 import numpy as np
