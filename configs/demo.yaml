@@ -95,6 +95,9 @@ stage2:
         num_layers: 4
       vision_encoder: frozen    # nothing feeds the ViT without cameras
       projector: frozen
+      lora:
+        dropout: 0.0            # no dropout on the LoRA inputs: torch's CPU bernoulli mask cost 0.8 s of a 3.3 s
+                                # step here (README, "Training throughput"); 40 steps hardly overfit anyway
     planner:
       cond_dim: 256             # = the backbone's hidden size
       d_model: 128              # a small denoiser: it is fitted for many steps on cached conditions (planner_fit)
@@ -113,10 +116,10 @@ stage2:
     warmup_steps: 50
     log_every: 100
 # Stage 3: tpsdrive train grpo --sft runs/demo/stage2 --config configs/demo.yaml --out runs/demo/stage3
-# 3 rounds of 2 prompts x 4 rollouts, 2 inner epochs each (about 25 s a round on 2 cores): a smoke run of
+# 2 rounds of 2 prompts x 4 rollouts, 2 inner epochs each (about 25 s a round on 2 cores): a smoke run of
 # the stage inside the 13-minute budget (configs/ablation.yaml runs 8 rounds of 4 prompts).
 stage3:
-  steps: 6
+  steps: 4
   batch_size: 2
   group_size: 4
   inner_epochs: 2
