@@ -64,7 +64,7 @@ from ..constants import (
     NUSCENES_FUTURE_STEPS,
     VEHICLE_CLASSES,
 )
-from ..fileio import FileFormatError, read_npz
+from ..fileio import FileFormatError, atomic_text, read_npz
 
 PROTOCOLS = ("stp3", "uniad", "heading")
 HORIZONS = ("1s", "2s", "3s")  # step 2N (1-based) for horizon N s
@@ -417,8 +417,7 @@ def run_eval_planning(npz_path: str, protocol: str, out_path: str | None) -> int
     for name, unit in (("L2", "m"), ("CR", "%")):
         print(f"  {name} ({unit}): " + "  ".join(f"{h} {result[name][h]:.4f}" for h in (*HORIZONS, "avg")))
     if out_path:
-        Path(out_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(out_path).write_text(json.dumps(result, indent=2) + "\n")
+        atomic_text(out_path, json.dumps(result, indent=2) + "\n")  # a killed write leaves the previous file
         print(f"wrote {out_path}")
     return 0
 
