@@ -88,7 +88,9 @@ def _assert_one_line(code: int, err: str, named: Path) -> None:
     lines = [ln for ln in err.replace("\r", "\n").split("\n") if ln.strip() and not re.search(r"\d+/\d+ \[", ln)]
     assert len(lines) == 1 and lines[0].startswith("tpsdrive: error: ") and "Traceback" not in err, err
     err = lines[0]
-    assert named.name in err, f"the error does not name {named.name}: {err}"
+    # the file's name and where it lies (its path, or the directory it should be in: a missing file is named by
+    # its directory and its name); several files share a name (config.json, model.safetensors)
+    assert named.name in err and any(str(d) in err for d in list(named.parents)[:3]), f"the error does not name {named}: {err}"
 
 
 # (file under the run directory, the command that reads it: {run} is the copy's path, {world} the session world)
@@ -143,6 +145,8 @@ def test_a_damaged_run_file_is_one_line_naming_it(what, how, run_dir, world, tmp
     out.mkdir()
     code, err = _run(_command(kind, run, world, out), capsys)
     _assert_one_line(code, err, run / rel)
+    if kind.startswith("train"):  # the upstream part is read before the BEV frames are built (no work before it)
+        assert "BEV frames" not in err, err
     left = [p for p in out.rglob("*") if p.is_file()]
     assert not left, f"output written beside the error: {left}"
 
@@ -178,3 +182,11 @@ def test_the_undamaged_run_passes_eval_model(run_dir, world, tmp_path, capsys):
     out.mkdir()
     assert main(_command("eval-model", run_dir, world, out)) == 0, capsys.readouterr().err
     assert (out / "row.json").is_file()
+
+
+@pytest.mark.parametrize("kind", ["train-head", "train-tokenizer", "train-residual"])
+def test_the_undamaged_run_passes_the_train_commands(kind, run_dir, world, tmp_path, capsys):
+    """The train commands of the matrix run on the intact files (one step each), so their cases are not vacuous."""
+    out = tmp_path / "out"
+    out.mkdir()
+    assert main(_command(kind, run_dir, world, out)) == 0, capsys.readouterr().err

@@ -244,7 +244,7 @@ def _cmd_eval_model(args) -> int:
     if args.max_samples is not None and args.max_samples < 1:
         raise ConfigError(f"--max-samples {args.max_samples}: expected a keyframe count >= 1")
     # the dataroot / split are checked before the weights load
-    reader = reader_of_run(run_config_of(args.checkpoint), args.dataroot, args.split, version=args.version)
+    reader = reader_of_run(run_config_of(args.checkpoint, required=True), args.dataroot, args.split, version=args.version)
     planner = TPSDrive.from_pretrained(args.checkpoint, tokenizer_dir=args.tokenizer, detector_dir=args.detector,
                                        head_dir=args.head)
     with tempfile.TemporaryDirectory(prefix="tpsdrive_eval_") as work:  # the devkit's files; OUT.json is the result

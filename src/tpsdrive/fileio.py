@@ -38,7 +38,7 @@ def read_json(path: str | Path, expect: type | None = None) -> Any:
     path = Path(path)
     _check_file(path, "JSON")
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(path.read_text(encoding="utf-8"))  # JSON is UTF-8 (RFC 8259), whatever the locale
         if expect is not None and not isinstance(data, expect):
             raise FileFormatError(f"{path}: a JSON {type(data).__name__}, expected a JSON "
                                   f"{'object' if expect is dict else expect.__name__}")

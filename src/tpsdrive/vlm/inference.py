@@ -106,9 +106,13 @@ def _resolve_model_dir(directory: str | Path) -> tuple[Path, dict]:
     return model_dir, (read_json(rc_path, dict) if rc_path.is_file() else {})
 
 
-def run_config_of(directory: str | Path) -> dict:
-    """The run_config dict of a Stage-2/3 output dir or its model/ dir ({} when it has none), without loading weights."""
-    return _resolve_model_dir(directory)[1]
+def run_config_of(directory: str | Path, required: bool = False) -> dict:
+    """The run_config dict of a Stage-2/3 output dir or its model/ dir, without loading weights: {} when it has
+    none, or with `required` FileNotFoundError / FileFormatError naming the run_config.json it lacks."""
+    model_dir, run_config = _resolve_model_dir(directory)
+    if required and not run_config:
+        run_config = read_json(model_dir.parent / RUN_CONFIG, dict)  # raises naming the missing / bad file
+    return run_config
 
 
 def reader_of_run(run_config: dict, dataroot: str | Path, split: str | None, version: str | None = None):
