@@ -21,11 +21,10 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from tpsdrive.keys import OUT_PERPLEXITY, OUT_USAGE
+from tpsdrive.tokenizer import AgentCentricTokenizer, TokenizerConfig
 
 import torch
-
-from tpsdrive.tokenizer import AgentCentricTokenizer, TokenizerConfig
-from tpsdrive.tokenizer.model import OUT_PERPLEXITY, OUT_USAGE
 
 
 def timed(fns: dict, repeats: int = 7, warmup: int = 1) -> dict[str, tuple[float, float]]:

@@ -6,7 +6,7 @@ imports under `if TYPE_CHECKING:` are left out: they exist for annotations and n
 
 Layers, lowest first (a module may import its own layer and the ones below it):
 
-    floor        constants, errors, fileio, frames, types, configio, pretrained
+    floor        constants, errors, fileio, frames, types, keys, configio, pretrained
     data         the datasets, the synthetic world, the BEV rasteriser
     models       perception (CenterPoint), tokenizer, planner
     eval         metrics, scoring and the baselines
@@ -30,7 +30,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / PACKAGE
 LAYERS = (
     ("tpsdrive", 0),  # the package's __init__ (imports nothing)
     ("tpsdrive.constants", 0), ("tpsdrive.errors", 0), ("tpsdrive.fileio", 0), ("tpsdrive.frames", 0),
-    ("tpsdrive.types", 0), ("tpsdrive.configio", 0), ("tpsdrive.pretrained", 0),
+    ("tpsdrive.types", 0), ("tpsdrive.keys", 0), ("tpsdrive.configio", 0), ("tpsdrive.pretrained", 0),
     ("tpsdrive.data", 1),
     ("tpsdrive.perception", 2), ("tpsdrive.tokenizer", 2), ("tpsdrive.planner", 2),
     ("tpsdrive.eval", 3),

@@ -2,19 +2,17 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
-import torch
-
 from tpsdrive.config import build, to_dict
 from tpsdrive.constants import DETECTION_CLASSES
 from tpsdrive.data.bev import BEVGridConfig, PerceptionNoiseConfig, RasterBEVSource, xy_to_cell
 from tpsdrive.frames import wrap_angle
-from tpsdrive.perception import (
-    CLASS_INDEX, HEATMAP, INDICES, LOSS, LOSS_BOX, LOSS_HEATMAP, MASK, REGRESSION, REGRESSION_CHANNELS,
-    CenterPointConfig, CenterPointHead, focal_loss, gaussian_radius,
-)
+from tpsdrive.keys import BOX_MASK, CLASS_INDEX, HEATMAP, INDICES, LOSS_BOX, LOSS_HEATMAP, OUT_LOSS, REGRESSION
+from tpsdrive.perception import REGRESSION_CHANNELS, CenterPointConfig, CenterPointHead, focal_loss, gaussian_radius
 from tpsdrive.types import Boxes, VectorMap
+
+import numpy as np
+import torch
 
 TINY_GRID = BEVGridConfig(x_extent_m=16, y_extent_m=16, resolution_m=1.0)  # 32 x 32 cells
 
@@ -62,7 +60,7 @@ def targets_as_outputs(targets: dict, config: CenterPointConfig) -> dict:
     b, _, h, w = hm.shape
     dense = torch.zeros(b, len(REGRESSION_CHANNELS), h * w)
     for i in range(b):
-        m = targets[MASK][i]
+        m = targets[BOX_MASK][i]
         dense[i][:, targets[INDICES][i][m]] = targets[REGRESSION][i][m].T
     return {HEATMAP: torch.logit(hm.clamp(1e-6, 1 - 1e-6)), REGRESSION: dense.view(b, -1, h, w)}
 
@@ -74,7 +72,7 @@ def test_decode_of_own_targets_returns_gt_boxes(out_stride: int) -> None:
     head = CenterPointHead(config)
     gts = [lattice_boxes(rng, 51.2, 14.0), lattice_boxes(rng, 51.2, 20.0)]
     targets = head.build_targets(gts)
-    assert targets[MASK].sum(1).tolist() == [len(g) for g in gts]
+    assert targets[BOX_MASK].sum(1).tolist() == [len(g) for g in gts]
     decoded = head.decode(targets_as_outputs(targets, config))
     cell_m = config.output_grid.resolution_m
     for gt, (det, scores) in zip(gts, decoded):
@@ -152,13 +150,13 @@ def test_out_of_grid_foreign_class_and_overflow_boxes_are_skipped() -> None:
     xy = np.array([[20.0, 0.0], [0.0, -16.6], [3.0, 3.0], [-5.0, 5.0]])
     boxes = make_boxes(rng, xy, np.array([0, 0, 0, DETECTION_CLASSES.index("pedestrian")]))
     t = head.build_targets([boxes, make_boxes(rng, np.array([[1.0, 1.0]]), np.array([8]))])  # cone: not a class
-    assert t[MASK].sum(1).tolist() == [2, 0]
+    assert t[BOX_MASK].sum(1).tolist() == [2, 0]
     assert t[CLASS_INDEX][0, :2].tolist() == [0, 1]
     assert int(t[HEATMAP][0].eq(1.0).sum()) == 2 and t[HEATMAP][1].abs().sum() == 0
     many = make_boxes(rng, np.array([[x, 0.0] for x in (-12.0, -6.0, 0.0, 6.0, 12.0)]), np.zeros(5, int))
-    assert head.build_targets([many])[MASK].sum().item() == 3
+    assert head.build_targets([many])[BOX_MASK].sum().item() == 3
     empty = head.build_targets([Boxes.empty()])
-    assert empty[MASK].sum() == 0 and empty[HEATMAP].sum() == 0
+    assert empty[BOX_MASK].sum() == 0 and empty[HEATMAP].sum() == 0
 
 
 def test_decode_respects_score_threshold_and_top_k() -> None:
@@ -191,7 +189,7 @@ def test_box_loss_is_masked_code_weighted_l1_at_object_cells() -> None:
     assert head.loss(outputs, targets)[LOSS_BOX].item() == pytest.approx(0.0, abs=1e-6)
     reg = outputs[REGRESSION]
     obj = int(targets[INDICES][0, 0])
-    assert 0 not in targets[INDICES][targets[MASK]].tolist()  # cell 0 (empty slots' index) holds no object
+    assert 0 not in targets[INDICES][targets[BOX_MASK]].tolist()  # cell 0 (empty slots' index) holds no object
     reg.view(2, len(REGRESSION_CHANNELS), -1)[:, :, 0] += 5.0  # a cell without an object: no box loss
     assert head.loss(outputs, targets)[LOSS_BOX].item() == pytest.approx(0.0, abs=1e-6)
     reg[0].view(len(REGRESSION_CHANNELS), -1)[REGRESSION_CHANNELS.index("vx"), obj] += 3.0
@@ -199,7 +197,7 @@ def test_box_loss_is_masked_code_weighted_l1_at_object_cells() -> None:
     out = head.loss(outputs, targets)
     assert out[LOSS_BOX].item() == pytest.approx((0.2 * 3.0 + 1.0 * 1.0) / 3, rel=1e-5)  # 3 objects
     expected = config.hm_weight * out[LOSS_HEATMAP] + config.box_weight * out[LOSS_BOX]
-    assert out[LOSS].item() == pytest.approx(expected.item(), rel=1e-6)
+    assert out[OUT_LOSS].item() == pytest.approx(expected.item(), rel=1e-6)
 
 
 def _fixed_batch(config: CenterPointConfig) -> tuple[torch.Tensor, list[Boxes]]:
@@ -222,11 +220,11 @@ def test_loss_falls_on_fixed_batch() -> None:
     losses = []
     for _ in range(30):
         out = head.loss(head(bev), targets)
-        assert set(out) == {LOSS_HEATMAP, LOSS_BOX, LOSS} and torch.isfinite(out[LOSS])
+        assert set(out) == {LOSS_HEATMAP, LOSS_BOX, OUT_LOSS} and torch.isfinite(out[OUT_LOSS])
         opt.zero_grad()
-        out[LOSS].backward()
+        out[OUT_LOSS].backward()
         opt.step()
-        losses.append(out[LOSS].item())
+        losses.append(out[OUT_LOSS].item())
     assert losses[-1] < 0.5 * losses[0], losses
 
 
@@ -242,7 +240,7 @@ def test_frozen_head_passes_gradients_to_input_bev() -> None:
     stats = head.trunk[0][1].running_mean.clone()
     bev = bev.clone().requires_grad_(True)
     out = head.loss(head(bev), head.build_targets(boxes))
-    out[LOSS].backward()
+    out[OUT_LOSS].backward()
     assert bev.grad is not None and torch.isfinite(bev.grad).all() and bev.grad.abs().sum() > 0
     assert all(p.grad is None and not p.requires_grad for p in head.parameters())
     assert torch.equal(stats, head.trunk[0][1].running_mean)

@@ -3,14 +3,9 @@
 from __future__ import annotations
 
 import os
-
 import pytest
-import torch
-
+from tpsdrive.keys import OUT_CODES, OUT_LOSS, OUT_RECONSTRUCTION
 from tpsdrive.tokenizer import (
-    OUT_CODES,
-    OUT_LOSS,
-    OUT_RECONSTRUCTION,
     AgentCentricTokenizer,
     ResidualQuantizer,
     TokenizerConfig,
@@ -19,6 +14,8 @@ from tpsdrive.tokenizer import (
     split_error,
     squared_error_map,
 )
+
+import torch
 
 C = 6
 

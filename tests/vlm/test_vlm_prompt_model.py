@@ -21,33 +21,9 @@ from tpsdrive.data.scene.template import SceneTemplate, TEMPLATE_FIELDS
 from tpsdrive.planner import PlannerConfig
 from tpsdrive.types import EgoKinematics
 from tpsdrive.vlm import LoRASettings, TinyVLMConfig, VLMConfig
-from tpsdrive.vlm.model import (
-    OUT_L_MARKERS,
-    OUT_L_PLAN,
-    OUT_L_SCENE,
-    OUT_L_WORLD,
-    OUT_L_WORLD_PRIMARY,
-    OUT_L_WORLD_RESIDUAL,
-    OUT_LOSS,
-    TPSDriveModel,
-    WorldModelConfig,
-)
-from tpsdrive.vlm.prompt import (
-    COMMAND,
-    COND_MASK,
-    COND_POSITIONS,
-    IGNORE_INDEX,
-    IMAGE_GRID_THW,
-    INPUT_IDS,
-    LABELS,
-    PIXEL_VALUES,
-    PREFIX_LEN,
-    SCENE_POSITIONS,
-    WORLD_POSITIONS,
-    PromptConfig,
-    SequenceBuilder,
-    SequenceParseError,
-)
+from tpsdrive.vlm.model import TPSDriveModel, WorldModelConfig
+from tpsdrive.vlm.prompt import IGNORE_INDEX, PromptConfig, SequenceBuilder, SequenceParseError
+from tpsdrive.keys import COMMAND, COND_MASK, COND_POSITIONS, IMAGE_GRID_THW, INPUT_IDS, LABELS, OUT_LOSS, OUT_L_MARKERS, OUT_L_PLAN, OUT_L_SCENE, OUT_L_WORLD, OUT_L_WORLD_PRIMARY, OUT_L_WORLD_RESIDUAL, PIXEL_VALUES, PREFIX_LEN, SCENE_POSITIONS, WORLD_POSITIONS
 
 # The smallest tiny backbone (as in test_vlm_backbone.py): builds in well under a second.
 SMALL = TinyVLMConfig(hidden_size=64, num_layers=2, intermediate_size=128, num_heads=2, num_kv_heads=1, head_dim=32,
@@ -462,7 +438,7 @@ def test_save_load_round_trip_gives_identical_losses(base_model, tmp_path):
 
 def test_ego_status_variant_feeds_the_planner_the_kinematics():
     """TPS-Drive*: prompt.ego_status sets planner.ego_dim = 5; L_plan then needs and reads EGO_STATUS."""
-    from tpsdrive.vlm.prompt import EGO_STATUS
+    from tpsdrive.keys import EGO_STATUS
 
     assert model_cfg().planner.ego_dim == 0
     cfg = model_cfg(prompt=PromptConfig(cameras=(), ego_status=True))
@@ -485,7 +461,7 @@ def test_ego_status_variant_feeds_the_planner_the_kinematics():
 def test_planner_reads_the_command_each_prompt_states():
     """planner_command (default) sets planner.num_commands = 3; L_plan then reads COMMAND, which the
     collated batch carries from the prompts (a mismatching COMMAND changes the loss)."""
-    from tpsdrive.vlm.prompt import COMMAND
+    from tpsdrive.keys import COMMAND
 
     assert model_cfg().planner.num_commands == 3
     assert model_cfg(planner_command=False).planner.num_commands == 0

@@ -9,19 +9,15 @@ detector) and Stage 1 (the tokenizer) train and evaluate on. It is built once in
 from __future__ import annotations
 
 import os
-
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from ..frames import Pose
+from ..keys import BEV, BOXES, INDEX, TOKENS
 from ..types import Boxes
 
-BEV = "bev"
-BOXES = "boxes"
-TOKENS = "tokens"
-INDEX = "index"
 
 
 @dataclass

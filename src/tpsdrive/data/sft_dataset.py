@@ -39,12 +39,10 @@ import numpy as np
 import torch
 
 from ..fileio import read_safetensors, safetensors_metadata, write_safetensors
+from ..keys import CURRENT_RESIDUAL_CODES, INDEX, RESIDUAL_CODES, SEQUENCE, TRAJECTORY, TRAJECTORY_VALID
 from ..types import EgoKinematics
-from .datasets import INDEX
 
 FORMAT = "tpsdrive.sft_samples/2"  # /2: + current_residual_codes
-SEQUENCE, RESIDUAL, TRAJ, TRAJ_VALID = "sequence", "residual_codes", "trajectory", "trajectory_valid"
-CURRENT_RESIDUAL = "current_residual_codes"
 _ARRAYS = ("current_codes", "current_residual_codes", "future_codes", "command", "kinematics", "trajectory", "trajectory_valid", "reader_index")
 _STRINGS = ("tokens", "scene_texts", "kinematics_source")
 
@@ -228,8 +226,8 @@ class SFTDataset(torch.utils.data.Dataset):
 
     builder: the model's SequenceBuilder (its PromptConfig decides cameras and ego status).
     image_reader: the reader the samples came from; needed only when the prompt has cameras.
-    Item i -> {SEQUENCE: EncodedSequence, RESIDUAL: (L-1, N) long, CURRENT_RESIDUAL: (L-1, N) long, TRAJ: (8, 3),
-    TRAJ_VALID: (8,), INDEX: i}.
+    Item i -> {SEQUENCE: EncodedSequence, RESIDUAL_CODES: (L-1, N) long, CURRENT_RESIDUAL_CODES: (L-1, N) long, TRAJECTORY: (8, 3),
+    TRAJECTORY_VALID: (8,), INDEX: i}.
     """
 
     def __init__(self, samples: SFTSamples, builder, image_reader=None) -> None:
@@ -250,9 +248,9 @@ class SFTDataset(torch.utils.data.Dataset):
             seq = self.builder.build(None, current, int(s.command[i]), s.kinematics_of(i), s.scene_texts[i], future[0])
         # (L-1, N): empty (0, N) for a one-level (primary-phase) tokenizer
         levels, cells = future.shape[0] - 1, future[0].size
-        return {SEQUENCE: seq, RESIDUAL: torch.from_numpy(future[1:].reshape(levels, cells)),
-                CURRENT_RESIDUAL: torch.from_numpy(s.current_residual_codes[i].reshape(levels, cells)),
-                TRAJ: torch.from_numpy(s.trajectory[i]), TRAJ_VALID: torch.from_numpy(s.trajectory_valid[i]), INDEX: i}
+        return {SEQUENCE: seq, RESIDUAL_CODES: torch.from_numpy(future[1:].reshape(levels, cells)),
+                CURRENT_RESIDUAL_CODES: torch.from_numpy(s.current_residual_codes[i].reshape(levels, cells)),
+                TRAJECTORY: torch.from_numpy(s.trajectory[i]), TRAJECTORY_VALID: torch.from_numpy(s.trajectory_valid[i]), INDEX: i}
 
     def prefix(self, i: int):
         """The inference prompt of sample i (everything up to `<scene>`): what `TPSDrive.plan` decodes from."""
@@ -265,10 +263,10 @@ class SFTDataset(torch.utils.data.Dataset):
     def collate(self, items: list[dict]) -> dict:
         """prompt.py's batch (RESIDUAL_CODES, TRAJECTORY, TRAJECTORY_VALID, EGO_STATUS included) + INDEX (B,) long."""
         batch = self.builder.collate([it[SEQUENCE] for it in items],
-                                     residual_codes=torch.stack([it[RESIDUAL] for it in items]),
-                                     current_residual_codes=torch.stack([it[CURRENT_RESIDUAL] for it in items]),
-                                     trajectory=torch.stack([it[TRAJ] for it in items]),
-                                     trajectory_valid=torch.stack([it[TRAJ_VALID] for it in items]),
+                                     residual_codes=torch.stack([it[RESIDUAL_CODES] for it in items]),
+                                     current_residual_codes=torch.stack([it[CURRENT_RESIDUAL_CODES] for it in items]),
+                                     trajectory=torch.stack([it[TRAJECTORY] for it in items]),
+                                     trajectory_valid=torch.stack([it[TRAJECTORY_VALID] for it in items]),
                                      ego_status=torch.from_numpy(self.samples.kinematics[[it[INDEX] for it in items]]))
         batch[INDEX] = torch.tensor([it[INDEX] for it in items], dtype=torch.long)
         return batch

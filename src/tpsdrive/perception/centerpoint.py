@@ -41,22 +41,15 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..constants import DETECTION_CLASSES
 from ..data.bev import CHANNELS, BEVGridConfig, cell_to_xy, xy_to_cell
+from ..constants import DETECTION_CLASSES
+from ..keys import BOX_MASK, CLASS_INDEX, HEATMAP, INDICES, LOSS_BOX, LOSS_HEATMAP, OUT_LOSS, REGRESSION
 from ..pretrained import PreTrained
 from ..types import Boxes
 
 REGRESSION_CHANNELS = ("d_row", "d_col", "z", "log_l", "log_w", "log_h", "sin_yaw", "cos_yaw", "vx", "vy")
 
-# --- dict keys (outputs of `forward`, targets of `build_targets`, losses of `loss`) ---
-HEATMAP = "heatmap"  # outputs: (B, K, H', W') logits; targets: (B, K, H', W') Gaussian in [0, 1]
-REGRESSION = "regression"  # outputs: (B, R=10, H', W'); targets: (B, max_objects, R) at object cells
-INDICES = "indices"  # targets: (B, max_objects) int64, flat output-grid cell index row * W' + col
-MASK = "mask"  # targets: (B, max_objects) bool, True for real objects
-CLASS_INDEX = "class_index"  # targets: (B, max_objects) int64, head channel (index into config.classes)
-LOSS_HEATMAP = "loss_heatmap"
-LOSS_BOX = "loss_box"
-LOSS = "loss"
+# (the keys of forward's outputs, build_targets' targets and loss's losses are in tpsdrive.keys)
 
 _MIN_SIZE_M = 1e-3  # sizes are clamped to this before the log (degenerate boxes)
 _PROB_EPS = 1e-4  # focal loss clamps sigmoid to [eps, 1 - eps] (CenterPoint practice)
@@ -285,7 +278,7 @@ class CenterPointHead(PreTrained, nn.Module):
                 r = max(min_radius, floor(gaussian_radius(length, width in cells, gaussian_overlap))).
             REGRESSION: (B, M, R) float32 regression targets (`REGRESSION_CHANNELS`).
             INDICES: (B, M) int64 flat centre cell row * W' + col (0 in empty slots).
-            MASK: (B, M) bool.
+            BOX_MASK: (B, M) bool.
             CLASS_INDEX: (B, M) int64 head channel (0 in empty slots).
         Boxes whose centre cell is outside the grid, or whose class is not in ``config.classes``, are
         skipped; of the rest, the first ``max_objects`` per sample are kept. Two boxes of one class with
@@ -362,7 +355,7 @@ class CenterPointHead(PreTrained, nn.Module):
             heatmap.scatter_reduce_(0, flat[valid], value[valid], reduce="amax", include_self=True)
 
         return {
-            HEATMAP: heatmap.view(bsz, k, h, w), REGRESSION: regression, INDICES: indices, MASK: mask,
+            HEATMAP: heatmap.view(bsz, k, h, w), REGRESSION: regression, INDICES: indices, BOX_MASK: mask,
             CLASS_INDEX: class_index,
         }
 
@@ -374,7 +367,7 @@ class CenterPointHead(PreTrained, nn.Module):
         outputs: `forward`'s dict; targets: `build_targets`' dict. Returns scalars
             LOSS_HEATMAP = focal_loss(heatmap logits, target heatmap)      (per object)
             LOSS_BOX = sum_{objects, r} code_weights[r] |pred_r - target_r| / max(#objects, 1)
-            LOSS = hm_weight * LOSS_HEATMAP + box_weight * LOSS_BOX
+            OUT_LOSS = hm_weight * LOSS_HEATMAP + box_weight * LOSS_BOX
         """
         c = self.config
         loss_hm = focal_loss(outputs[HEATMAP], targets[HEATMAP])
@@ -382,10 +375,10 @@ class CenterPointHead(PreTrained, nn.Module):
         bsz, n_reg = reg.shape[:2]
         idx = targets[INDICES][:, None, :].expand(bsz, n_reg, -1)  # (B, R, M)
         pred = reg.flatten(2).gather(2, idx).transpose(1, 2)  # (B, M, R)
-        mask = targets[MASK].to(pred.dtype)[..., None]  # (B, M, 1)
+        mask = targets[BOX_MASK].to(pred.dtype)[..., None]  # (B, M, 1)
         err = (pred - targets[REGRESSION]).abs() * self.code_weights.to(pred.dtype) * mask  # (B, M, R)
         loss_box = err.sum() / mask.sum().clamp(min=1.0)
-        return {LOSS_HEATMAP: loss_hm, LOSS_BOX: loss_box, LOSS: c.hm_weight * loss_hm + c.box_weight * loss_box}
+        return {LOSS_HEATMAP: loss_hm, LOSS_BOX: loss_box, OUT_LOSS: c.hm_weight * loss_hm + c.box_weight * loss_box}
 
     # ----------------------------------------------------------------- decode
     @torch.no_grad()
@@ -440,6 +433,6 @@ class CenterPointHead(PreTrained, nn.Module):
 
 
 __all__ = [
-    "CLASS_INDEX", "CenterPointConfig", "CenterPointHead", "HEATMAP", "INDICES", "LOSS", "LOSS_BOX",
-    "LOSS_HEATMAP", "MASK", "REGRESSION", "REGRESSION_CHANNELS", "focal_loss", "gaussian_radius",
+    "CLASS_INDEX", "CenterPointConfig", "CenterPointHead", "HEATMAP", "INDICES", "OUT_LOSS", "LOSS_BOX",
+    "LOSS_HEATMAP", "BOX_MASK", "REGRESSION", "REGRESSION_CHANNELS", "focal_loss", "gaussian_radius",
 ]

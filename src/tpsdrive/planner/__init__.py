@@ -1,16 +1,8 @@
 """Conditional diffusion planner (paper Sec. 3.3, "Action Generation"): f_t -> trajectory (B, 8, 3)."""
 
-from .configuration import (
-    BETA_SCHEDULES,
-    PREDICTION_TYPES,
-    PRIORS,
-    TIMESTEP_SPACINGS,
-    PlannerConfig,
-)
+from .configuration import BETA_SCHEDULES, PREDICTION_TYPES, PRIORS, TIMESTEP_SPACINGS, PlannerConfig
 from .diffusion import (
     FEATURE_DIM,
-    OUT_LOSS,
-    OUT_PER_SAMPLE_LOSS,
     NUM_SEGMENTS,
     POSE_DIM,
     SCHEDULERS,
@@ -26,7 +18,7 @@ from .diffusion import (
 from .normalizer import TrajectoryNormalizer
 
 __all__ = [
-    "BETA_SCHEDULES", "FEATURE_DIM", "OUT_LOSS", "OUT_PER_SAMPLE_LOSS", "POSE_DIM", "PREDICTION_TYPES", "PRIORS",
+    "BETA_SCHEDULES", "FEATURE_DIM", "POSE_DIM", "PREDICTION_TYPES", "PRIORS",
     "NUM_SEGMENTS", "SCHEDULERS", "SEGMENT_ACTION", "SEGMENT_EGO", "SEGMENT_SCENE", "SEGMENT_WORLD", "TIMESTEP_SPACINGS", "DenoisingTransformer", "DiffusionPlanner", "PlannerConfig",
     "TrajectoryNormalizer", "features_to_poses", "poses_to_features",
 ]

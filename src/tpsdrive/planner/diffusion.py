@@ -42,14 +42,15 @@ planner only, as the paper trains it "independently of the backbone".
 
 from __future__ import annotations
 
-from pathlib import Path
-
-import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps
 from diffusers.utils.torch_utils import randn_tensor
+from pathlib import Path
+
+import torch
 from torch import nn
 
+from ..keys import OUT_LOSS, OUT_PER_SAMPLE_LOSS
 from ..pretrained import PreTrained
 from .configuration import PlannerConfig
 from .normalizer import TrajectoryNormalizer
@@ -63,8 +64,6 @@ FEATURE_DIM = 4  # (x, y, cos heading, sin heading) inside the model
 SCHEDULERS = ("ddim", "ddpm")
 
 # Keys of the dict `DiffusionPlanner.forward` returns (always both).
-OUT_LOSS = "loss"  # () mean_i w_i * per_sample_loss_i (w = 1 without weights)
-OUT_PER_SAMPLE_LOSS = "per_sample_loss"  # (B,) denoising MSE of each sample, unweighted
 
 
 def poses_to_features(poses: torch.Tensor) -> torch.Tensor:

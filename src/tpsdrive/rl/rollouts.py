@@ -33,7 +33,8 @@ from dataclasses import dataclass
 import torch
 
 from ..vlm.decoding import ConstrainedDecoder, DecodingConfig
-from ..vlm.prompt import ATTENTION_MASK, COMMAND, EGO_STATUS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
+from ..keys import ATTENTION_MASK, COMMAND, EGO_STATUS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
+from ..keys import PLANNER_EGO
 
 __all__ = ["Rollouts", "generate_rollouts", "repeat_prompts", "world_logprobs"]
 
@@ -58,7 +59,7 @@ class Rollouts:
 
     def planner_inputs(self) -> dict[str, torch.Tensor | None]:
         """The planner's ego / command inputs of every rollout row (None where it reads none)."""
-        return {"ego": self.ego, "command": self.command}
+        return {PLANNER_EGO: self.ego, COMMAND: self.command}
 
 
 def repeat_prompts(batch: dict, group_size: int) -> dict:
@@ -144,5 +145,5 @@ def generate_rollouts(model, decoder: ConstrainedDecoder, batch: dict, group_siz
     return Rollouts(group_size=group_size, sequences=out.sequences, attention_mask=out.attention_mask,
                     prompt_length=out.prompt_length, world_positions=world, world_codes=out.world_codes,
                     cond_positions=cond_pos, cond_mask=cond_mask, trajectories=traj,
-                    pixel_values=rep.get(PIXEL_VALUES), image_grid_thw=rep.get(IMAGE_GRID_THW), ego=inputs["ego"],
-                    command=inputs["command"])
+                    pixel_values=rep.get(PIXEL_VALUES), image_grid_thw=rep.get(IMAGE_GRID_THW), ego=inputs[PLANNER_EGO],
+                    command=inputs[COMMAND])

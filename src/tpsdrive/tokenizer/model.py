@@ -18,6 +18,21 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from ..keys import (
+    OUT_CODES,
+    OUT_COMMIT_LOSS,
+    OUT_COMMIT_LOSS_PER_LEVEL,
+    OUT_EMBEDDING,
+    OUT_LOSS,
+    OUT_PERPLEXITY,
+    OUT_QUANTIZED,
+    OUT_RECONSTRUCTION,
+    OUT_REC_LOSS,
+    OUT_RESTARTED,
+    OUT_USAGE,
+    OUT_VQ_LOSS,
+    OUT_VQ_LOSS_PER_LEVEL,
+)
 from ..pretrained import PreTrained
 from .configuration import TokenizerConfig
 from .losses import reconstruction_loss
@@ -27,19 +42,6 @@ PHASES = ("primary", "residual")
 LEGACY_FORMAT = "tpsdrive.tokenizer/1"  # its own format before pretrained.py's
 
 # Keys of the dict `AgentCentricTokenizer.forward` returns (l = levels used).
-OUT_RECONSTRUCTION = "reconstruction"  # (B, C, H, W)
-OUT_CODES = "codes"  # (B, l, H', W') int64
-OUT_QUANTIZED = "quantized"  # (B, D', H', W') sum of the l levels, as the decoder saw it
-OUT_EMBEDDING = "embedding"  # (B, D', H', W') encoder output e
-OUT_LOSS = "loss"  # () rec_weight * rec + vq + beta * commit
-OUT_REC_LOSS = "rec_loss"  # () MSE
-OUT_VQ_LOSS = "vq_loss"  # () sum over levels (0 in "ema" mode)
-OUT_COMMIT_LOSS = "commit_loss"  # () sum over levels, unweighted
-OUT_VQ_LOSS_PER_LEVEL = "vq_loss_per_level"  # (l,)
-OUT_COMMIT_LOSS_PER_LEVEL = "commit_loss_per_level"  # (l,)
-OUT_PERPLEXITY = "perplexity"  # (l,)
-OUT_USAGE = "usage"  # (l,) fraction of codes used in the batch
-OUT_RESTARTED = "restarted"  # (l,) codes restarted by this call
 
 
 def _block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:

@@ -16,9 +16,10 @@ from pathlib import Path
 
 import torch
 
-from ..data.datasets import BEV, BEVFrames
+from ..data.datasets import BEVFrames
 from ..perception.centerpoint import CenterPointHead
 from ..tokenizer.model import AgentCentricTokenizer
+from ..keys import BEV
 from .stage0_detector import train_detector
 
 __all__ = ["DecodedFrames", "decode_all", "finetune_head", "stack_bev"]

@@ -31,17 +31,30 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..fileio import FileFormatError, read_json, read_safetensors, write_safetensors
-from ..planner import OUT_LOSS
-from ..pretrained import state_sha256
 from ..vlm.decoding import DecodingConfig
-from ..vlm.prompt import ATTENTION_MASK, COND_MASK, COND_POSITIONS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
+from ..fileio import FileFormatError, read_json, read_safetensors, write_safetensors
+from ..keys import (
+    ATTENTION_MASK,
+    COMMAND,
+    COND,
+    COND_CACHE_MASK,
+    COND_MASK,
+    COND_POSITIONS,
+    IMAGE_GRID_THW,
+    INPUT_IDS,
+    OUT_LOSS,
+    PIXEL_VALUES,
+    PLANNER_EGO,
+    PLANNER_SEGMENTS,
+    TRAJECTORY,
+    VALID,
+)
+from ..pretrained import state_sha256
 from .configuration import PlannerFitConfig
 from .loop import LAST, train
 
 CACHE_NAME = "conditions.safetensors"
 # Keys of a cached batch
-COND, MASK, SEGMENTS, TRAJ, VALID, EGO, COMMAND = "cond", "mask", "segments", "trajectory", "valid", "ego", "command"
 
 
 def condition_subset(n: int, max_conditions: int) -> list[int]:
@@ -54,7 +67,7 @@ def condition_subset(n: int, max_conditions: int) -> list[int]:
 
 @torch.no_grad()
 def condition_cache(model, dataset, cfg: PlannerFitConfig, progress: bool = True) -> dict[str, torch.Tensor]:
-    """f_t of every sample of an SFTDataset under `cfg.condition` -> {COND (M, S, D) float32, MASK (M, S) bool}.
+    """f_t of every sample of an SFTDataset under `cfg.condition` -> {COND (M, S, D) float32, COND_CACHE_MASK (M, S) bool}.
 
     Each row is packed (its real states first: world, scene, action) and padded at the end to the
     longest condition of the split (S = N + max S_b + A), the layout of the SFT batches.
@@ -88,7 +101,7 @@ def condition_cache(model, dataset, cfg: PlannerFitConfig, progress: bool = True
     mask = torch.zeros(n, width, dtype=torch.bool)
     for i, (c, _) in enumerate(rows):
         cond[i, :len(c)], mask[i, :len(c)] = c, True
-    return {COND: cond, MASK: mask}
+    return {COND: cond, COND_CACHE_MASK: mask}
 
 
 class ConditionDataset(torch.utils.data.Dataset):
@@ -107,12 +120,12 @@ class ConditionDataset(torch.utils.data.Dataset):
         return len(self.traj)
 
     def __getitem__(self, i: int) -> dict:
-        return {COND: self.cache[COND][i], MASK: self.cache[MASK][i], SEGMENTS: self.segments[i], TRAJ: self.traj[i],
-                VALID: self.valid[i], EGO: self.ego[i], COMMAND: self.command[i]}
+        return {COND: self.cache[COND][i], COND_CACHE_MASK: self.cache[COND_CACHE_MASK][i], PLANNER_SEGMENTS: self.segments[i], TRAJECTORY: self.traj[i],
+                VALID: self.valid[i], PLANNER_EGO: self.ego[i], COMMAND: self.command[i]}
 
 
 class PlannerOnConditions(nn.Module):
-    """The loop's module: forward(batch of ConditionDataset) -> {"loss"} of the planner alone."""
+    """The loop's module: forward(batch of ConditionDataset) -> {OUT_LOSS} of the planner alone."""
 
     def __init__(self, planner, noise_samples: int = 1) -> None:
         super().__init__()
@@ -120,10 +133,10 @@ class PlannerOnConditions(nn.Module):
 
     def forward(self, batch: dict) -> dict:
         pc = self.planner.config
-        out = self.planner(batch[COND], batch[MASK], batch[TRAJ], valid=batch[VALID], ego=batch[EGO] if pc.ego_dim else None,
-                           command=batch[COMMAND] if pc.num_commands else None, segments=batch[SEGMENTS],
+        out = self.planner(batch[COND], batch[COND_CACHE_MASK], batch[TRAJECTORY], valid=batch[VALID], ego=batch[PLANNER_EGO] if pc.ego_dim else None,
+                           command=batch[COMMAND] if pc.num_commands else None, segments=batch[PLANNER_SEGMENTS],
                            noise_samples=self.noise_samples)
-        return {"loss": out[OUT_LOSS]}
+        return {OUT_LOSS: out[OUT_LOSS]}
 
 
 def fit_planner(model, dataset, cfg: PlannerFitConfig, out: str | Path, progress: bool = True,
@@ -155,18 +168,18 @@ def fit_planner(model, dataset, cfg: PlannerFitConfig, out: str | Path, progress
                 meta = read_json(out / "conditions.json", dict) if (out / "conditions.json").is_file() else {}
             except FileFormatError:
                 loaded, meta = {}, {}
-            if meta.get("key") == key and COND in loaded and MASK in loaded:
-                cache = {COND: loaded[COND], MASK: loaded[MASK].bool()}
+            if meta.get("key") == key and COND in loaded and COND_CACHE_MASK in loaded:
+                cache = {COND: loaded[COND], COND_CACHE_MASK: loaded[COND_CACHE_MASK].bool()}
         if cache is None:
             cache = condition_cache(model, dataset, cfg, progress=progress and state.is_main_process)
             if state.is_main_process:
                 tmp = path.with_suffix(".tmp")
-                write_safetensors({COND: cache[COND].contiguous(), MASK: cache[MASK].to(torch.uint8)}, str(tmp))
+                write_safetensors({COND: cache[COND].contiguous(), COND_CACHE_MASK: cache[COND_CACHE_MASK].to(torch.uint8)}, str(tmp))
                 tmp.replace(path)
                 (out / "conditions.json").write_text(json.dumps({"key": key}))
     planner = model.planner
     planner.requires_grad_(True)
-    segments = model.condition_segments(cache[MASK])  # (M, S)
+    segments = model.condition_segments(cache[COND_CACHE_MASK])  # (M, S)
     run_config = {"stage": "planner_fit", "fit": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
                   "planner": planner.config.to_dict(), "samples": len(dataset), "vlm_sha256": json.loads(key)["vlm_sha256"]}
     last = out / LAST

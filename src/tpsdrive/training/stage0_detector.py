@@ -12,9 +12,10 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..config import TPSDriveConfig, to_dict
-from ..data.datasets import BEV, BOXES, BEVFrames, collate_bev
+from ..data.datasets import BEVFrames, collate_bev
 from ..perception.centerpoint import CenterPointHead
+from ..config import TPSDriveConfig, to_dict
+from ..keys import BEV, BOXES
 from .loop import dataset_record, train
 
 DETECTOR_DIR = "detector"

@@ -48,20 +48,18 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..config import ConfigError, TPSDriveConfig, to_dict
-from ..data.datasets import INDEX
 from ..data.sft_dataset import SFTSamples
-from ..fileio import read_json
-from ..planner import OUT_LOSS as PLANNER_LOSS
-from ..pretrained import state_sha256
 from ..rl.objective import clipped_ratio_loss, group_advantages, k3_kl, reward_weights
 from ..rl.reference import SnapshotReference
-from ..rl.scene_rewards import SceneRewards, full_reward
 from ..rl.rollouts import generate_rollouts, world_logprobs
+from ..rl.scene_rewards import SceneRewards, full_reward
 from ..vlm.decoding import DecodingConfig
 from ..vlm.inference import RECORDED_DIRS, default_detector_dir, recorded_dir, relative_dirs
 from ..vlm.model import TPSDriveModel
-from ..vlm.prompt import TRAJECTORY, TRAJECTORY_VALID
+from ..config import ConfigError, TPSDriveConfig, to_dict
+from ..fileio import read_json
+from ..keys import INDEX, OUT_LOSS, TRAJECTORY, TRAJECTORY_VALID
+from ..pretrained import state_sha256
 from .loop import dataset_record, train
 from .scalars import ScalarLog
 from .stage2_sft import MODEL_DIR, RUN_CONFIG, freeze_unfed_parts, sft_samples
@@ -178,8 +176,8 @@ class GRPOModule(nn.Module):
         cond, cond_mask = self.model.planner_condition(hidden, ro.cond_positions, ro.cond_mask)
         planner = self.model.planner
         inputs = dict(ro.planner_inputs(), segments=self.model.condition_segments(cond_mask))
-        l_rl = planner(cond, cond_mask, ro.trajectories, weights=rd["weights"].reshape(-1), **inputs)[PLANNER_LOSS]
-        l_bc = planner(cond, cond_mask, rd["gt"], valid=rd["valid"], **inputs)[PLANNER_LOSS]
+        l_rl = planner(cond, cond_mask, ro.trajectories, weights=rd["weights"].reshape(-1), **inputs)[OUT_LOSS]
+        l_bc = planner(cond, cond_mask, rd["gt"], valid=rd["valid"], **inputs)[OUT_LOSS]
         loss = s3.world_weight * (l_clip + s3.kl_weight * kl) + s3.plan_weight * (l_rl + s3.bc_weight * l_bc)
         out = {"loss": loss, "l_clip": l_clip, "kl": kl, "l_plan_rl": l_rl, "l_bc": l_bc,
                "clip_fraction": stats["clip_fraction"], "ratio_mean": stats["ratio_mean"],

@@ -47,15 +47,15 @@ import torch
 
 from ..data.scene.template import SceneStruct
 from ..eval.agent import Agent
+from ..perception.centerpoint import CenterPointHead
+from ..tokenizer.model import AgentCentricTokenizer
 from ..fileio import read_json, unfinished_hint
 from ..frames import Pose
-from ..perception.centerpoint import CenterPointHead
+from ..keys import ATTENTION_MASK, EGO_STATUS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
 from ..pretrained import state_sha256
-from ..tokenizer.model import AgentCentricTokenizer
 from ..types import Boxes, Sample, Targets
 from .decoding import DecodingConfig
 from .model import META_NAME, TPSDriveModel
-from .prompt import ATTENTION_MASK, EGO_STATUS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
 
 RUN_CONFIG = "run_config.json"  # = training.stage2_sft.RUN_CONFIG (not imported: keeps inference free of training)
 MODEL_DIR = "model"

@@ -79,25 +79,25 @@ from torch import nn
 
 from ..constants import COMMANDS
 from ..fileio import read_safetensors, write_safetensors
-from ..planner import OUT_LOSS as PLANNER_LOSS
-from ..planner import SEGMENT_ACTION, SEGMENT_SCENE, SEGMENT_WORLD, DiffusionPlanner, PlannerConfig
-from ..pretrained import PreTrained
-from .backbone import Backbone, _effective_weight, build_backbone
-from .configuration import VLMConfig
-from .persistence_prior import PersistencePrior, ShiftedPersistencePrior, current_codes
-from .prompt import (
+from ..keys import (
     ATTENTION_MASK,
     COMMAND,
     COND_MASK,
     COND_POSITIONS,
     CURRENT_RESIDUAL_CODES,
     EGO_STATUS,
-    IGNORE_INDEX,
     IMAGE_GRID_THW,
     INPUT_IDS,
     LABELS,
     MARKER_MASK,
     MARKER_POSITIONS,
+    OUT_LOSS,
+    OUT_L_MARKERS,
+    OUT_L_PLAN,
+    OUT_L_SCENE,
+    OUT_L_WORLD,
+    OUT_L_WORLD_PRIMARY,
+    OUT_L_WORLD_RESIDUAL,
     PIXEL_VALUES,
     RESIDUAL_CODES,
     SCENE_MASK,
@@ -105,9 +105,14 @@ from .prompt import (
     TRAJECTORY,
     TRAJECTORY_VALID,
     WORLD_POSITIONS,
-    PromptConfig,
-    SequenceBuilder,
 )
+from ..keys import PLANNER_EGO, PLANNER_SEGMENTS
+from ..planner import SEGMENT_ACTION, SEGMENT_SCENE, SEGMENT_WORLD, DiffusionPlanner, PlannerConfig
+from ..pretrained import PreTrained
+from .backbone import Backbone, _effective_weight, build_backbone
+from .configuration import VLMConfig
+from .persistence_prior import PersistencePrior, ShiftedPersistencePrior, current_codes
+from .prompt import IGNORE_INDEX, PromptConfig, SequenceBuilder
 
 PRIMARY_LOGITS = ("spatial", "full")
 EGO_DIM = 5  # vx, vy, ax, ay, yaw rate (EgoKinematics.vector)
@@ -116,18 +121,9 @@ META_NAME = "world_model.json"
 HEADS_NAME = "residual_heads.safetensors"
 PRIOR_NAME = "persistence_prior.safetensors"
 
-# Keys of the dict `TPSDriveModel.forward` returns (always all of them, () tensors).
-OUT_LOSS = "loss"
-OUT_L_SCENE = "l_scene"
-OUT_L_WORLD = "l_world"
-OUT_L_WORLD_PRIMARY = "l_world_primary"
-OUT_L_WORLD_RESIDUAL = "l_world_residual"
-OUT_L_PLAN = "l_plan"
-OUT_L_MARKERS = "l_markers"
+# (the keys of the dict `TPSDriveModel.forward` returns are in tpsdrive.keys: OUT_LOSS, OUT_L_*)
 
-__all__ = ["OUT_LOSS", "OUT_L_MARKERS", "OUT_L_PLAN", "OUT_L_SCENE", "OUT_L_WORLD",
-           "OUT_L_WORLD_PRIMARY", "OUT_L_WORLD_RESIDUAL", "PRIMARY_LOGITS", "ResidualHeads", "TPSDriveModel",
-           "WorldModelConfig"]
+__all__ = ["PRIMARY_LOGITS", "ResidualHeads", "TPSDriveModel", "WorldModelConfig"]
 
 
 @dataclass(frozen=True)
@@ -372,7 +368,7 @@ class TPSDriveModel(PreTrained, nn.Module):
         """The action span's token ids: `<action>` and the action prompt (teacher-forced, A of them)."""
         action = [self.builder.action]
         if self.config.prompt.action_prompt:
-            action += list(self.builder.tokenizer(self.config.prompt.action_prompt, add_special_tokens=False)["input_ids"])
+            action += list(self.builder.tokenizer(self.config.prompt.action_prompt, add_special_tokens=False)[INPUT_IDS])
         return action
 
     def decoder(self):
@@ -403,9 +399,9 @@ class TPSDriveModel(PreTrained, nn.Module):
         {"ego": EGO_STATUS (B, 5) or None, "command": COMMAND (B,) or None, "segments": (B, S) or None},
         each present exactly when the planner reads it (planner.ego_dim, num_commands, grid)."""
         pc = self.config.planner
-        out: dict[str, torch.Tensor | None] = {"ego": None, "command": None,
-                                               "segments": self.condition_segments(cond_mask)}
-        for name, key, needed in (("ego", EGO_STATUS, pc.ego_dim), ("command", COMMAND, pc.num_commands)):
+        out: dict[str, torch.Tensor | None] = {PLANNER_EGO: None, COMMAND: None,
+                                               PLANNER_SEGMENTS: self.condition_segments(cond_mask)}
+        for name, key, needed in ((PLANNER_EGO, EGO_STATUS, pc.ego_dim), (COMMAND, COMMAND, pc.num_commands)):
             if needed:
                 if batch.get(key) is None:
                     raise KeyError(f"batch[{key!r}] is required: the planner reads it (planner.{name} input)")
@@ -589,7 +585,7 @@ class TPSDriveModel(PreTrained, nn.Module):
             cond, cond_mask = self.planner_condition(hidden, batch[COND_POSITIONS], batch[COND_MASK])
             l_plan = self.planner(cond, cond_mask, batch[TRAJECTORY], noise=noise, timesteps=timesteps,
                                   generator=generator, valid=batch.get(TRAJECTORY_VALID),
-                                  **self.planner_inputs(batch, cond_mask))[PLANNER_LOSS]
+                                  **self.planner_inputs(batch, cond_mask))[OUT_LOSS]
 
         loss = (cfg.lambda_scene * l_scene + cfg.lambda_world * l_world + cfg.lambda_plan * l_plan
                 + cfg.lambda_markers * l_markers)

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..keys import ATTENTION_MASK, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
 from .tiny_tokenizer import IMAGE_PAD, VIDEO_PAD, VISION_END, VISION_START
 
 IMAGE_PLACEHOLDER = VISION_START + IMAGE_PAD + VISION_END  # one image, before expansion
@@ -71,7 +72,7 @@ class VLMProcessor:
     def preprocess_images(self, images: Sequence) -> dict[str, torch.Tensor]:
         """PIL images or (H, W, 3) uint8 arrays -> pixel_values (P, C*tp*p*p), image_grid_thw (N, 3)."""
         out = self.image_processor(images=list(images), return_tensors="pt")
-        return {"pixel_values": out["pixel_values"], "image_grid_thw": out["image_grid_thw"].long()}
+        return {PIXEL_VALUES: out[PIXEL_VALUES], IMAGE_GRID_THW: out[IMAGE_GRID_THW].long()}
 
     def num_image_tokens(self, image_grid_thw: torch.Tensor | np.ndarray) -> list[int]:
         """LM tokens per image: t*h*w // merge_size^2, for each row (t, h, w) of image_grid_thw (N, 3)."""
@@ -113,19 +114,19 @@ class VLMProcessor:
             out = self.hf_processor(text=texts, images=images or None, padding=padding, padding_side=padding_side,
                                     return_tensors="pt")
             out = dict(out)
-            out.setdefault("mm_token_type_ids", self.mm_token_type_ids(out["input_ids"]))
+            out.setdefault("mm_token_type_ids", self.mm_token_type_ids(out[INPUT_IDS]))
             return out
         batch: dict[str, torch.Tensor] = {}
         counts: list[int] = []
         if images:
             batch.update(self.preprocess_images(images))
-            counts = self.num_image_tokens(batch["image_grid_thw"])
+            counts = self.num_image_tokens(batch[IMAGE_GRID_THW])
         texts = self.expand_image_placeholders(texts, counts)
         enc = self.tokenizer(texts, padding=padding, padding_side=padding_side, return_tensors="pt",
                              add_special_tokens=False)
-        batch["input_ids"] = enc["input_ids"]
-        batch["attention_mask"] = enc["attention_mask"]
-        batch["mm_token_type_ids"] = self.mm_token_type_ids(enc["input_ids"])
+        batch[INPUT_IDS] = enc[INPUT_IDS]
+        batch[ATTENTION_MASK] = enc[ATTENTION_MASK]
+        batch["mm_token_type_ids"] = self.mm_token_type_ids(enc[INPUT_IDS])
         return batch
 
     def save_pretrained(self, directory: str | Path) -> None:

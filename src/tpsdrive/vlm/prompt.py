@@ -89,42 +89,40 @@ import numpy as np
 import torch
 from PIL import Image
 
-from ..constants import CAMERA_CHANNELS, COMMANDS
 from ..data.scene.template import STRUCT_VALUES, SceneStruct, SceneTemplate
+from ..constants import CAMERA_CHANNELS, COMMANDS
+from ..keys import (
+    ACTION_MASK,
+    ACTION_POSITIONS,
+    ATTENTION_MASK,
+    COMMAND,
+    COND_MASK,
+    COND_POSITIONS,
+    CURRENT_RESIDUAL_CODES,
+    EGO_STATUS,
+    IMAGE_GRID_THW,
+    INPUT_IDS,
+    LABELS,
+    MARKER_MASK,
+    MARKER_POSITIONS,
+    PIXEL_VALUES,
+    PREFIX_LEN,
+    RESIDUAL_CODES,
+    SCENE_MASK,
+    SCENE_POSITIONS,
+    TRAJECTORY,
+    TRAJECTORY_VALID,
+    WORLD_POSITIONS,
+)
 from ..types import CameraImage, EgoKinematics, Sample
 from .positions import BEV_POSITIONS
 from .tiny_tokenizer import IM_END, IM_START
-from .vocab import (
-    ACTION,
-    BEV_CLOSE,
-    BEV_OPEN,
-    SCENE_CLOSE,
-    SCENE_OPEN,
-    WORLD_CLOSE,
-    WORLD_OPEN,
-    SpatialVocab,
-)
+from .vocab import ACTION, BEV_CLOSE, BEV_OPEN, SCENE_CLOSE, SCENE_OPEN, WORLD_CLOSE, WORLD_OPEN, SpatialVocab
 
 IGNORE_INDEX = -100
 PAD_POSITION = 0  # index value under a False mask
 
-# Batch keys.
-INPUT_IDS = "input_ids"
-ATTENTION_MASK = "attention_mask"
-LABELS = "labels"
-PIXEL_VALUES = "pixel_values"
-IMAGE_GRID_THW = "image_grid_thw"
-PREFIX_LEN = "prefix_len"
-SCENE_POSITIONS, SCENE_MASK = "scene_positions", "scene_mask"
-WORLD_POSITIONS = "world_positions"
-ACTION_POSITIONS, ACTION_MASK = "action_positions", "action_mask"
-MARKER_POSITIONS, MARKER_MASK = "marker_positions", "marker_mask"
-COND_POSITIONS, COND_MASK = "cond_positions", "cond_mask"
-RESIDUAL_CODES = "residual_codes"
-CURRENT_RESIDUAL_CODES = "current_residual_codes"
-TRAJECTORY, TRAJECTORY_VALID = "trajectory", "trajectory_valid"
-EGO_STATUS = "ego_status"
-COMMAND = "command"
+# (the batch keys are in tpsdrive.keys)
 
 DEFAULT_TASK_PROMPT = ("You are the planner of an autonomous vehicle. First describe the scene, then forecast the "
                        "world, then plan the action.")
@@ -316,7 +314,7 @@ class SequenceBuilder:
     def _text(self, text: str) -> list[int]:
         ids = self._text_cache.get(text)
         if ids is None:
-            ids = list(self.tokenizer(text, add_special_tokens=False)["input_ids"])
+            ids = list(self.tokenizer(text, add_special_tokens=False)[INPUT_IDS])
             self._text_cache[text] = ids
         return ids
 

@@ -31,6 +31,7 @@ from PIL import Image
 
 from ...constants import CAMERA_CHANNELS
 from ...types import Sample
+from ..keys import INPUT_IDS
 from .rules import RuleConfig
 from .template import FIELD_SEP, KEY_SEP, SceneParseError, SceneStruct, SceneTemplate
 
@@ -193,7 +194,7 @@ class TransformersBackend:
         if device is not None and hasattr(inputs, "to"):
             inputs = inputs.to(device)
         out = self.model.generate(**inputs, max_new_tokens=self.max_new_tokens, do_sample=False)
-        prompt_len = inputs["input_ids"].shape[1]
+        prompt_len = inputs[INPUT_IDS].shape[1]
         return self.processor.batch_decode(out[:, prompt_len:], skip_special_tokens=True)[0]
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import torch
 
+from ...keys import IMAGE_GRID_THW, PIXEL_VALUES
 from .fast_paths import FastLinearAttention
 
 class RecomputeStepper:
@@ -20,7 +21,7 @@ class RecomputeStepper:
         self.mask = torch.cat([mask, mask.new_ones(b, gen_max)], 1)
         self.positions = positions
         self.mm = None if mm_token_type_ids is None else torch.cat([mm_token_type_ids, mm_token_type_ids.new_zeros(b, gen_max)], 1)
-        self.vision = {"pixel_values": pixel_values, "image_grid_thw": image_grid_thw}
+        self.vision = {PIXEL_VALUES: pixel_values, IMAGE_GRID_THW: image_grid_thw}
 
     def prefill(self) -> torch.Tensor:
         return self._run(self.t)
