@@ -5,11 +5,11 @@ import os
 
 import pytest
 from PIL import Image
+from tiny_tpsdrive import TINY_WORLD, sets
 
 from tpsdrive.cli import main
 
-TINY = ["--set", "world.scenario.duration_s=5", "--set", "world.capture.cameras.image_width=64",
-        "--set", "world.capture.cameras.image_height=36", "--set", "world.capture.lidar.num_azimuth=64"]
+TINY = sets(TINY_WORLD)  # configs/tiny.yaml's world: 5 s scenes, 64 x 36 cameras
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from pdm_scenes import cruise, make_scene
-from tiny_tpsdrive import MODEL, TINY, build_tiny_run, sets
+from tiny_tpsdrive import TINY, build_tiny_run, sets
 from tpsdrive.cli import main
 from tpsdrive.config import load_config
 from tpsdrive.eval.planning import PlanningInputs
@@ -55,7 +55,7 @@ def damage(path: Path, how: str) -> None:
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory) -> Path:
     """A tiny random run: stage0/detector, stage1/tokenizer, stage2/{model, run_config.json}."""
-    return build_tiny_run(load_config(None, TINY + MODEL), tmp_path_factory.mktemp("bad_files_run"))
+    return build_tiny_run(load_config(None, TINY), tmp_path_factory.mktemp("bad_files_run"))
 
 
 @pytest.fixture(scope="module")

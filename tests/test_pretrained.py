@@ -7,7 +7,7 @@ import json
 import pytest
 import torch
 
-from tiny_tpsdrive import MODEL, TINY, build_tiny_run
+from tiny_tpsdrive import TINY, build_tiny_run
 from tpsdrive.config import load_config
 from tpsdrive.perception.centerpoint import CenterPointHead
 from tpsdrive.planner import DiffusionPlanner, PlannerConfig
@@ -15,7 +15,7 @@ from tpsdrive.pretrained import PRETRAINED_FORMAT
 from tpsdrive.tokenizer.model import AgentCentricTokenizer
 from tpsdrive.vlm.model import TPSDriveModel
 
-CFG = load_config(None, TINY + MODEL)
+CFG = load_config(None, TINY)
 
 
 def _same(a: torch.nn.Module, b: torch.nn.Module) -> bool:

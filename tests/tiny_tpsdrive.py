@@ -1,6 +1,6 @@
 """A tiny random TPS-Drive run in the layout `tpsdrive train sft` writes (no training), for inference / eval tests.
 
-    cfg = load_config(None, TINY + MODEL)
+    cfg = tiny_config()                 # configs/tiny.yaml
     build_tiny_run(cfg, root)   # root/stage0/detector, root/stage1/tokenizer, root/stage2/{model, run_config.json}
 
 Tiny parts: a 32 x 32 BEV (3.2 m cells) -> 4 x 4 tokens, 3 levels of 16 codes; a tiny CenterPoint
@@ -12,26 +12,43 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-TINY = ["bev.grid.resolution_m=3.2", "detector.hidden_channels=8", "detector.num_blocks=2",
-        "tokenizer.downsample=8", "tokenizer.hidden_channels=8", "tokenizer.latent_dim=8",
-        "tokenizer.codebook_size=16", "tokenizer.residual_codebook_size=16", "tokenizer.num_levels=3"]
-# (the world model's code sizes follow the tokenizer's: 16 codes, 4 x 4 cells, L - 1 = 2)
-MODEL = ["stage2.model.prompt.cameras=[]",
-         "stage2.model.vlm.tiny={hidden_size: 64, num_layers: 2, intermediate_size: 128, num_heads: 2, num_kv_heads: 1, "
-         "head_dim: 32, full_attention_interval: 2, linear_num_key_heads: 2, linear_num_value_heads: 2, "
-         "linear_head_dim: 16, vision_depth: 2, vision_hidden_size: 32, vision_num_heads: 2, "
-         "vision_intermediate_size: 64}",
-         "stage2.model.vlm.lora={r: 4, alpha: 8.0, dropout: 0.0}",
-         "stage2.model.planner={cond_dim: 64, d_model: 32, n_layers: 1, n_heads: 2, ffn_mult: 2, dropout: 0.0, "
-         "num_train_timesteps: 20, num_inference_steps: 4}"]
+import yaml
+
+TINY_PRESET = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
+_WHOLE = ("tiny", "lora", "planner")  # sections set as one value (as a --set of a dict replaces them)
 
 
-# The Stage-2 / 3 tests' setup: a tiny tokenizer on a 32 x 32 BEV trained on synthetic_val (4 scenes, 156
-# keyframes with a keyframe 0.5 s later), and 2-step budgets.
+def tiny_overrides(sections: tuple[str, ...] | None = None) -> list[str]:
+    """configs/tiny.yaml as `--set` overrides (to lay it over another preset): every top-level section but
+    `world` (the session world is generated once, conftest.py), or only `sections`."""
+    def flat(d: dict, prefix: str):
+        for k, v in d.items():
+            if isinstance(v, dict) and k not in _WHOLE:
+                yield from flat(v, f"{prefix}{k}.")
+            else:
+                text = yaml.safe_dump(v, default_flow_style=True, width=10**6).strip()
+                yield f"{prefix}{k}={text.removesuffix('...').strip()}"
+
+    preset = yaml.safe_load(TINY_PRESET.read_text())
+    keep = [k for k in preset if (k != "world" if sections is None else k in sections)]
+    return list(flat({k: preset[k] for k in keep}, ""))
+
+
+def tiny_config(overrides: list[str] | tuple[str, ...] = ()):
+    """The tiny preset (world included) with `overrides`."""
+    from tpsdrive.config import load_config
+
+    return load_config(str(TINY_PRESET), list(overrides))
+
+
+TINY = tiny_overrides()  # the tiny BEV, detector, tokenizer, backbone and planner (the world model's sizes follow)
+TINY_WORLD = tiny_overrides(("world",))  # 5 s scenes, small cameras and lidar
+TINY_VLM = tiny_config().stage2.model.vlm.tiny  # the tiny Qwen3.5-VL's sizes (TinyVLMConfig)
+
+# The Stage-2 / 3 tests' setup: the tiny tokenizer trained on synthetic_val (4 scenes, 156 keyframes with a
+# keyframe 0.5 s later), and 2-step budgets.
 SFT_SPLIT = "synthetic_val"
-SFT_TINY = ["bev.grid.resolution_m=3.2", "tokenizer.downsample=8", "tokenizer.hidden_channels=8",
-            "tokenizer.latent_dim=8", "tokenizer.codebook_size=16", "tokenizer.residual_codebook_size=16",
-            "tokenizer.num_levels=3", f"data.train_split={SFT_SPLIT}"]
+SFT_TINY = TINY + [f"data.train_split={SFT_SPLIT}"]
 SFT_STEPS = ["stage2.steps=2", "stage2.batch_size=2", "stage2.lr=0.001", "stage2.mixed_precision=fp32"]
 
 

@@ -2,25 +2,23 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
 import numpy as np
 import pytest
+from tiny_tpsdrive import tiny_config
 
-from tpsdrive.data.world.capture import CaptureConfig
-from tpsdrive.data.world.generate import WorldConfig, generate
-from tpsdrive.data.world.scenario import ScenarioConfig
-from tpsdrive.data.world.sensors import CameraRigConfig, LidarConfig
+from tpsdrive.data.world.generate import generate
 from tpsdrive.data.world.writer import VERSION
 
 
-# One short scene with small sensors: a couple of seconds per generation.
-TINY = WorldConfig(
-    scenario=ScenarioConfig(duration_s=5.0),
-    capture=CaptureConfig(cameras=CameraRigConfig(image_width=64, image_height=36), lidar=LidarConfig(num_beams=8, num_azimuth=64),
-                          ground_resolution_m=0.25),
-)
+# One short scene with small sensors (configs/tiny.yaml's world, 8 lidar beams, a coarser ground raster): a
+# couple of seconds per generation.
+_world = tiny_config().world
+TINY = dataclasses.replace(_world, capture=dataclasses.replace(
+    _world.capture, lidar=dataclasses.replace(_world.capture.lidar, num_beams=8), ground_resolution_m=0.25))
 
 
 def _files(root: str) -> dict[str, str]:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tiny_tpsdrive import MODEL, TINY, build_tiny_run
+from tiny_tpsdrive import TINY, build_tiny_run
 from tpsdrive.cli import main
 from tpsdrive.config import load_config
 from tpsdrive.eval.score import ROW_KEYS
@@ -30,7 +30,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: tiny mo
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory) -> Path:
-    return build_tiny_run(load_config(None, TINY + MODEL), tmp_path_factory.mktemp("tpsdrive_run"))
+    return build_tiny_run(load_config(None, TINY), tmp_path_factory.mktemp("tpsdrive_run"))
 
 
 def _eval(run_dir: Path, dataroot: str, out: Path, *extra: str) -> int:

@@ -95,7 +95,7 @@ def test_scene_terms_parse_and_name_a_bad_item():
 @pytest.mark.slow
 def test_ablation_end_to_end_on_a_tiny_setup(tmp_path):
     """Two seeds of the four rows on a 5-scene world with tiny models: results.json has the documented form."""
-    from tiny_tpsdrive import MODEL, SFT_TINY as TINY
+    from tiny_tpsdrive import SFT_TINY as TINY
 
     from tpsdrive.cli import main
 
@@ -104,7 +104,7 @@ def test_ablation_end_to_end_on_a_tiny_setup(tmp_path):
              "stage2.steps=2", "stage2.warmup_steps=0", "stage2.batch_size=2", "stage3.steps=2",
              "stage3.save_every=2", "stage3.batch_size=2",
              "stage3.group_size=2", "stage3.max_scene_tokens=120", "data.n_scenes=5"]
-    sets = [a for o in TINY + MODEL + steps for a in ("--set", o)]
+    sets = [a for o in TINY + steps for a in ("--set", o)]
     assert main(["experiment", "ablation", "--config", "configs/demo.yaml", "--out", str(tmp_path),
                  "--seeds", "0", "1", "--scene-terms", "collision=1", "drivable=1", *sets]) == 0
     res = json.loads((tmp_path / "results.json").read_text())

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from tiny_tpsdrive import MODEL, TINY
+from tiny_tpsdrive import TINY
 from tpsdrive.config import load_config
 from tpsdrive.training.pipeline import HEAD_DIR, Pipeline
 
@@ -34,7 +34,7 @@ def test_train_all_writes_every_stage_and_a_second_call_reuses_them(world, tmp_p
     from tpsdrive.cli import main
 
     out = tmp_path / "run"
-    sets = [a for o in TINY + MODEL + STEPS + ["stage2.variants=[tps_drive_ego]", "stage3.in_demo=true"]
+    sets = [a for o in TINY + STEPS + ["stage2.variants=[tps_drive_ego]", "stage3.in_demo=true"]
             for a in ("--set", o)]
     argv = ["train", "all", "--config", "configs/demo.yaml", "--dataroot", world.dataroot, "--out", str(out), *sets]
     assert main(argv) == 0

@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from tiny_tpsdrive import MODEL, SFT_SPLIT as SPLIT, SFT_STEPS as STEPS, SFT_TINY as TINY, sets
+from tiny_tpsdrive import SFT_SPLIT as SPLIT, SFT_STEPS as STEPS, SFT_TINY as TINY, sets
 from tpsdrive.cli import main
 from tpsdrive.config import ConfigError, load_config
 from tpsdrive.data.sft_dataset import SFTDataset, SFTSamples
@@ -37,7 +37,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: tiny mo
 
 @pytest.fixture(scope="module")
 def cfg():
-    return load_config(None, TINY + MODEL + STEPS)
+    return load_config(None, TINY + STEPS)
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +93,7 @@ def test_cli_two_steps_then_a_loadable_model(world, cfg, tok_dir, tmp_path, monk
 
     out = tmp_path / "s2"
     args = ["train", "sft", "--tokenizer", str(tok_dir), "--out", str(out), "--dataroot", world.dataroot,
-            *sets(TINY + MODEL + STEPS)]
+            *sets(TINY + STEPS)]
     assert main(args) == 0
     logs = losses(out)
     assert len(logs) == 2
@@ -187,7 +187,7 @@ def test_two_processes_equal_one_with_two_micro_batches(world, samples, cfg, tok
     import tpsdrive.training.stage2_sft as stage2
 
     common = ["train", "sft", "--tokenizer", str(tok_dir), "--dataroot", world.dataroot,
-              *sets(TINY + MODEL + STEPS + ["stage2.steps=3", "stage2.batch_size=4"])]
+              *sets(TINY + STEPS + ["stage2.steps=3", "stage2.batch_size=4"])]
     dump = tmp_path / "dump"
     worker = Path(__file__).parents[1] / "sft_ddp_worker.py"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[2] / "src"),

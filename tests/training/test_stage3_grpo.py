@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from tiny_tpsdrive import MODEL, SFT_SPLIT as SPLIT, SFT_STEPS as STEPS, SFT_TINY as TINY, sets
+from tiny_tpsdrive import SFT_SPLIT as SPLIT, SFT_STEPS as STEPS, SFT_TINY as TINY, sets
 
 from tpsdrive.cli import main
 from tpsdrive.config import load_config
@@ -34,7 +34,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: tiny mo
 
 @pytest.fixture(scope="module")
 def cfg():
-    return load_config(None, TINY + MODEL + STEPS + GRPO)
+    return load_config(None, TINY + STEPS + GRPO)
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +59,7 @@ def logs(out: Path) -> list[dict]:
 def test_two_step_grpo_run_trains_the_policy_and_freezes_the_rest(world, sft_dir, tmp_path):
     out = tmp_path / "s3"
     assert main(["train", "grpo", "--sft", str(sft_dir), "--out", str(out), "--dataroot", world.dataroot,
-                 *sets(TINY + MODEL + STEPS + GRPO)]) == 0
+                 *sets(TINY + STEPS + GRPO)]) == 0
     before = dict(TPSDriveModel.from_pretrained(sft_dir / "model").named_parameters())
     after = dict(TPSDriveModel.from_pretrained(out / "model").named_parameters())
     assert before.keys() == after.keys()
@@ -189,7 +189,7 @@ def test_stage3_seeds_experiment_scores_stage2_once_and_every_seed(world, sft_di
     from tpsdrive.experiments import method_ablation, stage3_seeds
     from tpsdrive.perception.centerpoint import CenterPointHead
 
-    cfg = load_config(None, TINY + MODEL + STEPS + GRPO)
+    cfg = load_config(None, TINY + STEPS + GRPO)
     stage0 = sft_dir.parent / "stage0" / "detector"  # the detector TPSDrive.from_pretrained looks for
     if not stage0.is_dir():
         torch.manual_seed(0)
@@ -197,7 +197,7 @@ def test_stage3_seeds_experiment_scores_stage2_once_and_every_seed(world, sft_di
         head.save_pretrained(stage0)
     out = tmp_path / "s3seeds"
     args = ["experiment", "stage3", "--sft", str(sft_dir), "--out", str(out),  # no --dataroot: the SFT run's
-            "--seeds", "0", "1", *sets(TINY + MODEL + STEPS + GRPO)]
+            "--seeds", "0", "1", *sets(TINY + STEPS + GRPO)]
     assert main(args) == 0
     res = json.loads((out / "results.json").read_text())
     assert res["seeds"] == [0, 1]

@@ -5,16 +5,14 @@ import json
 import pytest
 import torch
 
+from tiny_tpsdrive import TINY as TINY_PRESET, TINY_WORLD, sets
+
 from tpsdrive.cli import main
 from tpsdrive.config import load_config
 
-WORLD = ["--set", "world.scenario.duration_s=5", "--set", "world.capture.cameras.image_width=64",
-         "--set", "world.capture.cameras.image_height=36", "--set", "world.capture.lidar.num_azimuth=64"]
-# A 32 x 32 BEV (3.2 m cells), an 8 x 8 token grid, tiny networks.
-TINY = ["--set", "bev.grid.resolution_m=3.2", "--set", "detector.hidden_channels=8", "--set", "detector.num_blocks=2",
-        "--set", "tokenizer.downsample=4", "--set", "tokenizer.hidden_channels=8", "--set", "tokenizer.latent_dim=8",
-        "--set", "tokenizer.codebook_size=16", "--set", "tokenizer.residual_codebook_size=16",
-        "--set", "tokenizer.num_levels=3", "--set", "data.train_split=synthetic_all"]
+WORLD = sets(TINY_WORLD)
+# configs/tiny.yaml (a 32 x 32 BEV, tiny networks) with an 8 x 8 token grid, trained on the whole tiny world.
+TINY = sets(TINY_PRESET + ["tokenizer.downsample=4", "data.train_split=synthetic_all"])
 STEPS = ["--set", "stage0.steps=2", "--set", "stage1_primary.steps=2", "--set", "stage1_residual.steps=2",
          "--set", "stage0.batch_size=2", "--set", "stage1_primary.batch_size=2", "--set", "stage1_residual.batch_size=2"]
 

@@ -14,6 +14,7 @@ import pytest
 import torch
 from PIL import Image
 
+from tiny_tpsdrive import TINY_VLM
 from tpsdrive.vlm import (
     IMAGE_PLACEHOLDER,
     QWEN_SPECIAL_TOKENS,
@@ -32,9 +33,7 @@ from tpsdrive.vlm import (
 )
 
 # Smaller than the demo's tiny backbone: every build + forward here takes well under a second.
-SMALL = TinyVLMConfig(hidden_size=64, num_layers=2, intermediate_size=128, num_heads=2, num_kv_heads=1, head_dim=32,
-                      full_attention_interval=2, linear_num_key_heads=2, linear_num_value_heads=2, linear_head_dim=16,
-                      vision_depth=2, vision_hidden_size=32, vision_num_heads=2, vision_intermediate_size=64)
+SMALL = TINY_VLM  # configs/tiny.yaml's backbone
 K = 32  # spatial codes in these tests
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -12,6 +13,7 @@ import pytest
 import torch
 from PIL import Image
 
+from tiny_tpsdrive import TINY_VLM
 from tpsdrive.data.scene.template import SceneTemplate
 from tpsdrive.vlm import (
     ACTION,
@@ -21,7 +23,6 @@ from tpsdrive.vlm import (
     WORLD_CLOSE,
     WORLD_OPEN,
     LoRASettings,
-    TinyVLMConfig,
     VLMConfig,
     build_backbone,
 )
@@ -34,9 +35,7 @@ from tpsdrive.vlm.decoding import (
 )
 
 FAMILIES = ("qwen3_5", "qwen3_vl")
-TINY = TinyVLMConfig(hidden_size=64, num_layers=2, intermediate_size=128, num_heads=2, num_kv_heads=1, head_dim=32,
-                     full_attention_interval=2, linear_num_key_heads=2, linear_num_value_heads=2, linear_head_dim=16,
-                     vision_depth=1, vision_hidden_size=32, vision_num_heads=2, vision_intermediate_size=64)
+TINY = dataclasses.replace(TINY_VLM, vision_depth=1)  # configs/tiny.yaml's backbone, one vision block
 K, N = 16, 16
 TEMPLATE = SceneTemplate()
 TEXTS = ("Navigation command: turn left.", "You are the planner. Navigation command: go straight, the light is green.",

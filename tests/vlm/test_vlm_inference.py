@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import torch
 
-from tiny_tpsdrive import MODEL, TINY, build_tiny_run
+from tiny_tpsdrive import TINY, build_tiny_run
 from tpsdrive.config import load_config
 
 SPLIT = "synthetic_val"
@@ -31,7 +31,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py: tiny mo
 
 @pytest.fixture(scope="module")
 def cfg():
-    return load_config(None, TINY + MODEL)
+    return load_config(None, TINY)
 
 
 @pytest.fixture(scope="module")

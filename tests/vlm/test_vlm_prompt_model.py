@@ -17,18 +17,17 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from tiny_tpsdrive import TINY_VLM
 from tpsdrive.data.scene.template import SceneTemplate, TEMPLATE_FIELDS
 from tpsdrive.planner import PlannerConfig
 from tpsdrive.types import EgoKinematics
-from tpsdrive.vlm import LoRASettings, TinyVLMConfig, VLMConfig
+from tpsdrive.vlm import LoRASettings, VLMConfig
 from tpsdrive.vlm.model import TPSDriveModel, WorldModelConfig
 from tpsdrive.vlm.prompt import IGNORE_INDEX, PromptConfig, SequenceBuilder, SequenceParseError
 from tpsdrive.keys import COMMAND, COND_MASK, COND_POSITIONS, IMAGE_GRID_THW, INPUT_IDS, LABELS, OUT_LOSS, OUT_L_MARKERS, OUT_L_PLAN, OUT_L_SCENE, OUT_L_WORLD, OUT_L_WORLD_PRIMARY, OUT_L_WORLD_RESIDUAL, PIXEL_VALUES, PREFIX_LEN, SCENE_POSITIONS, WORLD_POSITIONS
 
 # The smallest tiny backbone (as in test_vlm_backbone.py): builds in well under a second.
-SMALL = TinyVLMConfig(hidden_size=64, num_layers=2, intermediate_size=128, num_heads=2, num_kv_heads=1, head_dim=32,
-                      full_attention_interval=2, linear_num_key_heads=2, linear_num_value_heads=2, linear_head_dim=16,
-                      vision_depth=2, vision_hidden_size=32, vision_num_heads=2, vision_intermediate_size=64)
+SMALL = TINY_VLM  # configs/tiny.yaml's backbone
 K = 64  # primary codes
 N = 16  # cells (4 x 4)
 LEVELS = 2  # residual levels L - 1
