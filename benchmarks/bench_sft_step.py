@@ -35,9 +35,9 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from tpsdrive.config import load_config
 from tpsdrive.data.scene.template import SceneStruct, SceneTemplate
+from tpsdrive.keys import OUT_LOSS
 from tpsdrive.types import EgoKinematics
 from tpsdrive.vlm.model import TPSDriveModel
-from tpsdrive.keys import OUT_LOSS
 
 SCENE = SceneStruct(area="intersection", lanes="2", crosswalk="10-20m", lighting="day", weather="clear", signal="red",
                     lead="slower", lead_distance="10-20m", vru="none", vru_distance=None, speed="5-10m/s",

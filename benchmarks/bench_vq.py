@@ -21,10 +21,11 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from tpsdrive.keys import OUT_PERPLEXITY, OUT_USAGE
-from tpsdrive.tokenizer import AgentCentricTokenizer, TokenizerConfig
 
 import torch
+
+from tpsdrive.keys import OUT_PERPLEXITY, OUT_USAGE
+from tpsdrive.tokenizer import AgentCentricTokenizer, TokenizerConfig
 
 
 def timed(fns: dict, repeats: int = 7, warmup: int = 1) -> dict[str, tuple[float, float]]:

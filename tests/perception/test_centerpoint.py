@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
+import torch
+
 from tpsdrive.config import build, to_dict
 from tpsdrive.constants import DETECTION_CLASSES
 from tpsdrive.data.bev import BEVGridConfig, PerceptionNoiseConfig, RasterBEVSource, xy_to_cell
@@ -10,9 +13,6 @@ from tpsdrive.frames import wrap_angle
 from tpsdrive.keys import BOX_MASK, CLASS_INDEX, HEATMAP, INDICES, LOSS_BOX, LOSS_HEATMAP, OUT_LOSS, REGRESSION
 from tpsdrive.perception import REGRESSION_CHANNELS, CenterPointConfig, CenterPointHead, focal_loss, gaussian_radius
 from tpsdrive.types import Boxes, VectorMap
-
-import numpy as np
-import torch
 
 TINY_GRID = BEVGridConfig(x_extent_m=16, y_extent_m=16, resolution_m=1.0)  # 32 x 32 cells
 

@@ -7,14 +7,15 @@ thread is faster than two and immune to oversubscription under `pytest -n 2`.
 from __future__ import annotations
 
 import math
-import pytest
 import time
 from dataclasses import dataclass
+
+import pytest
+import torch
+
 from tpsdrive.config import build, to_dict
 from tpsdrive.keys import OUT_LOSS, OUT_PER_SAMPLE_LOSS
 from tpsdrive.planner import DiffusionPlanner, PlannerConfig, TrajectoryNormalizer, features_to_poses, poses_to_features
-
-import torch
 
 COND_DIM = 16
 SEQ = 6  # condition length S

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import os
+
 import pytest
+import torch
+
 from tpsdrive.keys import OUT_CODES, OUT_LOSS, OUT_RECONSTRUCTION
 from tpsdrive.tokenizer import (
     AgentCentricTokenizer,
@@ -14,8 +17,6 @@ from tpsdrive.tokenizer import (
     split_error,
     squared_error_map,
 )
-
-import torch
 
 C = 6
 

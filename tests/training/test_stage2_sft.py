@@ -25,10 +25,20 @@ from tpsdrive.cli import main
 from tpsdrive.config import ConfigError, load_config
 from tpsdrive.data.sft_dataset import SFTDataset, SFTSamples
 from tpsdrive.fileio import read_safetensors
+from tpsdrive.keys import (
+    OUT_L_MARKERS,
+    OUT_L_PLAN,
+    OUT_L_SCENE,
+    OUT_L_WORLD,
+    OUT_LOSS,
+    RESIDUAL_CODES,
+    TRAJECTORY,
+    TRAJECTORY_VALID,
+    WORLD_POSITIONS,
+)
 from tpsdrive.training.checkpoint import load_checkpoint
 from tpsdrive.training.loop import LAST, StepBatchSampler
 from tpsdrive.vlm.model import TPSDriveModel
-from tpsdrive.keys import OUT_LOSS, OUT_L_MARKERS, OUT_L_PLAN, OUT_L_SCENE, OUT_L_WORLD, RESIDUAL_CODES, TRAJECTORY, TRAJECTORY_VALID, WORLD_POSITIONS
 
 
 

@@ -19,12 +19,30 @@ import torch.nn.functional as F
 
 from tiny_tpsdrive import TINY_VLM
 from tpsdrive.data.scene.template import SceneTemplate, TEMPLATE_FIELDS
+from tpsdrive.keys import (
+    COMMAND,
+    COND_MASK,
+    COND_POSITIONS,
+    IMAGE_GRID_THW,
+    INPUT_IDS,
+    LABELS,
+    OUT_L_MARKERS,
+    OUT_L_PLAN,
+    OUT_L_SCENE,
+    OUT_L_WORLD,
+    OUT_L_WORLD_PRIMARY,
+    OUT_L_WORLD_RESIDUAL,
+    OUT_LOSS,
+    PIXEL_VALUES,
+    PREFIX_LEN,
+    SCENE_POSITIONS,
+    WORLD_POSITIONS,
+)
 from tpsdrive.planner import PlannerConfig
 from tpsdrive.types import EgoKinematics
 from tpsdrive.vlm import LoRASettings, VLMConfig
 from tpsdrive.vlm.model import TPSDriveModel, WorldModelConfig
 from tpsdrive.vlm.prompt import IGNORE_INDEX, PromptConfig, SequenceBuilder, SequenceParseError
-from tpsdrive.keys import COMMAND, COND_MASK, COND_POSITIONS, IMAGE_GRID_THW, INPUT_IDS, LABELS, OUT_LOSS, OUT_L_MARKERS, OUT_L_PLAN, OUT_L_SCENE, OUT_L_WORLD, OUT_L_WORLD_PRIMARY, OUT_L_WORLD_RESIDUAL, PIXEL_VALUES, PREFIX_LEN, SCENE_POSITIONS, WORLD_POSITIONS
 
 # The smallest tiny backbone (as in test_vlm_backbone.py): builds in well under a second.
 SMALL = TINY_VLM  # configs/tiny.yaml's backbone

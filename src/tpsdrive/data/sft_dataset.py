@@ -226,8 +226,8 @@ class SFTDataset(torch.utils.data.Dataset):
 
     builder: the model's SequenceBuilder (its PromptConfig decides cameras and ego status).
     image_reader: the reader the samples came from; needed only when the prompt has cameras.
-    Item i -> {SEQUENCE: EncodedSequence, RESIDUAL_CODES: (L-1, N) long, CURRENT_RESIDUAL_CODES: (L-1, N) long, TRAJECTORY: (8, 3),
-    TRAJECTORY_VALID: (8,), INDEX: i}.
+    Item i -> {SEQUENCE: EncodedSequence, RESIDUAL_CODES: (L-1, N) long, CURRENT_RESIDUAL_CODES: (L-1, N) long,
+    TRAJECTORY: (8, 3), TRAJECTORY_VALID: (8,), INDEX: i}.
     """
 
     def __init__(self, samples: SFTSamples, builder, image_reader=None) -> None:
@@ -250,7 +250,8 @@ class SFTDataset(torch.utils.data.Dataset):
         levels, cells = future.shape[0] - 1, future[0].size
         return {SEQUENCE: seq, RESIDUAL_CODES: torch.from_numpy(future[1:].reshape(levels, cells)),
                 CURRENT_RESIDUAL_CODES: torch.from_numpy(s.current_residual_codes[i].reshape(levels, cells)),
-                TRAJECTORY: torch.from_numpy(s.trajectory[i]), TRAJECTORY_VALID: torch.from_numpy(s.trajectory_valid[i]), INDEX: i}
+                TRAJECTORY: torch.from_numpy(s.trajectory[i]),
+                TRAJECTORY_VALID: torch.from_numpy(s.trajectory_valid[i]), INDEX: i}
 
     def prefix(self, i: int):
         """The inference prompt of sample i (everything up to `<scene>`): what `TPSDrive.plan` decodes from."""

@@ -41,8 +41,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..data.bev import CHANNELS, BEVGridConfig, cell_to_xy, xy_to_cell
 from ..constants import DETECTION_CLASSES
+from ..data.bev import CHANNELS, BEVGridConfig, cell_to_xy, xy_to_cell
 from ..keys import BOX_MASK, CLASS_INDEX, HEATMAP, INDICES, LOSS_BOX, LOSS_HEATMAP, OUT_LOSS, REGRESSION
 from ..pretrained import PreTrained
 from ..types import Boxes

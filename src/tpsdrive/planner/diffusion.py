@@ -42,12 +42,12 @@ planner only, as the paper trains it "independently of the backbone".
 
 from __future__ import annotations
 
-from diffusers import DDIMScheduler, DDPMScheduler
-from diffusers.models.embeddings import TimestepEmbedding, Timesteps
-from diffusers.utils.torch_utils import randn_tensor
 from pathlib import Path
 
 import torch
+from diffusers import DDIMScheduler, DDPMScheduler
+from diffusers.models.embeddings import TimestepEmbedding, Timesteps
+from diffusers.utils.torch_utils import randn_tensor
 from torch import nn
 
 from ..keys import OUT_LOSS, OUT_PER_SAMPLE_LOSS

@@ -32,9 +32,8 @@ from dataclasses import dataclass
 
 import torch
 
+from ..keys import ATTENTION_MASK, COMMAND, EGO_STATUS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES, PLANNER_EGO
 from ..vlm.decoding import ConstrainedDecoder, DecodingConfig
-from ..keys import ATTENTION_MASK, COMMAND, EGO_STATUS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
-from ..keys import PLANNER_EGO
 
 __all__ = ["Rollouts", "generate_rollouts", "repeat_prompts", "world_logprobs"]
 

@@ -31,7 +31,6 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..vlm.decoding import DecodingConfig
 from ..fileio import FileFormatError, read_json, read_safetensors, write_safetensors
 from ..keys import (
     ATTENTION_MASK,
@@ -50,6 +49,7 @@ from ..keys import (
     VALID,
 )
 from ..pretrained import state_sha256
+from ..vlm.decoding import DecodingConfig
 from .configuration import PlannerFitConfig
 from .loop import LAST, train
 

@@ -12,10 +12,10 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..data.datasets import BEVFrames, collate_bev
-from ..perception.centerpoint import CenterPointHead
 from ..config import TPSDriveConfig, to_dict
+from ..data.datasets import BEVFrames, collate_bev
 from ..keys import BEV, BOXES
+from ..perception.centerpoint import CenterPointHead
 from .loop import dataset_record, train
 
 DETECTOR_DIR = "detector"

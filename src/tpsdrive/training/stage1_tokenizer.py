@@ -22,12 +22,12 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..data.datasets import BEVFrames, collate_bev
-from ..perception.centerpoint import CenterPointHead
-from ..tokenizer.model import AgentCentricTokenizer
 from ..config import Stage1Config, TPSDriveConfig, to_dict
+from ..data.datasets import BEVFrames, collate_bev
 from ..keys import BEV, BOXES, LOSS_BOX, LOSS_HEATMAP, OUT_LOSS, OUT_PERPLEXITY, OUT_RECONSTRUCTION, OUT_REC_LOSS
+from ..perception.centerpoint import CenterPointHead
 from ..pretrained import state_sha256
+from ..tokenizer.model import AgentCentricTokenizer
 from .loop import dataset_record, train
 from .stage0_detector import load_detector
 

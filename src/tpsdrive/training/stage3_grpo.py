@@ -48,7 +48,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..config import ConfigError, TPSDriveConfig, to_dict
 from ..data.sft_dataset import SFTSamples
+from ..fileio import read_json
+from ..keys import INDEX, OUT_LOSS, TRAJECTORY, TRAJECTORY_VALID
+from ..pretrained import state_sha256
 from ..rl.objective import clipped_ratio_loss, group_advantages, k3_kl, reward_weights
 from ..rl.reference import SnapshotReference
 from ..rl.rollouts import generate_rollouts, world_logprobs
@@ -56,10 +60,6 @@ from ..rl.scene_rewards import SceneRewards, full_reward
 from ..vlm.decoding import DecodingConfig
 from ..vlm.inference import RECORDED_DIRS, default_detector_dir, recorded_dir, relative_dirs
 from ..vlm.model import TPSDriveModel
-from ..config import ConfigError, TPSDriveConfig, to_dict
-from ..fileio import read_json
-from ..keys import INDEX, OUT_LOSS, TRAJECTORY, TRAJECTORY_VALID
-from ..pretrained import state_sha256
 from .loop import dataset_record, train
 from .scalars import ScalarLog
 from .stage2_sft import MODEL_DIR, RUN_CONFIG, freeze_unfed_parts, sft_samples

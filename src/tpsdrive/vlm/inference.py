@@ -47,12 +47,12 @@ import torch
 
 from ..data.scene.template import SceneStruct
 from ..eval.agent import Agent
-from ..perception.centerpoint import CenterPointHead
-from ..tokenizer.model import AgentCentricTokenizer
 from ..fileio import read_json, unfinished_hint
 from ..frames import Pose
 from ..keys import ATTENTION_MASK, EGO_STATUS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
+from ..perception.centerpoint import CenterPointHead
 from ..pretrained import state_sha256
+from ..tokenizer.model import AgentCentricTokenizer
 from ..types import Boxes, Sample, Targets
 from .decoding import DecodingConfig
 from .model import META_NAME, TPSDriveModel

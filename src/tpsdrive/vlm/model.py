@@ -99,6 +99,8 @@ from ..keys import (
     OUT_L_WORLD_PRIMARY,
     OUT_L_WORLD_RESIDUAL,
     PIXEL_VALUES,
+    PLANNER_EGO,
+    PLANNER_SEGMENTS,
     RESIDUAL_CODES,
     SCENE_MASK,
     SCENE_POSITIONS,
@@ -106,7 +108,6 @@ from ..keys import (
     TRAJECTORY_VALID,
     WORLD_POSITIONS,
 )
-from ..keys import PLANNER_EGO, PLANNER_SEGMENTS
 from ..planner import SEGMENT_ACTION, SEGMENT_SCENE, SEGMENT_WORLD, DiffusionPlanner, PlannerConfig
 from ..pretrained import PreTrained
 from .backbone import Backbone, _effective_weight, build_backbone

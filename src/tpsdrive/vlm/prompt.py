@@ -89,8 +89,8 @@ import numpy as np
 import torch
 from PIL import Image
 
-from ..data.scene.template import STRUCT_VALUES, SceneStruct, SceneTemplate
 from ..constants import CAMERA_CHANNELS, COMMANDS
+from ..data.scene.template import STRUCT_VALUES, SceneStruct, SceneTemplate
 from ..keys import (
     ACTION_MASK,
     ACTION_POSITIONS,

@@ -30,8 +30,8 @@ from typing import Literal, get_args
 from PIL import Image
 
 from ...constants import CAMERA_CHANNELS
+from ...keys import INPUT_IDS
 from ...types import Sample
-from ..keys import INPUT_IDS
 from .rules import RuleConfig
 from .template import FIELD_SEP, KEY_SEP, SceneParseError, SceneStruct, SceneTemplate
 
