@@ -175,3 +175,20 @@ def test_the_checker_sees_a_circle_and_an_upward_import():
     assert layer("tpsdrive.data.x") < layer("tpsdrive.vlm.y")
     typed = ast.parse("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from ..vlm import y\n")
     assert len(_type_checking_nodes(typed)) > 0
+
+
+def test_every_module_of_the_package_imports():
+    """A relative import with one dot too few (`..keys` in a sub-sub-package) passes the graph walk above and
+    fails only when its module is imported: import them all."""
+    import importlib
+    import pkgutil
+
+    import tpsdrive
+
+    failed = {}
+    for info in pkgutil.walk_packages(tpsdrive.__path__, f"{PACKAGE}."):
+        try:
+            importlib.import_module(info.name)
+        except Exception as e:  # noqa: BLE001 - report every module that fails, with its error
+            failed[info.name] = repr(e)
+    assert failed == {}
