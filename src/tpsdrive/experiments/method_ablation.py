@@ -177,7 +177,7 @@ def _one_seed(cfg: TPSDriveConfig, dataroot: Path, out: Path, progress: bool,
     from ..training.stage2_sft import train_sft
     from ..training.stage3_grpo import train_grpo
     from ..vlm.inference import TPSDrive
-    from ..training.head_finetune import finetune_head, stack_bev
+    from ..training.head_finetune import finetune_head
 
     train_reader = make_reader(cfg, dataroot, cfg.data.train_split)
     frames = BEVFrames(train_reader, progress=progress)
@@ -191,7 +191,6 @@ def _one_seed(cfg: TPSDriveConfig, dataroot: Path, out: Path, progress: bool,
     tokenizers["task_guided_residual"] = train_tokenizer(cfg, frames, out / "task_guided_residual" / "stage1",
                                                          "residual", primary_dir=out / "task_guided" / "stage1",
                                                          progress=progress)
-    bev = stack_bev(frames)
     val = make_reader(cfg, dataroot, cfg.data.val_split)
     scores = {}
 
@@ -201,7 +200,7 @@ def _one_seed(cfg: TPSDriveConfig, dataroot: Path, out: Path, progress: bool,
 
     for name, tok in tokenizers.items():
         levels = tok.default_levels
-        finetune_head(cfg, head, frames, out / name / "head", tok, levels, bev=bev, progress=progress)
+        finetune_head(cfg, head, frames, out / name / "head", tok, levels, progress=progress)
         rcfg = _no_ego(cfg, levels - 1)
         train_sft(rcfg, train_reader, out / name / "stage1", out / name / "stage2", progress=progress,
                   detector_dir=out / "stage0", head_dir=out / name / "head")

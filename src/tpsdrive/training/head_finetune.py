@@ -12,14 +12,15 @@ Frames: B (C, H, W) BEV maps of the ego frame at t (`BEVFrames`), decoded with `
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
 
 from ..data.datasets import BEVFrames
+from ..keys import BEV
 from ..perception.centerpoint import CenterPointHead
 from ..tokenizer.model import AgentCentricTokenizer
-from ..keys import BEV
 from .stage0_detector import train_detector
 
 __all__ = ["DecodedFrames", "decode_all", "finetune_head", "stack_bev"]
@@ -39,11 +40,27 @@ class DecodedFrames(torch.utils.data.Dataset):
 
 
 @torch.no_grad()
-def decode_all(tokenizer: AgentCentricTokenizer, bev: torch.Tensor, levels: int, batch: int = 16) -> torch.Tensor:
-    """(N, C, H, W) BEV -> decode(encode(BEV)) with the first `levels` levels, in batches."""
+def decode_all(tokenizer: AgentCentricTokenizer, bev: torch.Tensor | Sequence[torch.Tensor], levels: int,
+               batch: int = 16) -> torch.Tensor:
+    """N BEV maps -> (N, C, H, W) decode(encode(BEV)) with the first `levels` levels, in batches of `batch`.
+
+    bev: a stacked (N, C, H, W) tensor, or a sequence of N (C, H, W) maps (stacked one batch at a time, so the
+    caller's frames are not copied whole). The output is written into one preallocated tensor: the peak is the
+    output and one batch (concatenating the chunks held them twice: on the learn preset, with the stacked copy,
+    ~10 GB for 1,248 frames of 50 x 100 x 100).
+    """
+    n = len(bev)
+    if n == 0:
+        raise ValueError("decode_all: no BEV maps to decode")
     tokenizer.eval()
-    return torch.cat([tokenizer.decode(tokenizer.encode(bev[i:i + batch], levels=levels), levels=levels)
-                      for i in range(0, len(bev), batch)])
+    out: torch.Tensor | None = None
+    for i in range(0, n, batch):
+        x = bev[i:i + batch] if torch.is_tensor(bev) else torch.stack(list(bev[i:i + batch]))
+        y = tokenizer.decode(tokenizer.encode(x, levels=levels), levels=levels)
+        if out is None:
+            out = y.new_empty((n, *y.shape[1:]))
+        out[i:i + len(y)] = y
+    return out
 
 
 def stack_bev(frames: BEVFrames) -> torch.Tensor:
@@ -57,13 +74,15 @@ def finetune_head(cfg, head: CenterPointHead, frames: BEVFrames, out: str | Path
     """A copy of `head` trained for `cfg.head_finetune` on `frames` decoded by `tokenizer` (module docstring).
 
     levels: decode levels (default: the tokenizer's trained ones, `default_levels`). bev: the frames' stacked
-    BEV when the caller has it (`stack_bev(frames)`). `head` itself is untouched; the copy is saved in `out`
-    (`<out>/detector`, resumed from `<out>`'s checkpoint unless `resume=False`).
+    BEV when the caller has it (`stack_bev(frames)`; else the frames' maps are read batch by batch). `head`
+    itself is untouched; the copy is saved in `out` (`<out>/detector`, resumed from `<out>`'s checkpoint unless
+    `resume=False`).
     """
     data = frames
     if tokenizer is not None:
         levels = tokenizer.default_levels if levels is None else levels
-        data = DecodedFrames(frames, decode_all(tokenizer, stack_bev(frames) if bev is None else bev, levels))
+        maps = [f.bev for f in frames.frames] if bev is None else bev
+        data = DecodedFrames(frames, decode_all(tokenizer, maps, levels))
     tuned = copy.deepcopy(head).unfreeze()
     train_detector(cfg, data, Path(out), head=tuned, resume=resume, progress=progress, train_cfg=cfg.head_finetune)
     return tuned
