@@ -10,7 +10,9 @@ variant's planner is sampled on those same conditions. A variant is a JSON objec
 - PlannerFitConfig fields (e.g. "steps", "batch_size", "seed") set the fit; defaults are the
   demo's (batch 32, lr 1e-3, 50 warm-up steps);
 - "warm": true (default) starts from the run's SFT-phase planner weights (those that match),
-  false from the fresh initialisation.
+  false from the fresh initialisation;
+- "cache_dir": a directory that keeps the variant's decoded conditions (read from there when it
+  holds them, else from the run's cache; e.g. all training keyframes with "max_conditions": 0).
 The planner's normaliser and prior are fitted on the run's training samples (`sft_cache`) and the
 fit trains on the run's cached decoded conditions (`planner_fit/conditions.safetensors`), as
 `tpsdrive train sft` does. Printed per row (and per baseline): ST-P3 L2 / CR averages and EPDMS
@@ -24,11 +26,6 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-
-import numpy as np
-import torch
-from safetensors.torch import load_file
-
 from tpsdrive.data.sft_dataset import SFTDataset, SFTSamples
 from tpsdrive.eval.baseline_tables import baseline_agents
 from tpsdrive.eval.pdm.evaluate import PDMEvalConfig, references, score_scenes
@@ -40,6 +37,10 @@ from tpsdrive.planner import DiffusionPlanner
 from tpsdrive.training.configuration import PlannerFitConfig
 from tpsdrive.training.planner_fit import fit_planner
 from tpsdrive.vlm.inference import TPSDrive, reader_of_run, run_config_of
+
+import numpy as np
+import torch
+from safetensors.torch import load_file
 
 FIT_DEFAULTS = {"batch_size": 32, "lr": 1e-3, "warmup_steps": 50, "log_every": 1000, "decode_batch_size": 64}
 
@@ -115,6 +116,7 @@ def main() -> None:
         fit_kw = dict(variant)
         planner_kw = {k: fit_kw.pop(k) for k in list(fit_kw) if k in base.__dataclass_fields__}
         warm = fit_kw.pop("warm", True)
+        cache_dir = fit_kw.pop("cache_dir", None)  # a directory that keeps this variant's conditions for reuse
         torch.manual_seed(0)
         model.planner = DiffusionPlanner(dataclasses.replace(base, **planner_kw))
         if warm:  # the weights whose shapes still match (a new prior's have none in the SFT checkpoint)
@@ -127,8 +129,13 @@ def main() -> None:
         t0 = time.time()
         with tempfile.TemporaryDirectory() as tmp:
             for name in ("conditions.safetensors", "conditions.json"):
-                shutil.copy(run / "planner_fit" / name, Path(tmp) / name)
+                src = Path(cache_dir) / name if cache_dir and (Path(cache_dir) / name).is_file() else run / "planner_fit" / name
+                shutil.copy(src, Path(tmp) / name)
             fit_planner(model, SFTDataset(samples, model.builder, None), cfg, tmp, progress=False, resume=False)
+            if cache_dir:
+                Path(cache_dir).mkdir(parents=True, exist_ok=True)
+                for name in ("conditions.safetensors", "conditions.json"):
+                    shutil.copy(Path(tmp) / name, Path(cache_dir) / name)
         model.planner.eval().requires_grad_(False)
         row = {"row": "refit", **variant, **score(planner_plans(model.planner)), "fit_s": round(time.time() - t0)}
         if planner_kw.get("prior") == "ego_mlp":
