@@ -310,3 +310,26 @@ def test_planner_fit_on_decoded_conditions(samples, cfg, tok_dir, tmp_path, monk
         assert torch.equal(p, q), name
     assert any(not torch.equal(p, q) for p, q in zip(extended.backbone.parameters(), model.backbone.parameters()))
     assert any(not torch.equal(p, q) for p, q in zip(extended.planner.parameters(), model.planner.parameters()))
+
+
+@pytest.mark.parametrize("residual_levels", [0, 2])
+def test_build_model_fits_the_persistence_prior_for_primary_only_and_residual_tokenizers(residual_levels):
+    """Table 4's recon-only / task-guided rows train Stage 2 on a primary-only tokenizer (L - 1 = 0): the prior's
+    fit reshaped (M, 0, -1), which numpy refuses ("cannot reshape array of size 0")."""
+    import numpy as np
+
+    from tiny_tpsdrive import tiny_config
+    from tpsdrive.training.stage2_sft import build_model
+
+    cfg = tiny_config([f"stage2.model.num_residual_levels={residual_levels}", "stage2.model.persistence_prior=true"])
+    m, rng = 6, np.random.default_rng(0)
+    future = rng.integers(0, 16, (m, 1 + residual_levels, 4, 4))
+    samples = SFTSamples(tokens=[f"t{i}" for i in range(m)], current_codes=future[:, 0].copy(),  # every code persists
+                         current_residual_codes=future[:, 1:].copy(), future_codes=future,
+                         scene_texts=[""] * m, command=np.zeros(m, np.int64), kinematics=np.zeros((m, 5), np.float32),
+                         kinematics_source=["can_bus"] * m,
+                         trajectory=np.cumsum(np.ones((m, 8, 3), np.float32), 1), trajectory_valid=np.ones((m, 8), bool),
+                         reader_index=np.arange(m))
+    model = build_model(cfg, samples)
+    assert model.persistence is not None
+    assert (model.residual_persistence is not None) == (residual_levels > 0)

@@ -99,12 +99,12 @@ def build_model(cfg: TPSDriveConfig, samples: SFTSamples) -> TPSDriveModel:
     prior's start) fitted on `samples`."""
     model = TPSDriveModel(cfg.stage2.model)
     freeze_unfed_parts(model)
-    n = len(samples.current_codes)
-    levels = samples.future_codes.shape[1] - 1
-    model.fit_persistence_prior(torch.from_numpy(samples.current_codes.reshape(n, -1)).long(),  # (M, N)
-                                torch.from_numpy(samples.future_codes[:, 0].reshape(n, -1)).long(),  # (M, N)
-                                torch.from_numpy(samples.current_residual_codes.reshape(n, levels, -1)).long(),
-                                torch.from_numpy(samples.future_codes[:, 1:].reshape(n, levels, -1)).long())
+    n, cells = len(samples.current_codes), samples.current_codes[0].size  # M, N = H' W'
+    levels = samples.future_codes.shape[1] - 1  # L - 1: 0 for a primary-only tokenizer (Table 4's first rows)
+    model.fit_persistence_prior(torch.from_numpy(samples.current_codes.reshape(n, cells)).long(),  # (M, N)
+                                torch.from_numpy(samples.future_codes[:, 0].reshape(n, cells)).long(),  # (M, N)
+                                torch.from_numpy(samples.current_residual_codes.reshape(n, levels, cells)).long(),
+                                torch.from_numpy(samples.future_codes[:, 1:].reshape(n, levels, cells)).long())
     return model.fit_planner_normalizer(torch.from_numpy(samples.trajectory),  # (M, 8, 3)
                                         torch.from_numpy(samples.kinematics),  # (M, 5)
                                         torch.from_numpy(samples.command),  # (M,)
