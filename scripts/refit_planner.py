@@ -7,8 +7,11 @@ The VLM is untouched: the val keyframes are planned once with the run's model (`
 the condition every planner call received (f_t, ego, command, segments) is recorded, and each
 variant's planner is sampled on those same conditions. A variant is a JSON object:
 - PlannerConfig fields (e.g. "prior", "world_pool") replace the run's planner config;
-- PlannerFitConfig fields (e.g. "steps", "batch_size", "seed") set the fit; defaults are the
-  demo's (batch 32, lr 1e-3, 50 warm-up steps);
+- PlannerFitConfig fields (e.g. "steps", "batch_size", "seed", "max_conditions") set the fit; the
+  defaults are the run's own `stage2.planner_fit` (run_config.json), so a variant that names only
+  a planner field is fitted as the run was (same conditions, steps and seed). (Before this default,
+  a variant that did not name "max_conditions" got PlannerFitConfig's 0: every training keyframe,
+  decoded again, where the learn preset fits on 512);
 - "warm": true (default) starts from the run's SFT-phase planner weights (those that match),
   false from the fresh initialisation;
 - "cache_dir": a directory that keeps the variant's decoded conditions (read from there when it
@@ -42,7 +45,6 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
-FIT_DEFAULTS = {"batch_size": 32, "lr": 1e-3, "warmup_steps": 50, "log_every": 1000, "decode_batch_size": 64}
 
 
 def record_conditions(tp: TPSDrive, reader, batch: int = 16) -> tuple[list, list]:
@@ -93,6 +95,9 @@ def main() -> None:
     tp = TPSDrive.from_pretrained(run / "model")
     model = tp.model
     rc = run_config_of(str(run / "model"))
+    run_fit = rc.get("planner_fit")
+    if not isinstance(run_fit, dict):
+        raise SystemExit(f"{run}/run_config.json has no planner_fit: the run fitted no planner on cached conditions")
     val_reader = reader_of_run(rc, dataroot, "synthetic_val")
     calls, tokens = record_conditions(tp, val_reader)
     score = Scorer(val_reader)
@@ -125,7 +130,7 @@ def main() -> None:
                                            if k in own and own[k].shape == v.shape}, strict=False)
         model.fit_planner_normalizer(torch.from_numpy(samples.trajectory), torch.from_numpy(samples.kinematics),
                                      torch.from_numpy(samples.command), torch.from_numpy(samples.trajectory_valid))
-        cfg = PlannerFitConfig(**{**FIT_DEFAULTS, **fit_kw})
+        cfg = PlannerFitConfig(**{**run_fit, "log_every": 1000, **fit_kw})
         t0 = time.time()
         with tempfile.TemporaryDirectory() as tmp:
             for name in ("conditions.safetensors", "conditions.json"):
