@@ -110,6 +110,24 @@ def test_policy_noise_zeros_starts_every_plan_from_the_same_noise(planner, items
         dataclasses.replace(cfg, policy_noise="gauss")
 
 
+def test_policy_smoothing_projects_the_sampled_plan(planner, items, monkeypatch):
+    """policy_smoothing "cubic": the plan is the cubic projection of the plan as sampled ("none")."""
+    import dataclasses
+
+    from tpsdrive.planner.smoothing import polynomial_projection
+
+    samples = [s for s, _ in items]
+    assert planner.model.planner.config.policy_smoothing == "none"
+    raw = np.stack([o.trajectory for o in planner.plan(samples)])
+    cfg = dataclasses.replace(planner.model.planner.config, policy_smoothing="cubic")
+    monkeypatch.setattr(planner.model.planner, "config", cfg)
+    smooth = np.stack([o.trajectory for o in planner.plan(samples)])
+    np.testing.assert_allclose(smooth, polynomial_projection(torch.from_numpy(raw), 0.5, 3).numpy(), atol=1e-5)
+    assert not np.allclose(smooth, raw, atol=1e-3)  # a random planner's plan is not already cubic
+    with pytest.raises(ValueError, match="policy_smoothing='spline'"):
+        dataclasses.replace(cfg, policy_smoothing="spline")
+
+
 def test_a_sample_without_bev_is_refused(planner, items):
     import dataclasses
 

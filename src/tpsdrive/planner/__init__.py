@@ -16,9 +16,10 @@ from .diffusion import (
     poses_to_features,
 )
 from .normalizer import TrajectoryNormalizer
+from .smoothing import POLICY_SMOOTHINGS, polynomial_projection
 
 __all__ = [
     "BETA_SCHEDULES", "FEATURE_DIM", "POSE_DIM", "PREDICTION_TYPES", "PRIORS",
     "NUM_SEGMENTS", "SCHEDULERS", "SEGMENT_ACTION", "SEGMENT_EGO", "SEGMENT_SCENE", "SEGMENT_WORLD", "TIMESTEP_SPACINGS", "DenoisingTransformer", "DiffusionPlanner", "PlannerConfig",
-    "TrajectoryNormalizer", "features_to_poses", "poses_to_features",
+    "POLICY_SMOOTHINGS", "TrajectoryNormalizer", "features_to_poses", "polynomial_projection", "poses_to_features",
 ]

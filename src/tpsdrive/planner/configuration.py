@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from ..constants import NAVSIM_FUTURE_STEPS
+from .smoothing import POLICY_SMOOTHINGS
 
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
 PREDICTION_TYPES = ("epsilon", "sample")
@@ -108,6 +109,11 @@ class PlannerConfig:
         "per_sample" scored NAVSIM v2's extended comfort (EC: the plan against the one made 0.5 s
         earlier) at 37.5 on synthetic_val, below constant velocity's 56.2; the next run with
         "zeros" scored 35.9, so the plans' jumps come from their conditions, not the noise.
+    policy_smoothing: the deterministic policy's plan as sampled ("none", the paper's form) or
+        projected onto polynomials in time through the ego ("cubic": constant jerk; "quadratic")
+        by `planner.smoothing.polynomial_projection`: the waypoint wiggle of the sampled plan, not
+        its course, is what failed EC (measured: planner/smoothing.py). Training, the planner fit
+        and Stage 3's stochastic rollouts are unchanged.
     detach_condition: when True (the paper: the planner is trained "independently of the
         backbone"), `forward` detaches f_t so L_plan trains the planner only; False lets
         L_plan back-propagate into the VLM (end to end).
@@ -139,6 +145,7 @@ class PlannerConfig:
     prior_hidden: int = 64
     prior_fit_steps: int = 500
     policy_noise: str = "zeros"
+    policy_smoothing: str = "none"
     detach_condition: bool = True
 
     def __post_init__(self) -> None:
@@ -179,6 +186,9 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig: world_pool={self.world_pool} must divide both sides of grid={self.grid}")
         if self.policy_noise not in POLICY_NOISES:
             raise ValueError(f"PlannerConfig: policy_noise={self.policy_noise!r} must be one of {POLICY_NOISES}")
+        if self.policy_smoothing not in POLICY_SMOOTHINGS:
+            raise ValueError(f"PlannerConfig: policy_smoothing={self.policy_smoothing!r} must be one of "
+                             f"{POLICY_SMOOTHINGS}")
         if self.prior not in PRIORS:
             raise ValueError(f"PlannerConfig: prior={self.prior!r} must be one of {PRIORS}")
 

@@ -14,6 +14,7 @@ Per batch of samples (all in one pass, KV cache on):
     detection head .predict                           -> boxes in the ego frame at t+dt (+ scores),
                                                          to GLOBAL with the ego pose at t+dt where given
     planner.sample(f_t, DDIM, fixed initial noise)    -> trajectory (B, 8, 3) (x, y, heading), ego frame at t
+    [polynomial_projection]                           -> the same, smoothed (planner config's policy_smoothing)
 
 Detection head. `head_dir` names a head fine-tuned on decoded features (what the paper scores
 the forecast with); without it the frozen Stage-0 head is used. `PlanOutput.head` says which
@@ -24,7 +25,8 @@ Noise. With `generator=None` (the deterministic policy) the initial planner nois
 planner config's `policy_noise`: zeros (the default), or a draw from a generator seeded by the
 sample token (crc32, "per_sample"); either way a plan does not depend on the batch it was in.
 With a generator, one (B, 8, 4) draw from it. The decode is greedy by default
-(deterministic); `greedy=False` samples the scene / world tokens from `generator`.
+(deterministic); `greedy=False` samples the scene / world tokens from `generator`. Every plan
+is then projected as the planner config's `policy_smoothing` says ("none": as sampled).
 
 Checkpoint layout (what `tpsdrive train sft` writes): `<out>/model` (TPSDriveModel.save_pretrained)
 and `<out>/run_config.json` with "tokenizer_dir", "bev", "data". The Stage-0 detector is not
@@ -45,12 +47,14 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
+from ..constants import KEYFRAME_DT_S
 from ..data.scene.template import SceneStruct
 from ..eval.agent import Agent
 from ..fileio import read_json, unfinished_hint
 from ..frames import Pose
 from ..keys import ATTENTION_MASK, EGO_STATUS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
 from ..perception.centerpoint import CenterPointHead
+from ..planner.smoothing import SMOOTHING_DEGREES, polynomial_projection
 from ..pretrained import state_sha256
 from ..tokenizer.model import AgentCentricTokenizer
 from ..types import Boxes, Sample, Targets
@@ -363,6 +367,9 @@ class TPSDrive(Agent):
             batch[EGO_STATUS] = torch.from_numpy(np.stack([s.kinematics.vector() for s in samples])).float()
         inputs = {k: (None if v is None else v.to(cond.device)) for k, v in self.model.planner_inputs(batch, mask).items()}
         traj = self.model.planner.sample(cond, mask, generator=generator, noise=noise.to(cond.device), **inputs).cpu()
+        smoothing = self.model.planner.config.policy_smoothing
+        if smoothing != "none":  # (B, 8, 3) projected onto polynomials in time (planner/smoothing.py)
+            traj = polynomial_projection(traj, KEYFRAME_DT_S, SMOOTHING_DEGREES[smoothing])
         t_plan = clock()
         timings = {**{f"decode_{k}": v for k, v in out.timings.items()}, "encode": t_enc - t0,
                    "decode": t_dec - t_enc, "residual_heads": t_res - t_dec, "detect": t_det - t_res,
