@@ -1,5 +1,5 @@
 # The tests' tiny run: the smallest world and model that still exercise every part of the method.
-# tests/tiny_tpsdrive.py reads this file (`tiny_config`, or `tiny_sets` to lay it over another preset as
+# tests/tiny_tpsdrive.py reads this file (`tiny_config`, or `tiny_overrides` to lay it over another preset as
 # --set overrides, e.g. over configs/demo.yaml); a test states only what it varies (its budgets, a split).
 # Not a result: every number a run of it gives is noise.
 #   tpsdrive train all --config configs/tiny.yaml --dataroot D --out runs/tiny --set stage0.steps=2 ...

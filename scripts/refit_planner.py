@@ -29,6 +29,12 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file
+
+from tpsdrive.constants import KEYFRAME_DT_S
 from tpsdrive.data.sft_dataset import SFTDataset, SFTSamples
 from tpsdrive.eval.baseline_tables import baseline_agents
 from tpsdrive.eval.pdm.evaluate import PDMEvalConfig, references, score_scenes
@@ -37,13 +43,10 @@ from tpsdrive.eval.planning import build_planning_npz, heading_from_waypoints
 from tpsdrive.eval.planning import score as planning_score
 from tpsdrive.eval.score import gt_reader
 from tpsdrive.planner import DiffusionPlanner
+from tpsdrive.planner.smoothing import SMOOTHING_DEGREES, polynomial_projection
 from tpsdrive.training.configuration import PlannerFitConfig
 from tpsdrive.training.planner_fit import fit_planner
 from tpsdrive.vlm.inference import TPSDrive, reader_of_run, run_config_of
-
-import numpy as np
-import torch
-from safetensors.torch import load_file
 
 
 
@@ -103,8 +106,15 @@ def main() -> None:
     score = Scorer(val_reader)
 
     def planner_plans(planner) -> dict:
-        return {t: p.numpy() for (cond, mask, kw), toks in zip(calls, tokens)
-                for t, p in zip(toks, planner.sample(cond, mask, **kw))}
+        """The plans TPSDrive.plan would return with `planner` (its policy_smoothing applied)."""
+        smoothing = planner.config.policy_smoothing
+        out = {}
+        for (cond, mask, kw), toks in zip(calls, tokens):
+            traj = planner.sample(cond, mask, **kw)
+            if smoothing != "none":
+                traj = polynomial_projection(traj, KEYFRAME_DT_S, SMOOTHING_DEGREES[smoothing])
+            out.update({t: p.numpy() for t, p in zip(toks, traj)})
+        return out
 
     gt_val = gt_reader(val_reader)
     items = [gt_val[i] for i in range(len(gt_val))]

@@ -1,8 +1,8 @@
 """tpsdrive.keys holds every cross-module dict key: no module of src/ spells one as a string literal.
 
 The check walks src/ with `ast`: a subscript `d["..."]`, a `d.get("...")` / `d.pop("...")`, or a dict-literal key
-whose string is one of the keys' values is a violation unless the (file, line) is listed below with why the
-string names something else (a JSON row, a config field, a Hugging Face output, ...).
+whose string is one of the keys' values is a violation unless the (file, word) is listed below with why the
+word names something else there (a JSON row, a config section, a file format's field, ...).
 """
 
 from __future__ import annotations
@@ -18,9 +18,6 @@ VALUES = {v for k, v in vars(keys).items() if k.isupper() and isinstance(v, str)
 
 # (path relative to src/tpsdrive, the string): the same word naming something that is not one of these dicts
 NOT_KEYS = {
-    ("training/loop.py", "loss"),  # the loop's log row (training/scalars.py), not the output dict
-    ("training/stage1_tokenizer.py", "loss"),  # idem: the logged scalars' names
-    ("training/stage3_grpo.py", "loss"),  # idem
     ("training/stage3_grpo.py", "valid"),  # its rollout record, one module's own dict
     ("training/stage0_detector.py", "bev"),  # run_config.json: the config section `bev`
     ("training/stage1_tokenizer.py", "bev"),  # idem

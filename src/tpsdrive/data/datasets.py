@@ -19,7 +19,6 @@ from ..keys import BEV, BOXES, INDEX, TOKENS
 from ..types import Boxes
 
 
-
 @dataclass
 class BEVFrame:
     token: str

@@ -432,7 +432,4 @@ class CenterPointHead(PreTrained, nn.Module):
             return self.decode(self(bev))
 
 
-__all__ = [
-    "CLASS_INDEX", "CenterPointConfig", "CenterPointHead", "HEATMAP", "INDICES", "OUT_LOSS", "LOSS_BOX",
-    "LOSS_HEATMAP", "BOX_MASK", "REGRESSION", "REGRESSION_CHANNELS", "focal_loss", "gaussian_radius",
-]
+__all__ = ["REGRESSION_CHANNELS", "CenterPointConfig", "CenterPointHead", "focal_loss", "gaussian_radius"]

@@ -109,11 +109,11 @@ class PlannerConfig:
         "per_sample" scored NAVSIM v2's extended comfort (EC: the plan against the one made 0.5 s
         earlier) at 37.5 on synthetic_val, below constant velocity's 56.2; the next run with
         "zeros" scored 35.9, so the plans' jumps come from their conditions, not the noise.
-    policy_smoothing: the deterministic policy's plan as sampled ("none", the paper's form) or
-        projected onto polynomials in time through the ego ("cubic": constant jerk; "quadratic")
-        by `planner.smoothing.polynomial_projection`: the waypoint wiggle of the sampled plan, not
-        its course, is what failed EC (measured: planner/smoothing.py). Training, the planner fit
-        and Stage 3's stochastic rollouts are unchanged.
+    policy_smoothing: every plan `TPSDrive.plan` returns as sampled ("none", the paper's form) or
+        projected onto polynomials in time through the ego ("cubic": constant jerk; "quadratic"),
+        heading as planned, by `planner.smoothing.polynomial_projection`: the waypoint wiggle of
+        the sampled plan, not its course, is what failed EC (measured: planner/smoothing.py).
+        Training, the planner fit and Stage 3's rollouts are unchanged.
     detach_condition: when True (the paper: the planner is trained "independently of the
         backbone"), `forward` detaches f_t so L_plan trains the planner only; False lets
         L_plan back-propagate into the VLM (end to end).

@@ -63,7 +63,8 @@ NUM_SEGMENTS = 4
 FEATURE_DIM = 4  # (x, y, cos heading, sin heading) inside the model
 SCHEDULERS = ("ddim", "ddpm")
 
-# Keys of the dict `DiffusionPlanner.forward` returns (always both).
+# (`DiffusionPlanner.forward` returns {OUT_LOSS: () mean_i w_i * per_sample_loss_i (w = 1 without weights),
+#  OUT_PER_SAMPLE_LOSS: (B,) each sample's unweighted denoising MSE}: tpsdrive.keys)
 
 
 def poses_to_features(poses: torch.Tensor) -> torch.Tensor:

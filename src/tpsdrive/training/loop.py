@@ -1,6 +1,6 @@
 """The one training loop every stage uses (Accelerate: CPU, one GPU, DDP / FSDP via `accelerate launch`).
 
-A stage hands the loop a module whose `forward(batch) -> dict` returns the scalar 'loss'
+A stage hands the loop a module whose `forward(batch) -> dict` returns the scalar OUT_LOSS ('loss')
 (plus anything else worth logging), a dataset and a `TrainConfig`. The loop owns the
 optimizer, the deterministic data order, checkpoints and exact resume:
 
@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..keys import OUT_LOSS
 from .checkpoint import load_checkpoint, save_checkpoint
 from .configuration import TrainConfig
 
@@ -253,7 +254,7 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
             # gradients sync across processes on the last micro-batch only (the sum is the same)
             with accelerator.no_sync(module) if j < micro - 1 else nullcontext():
                 out = module(_to_device(batch, accelerator.device))
-                loss = out["loss"]
+                loss = out[OUT_LOSS]
                 if not torch.isfinite(loss):
                     raise FloatingPointError(f"step {step}: loss is {loss.item()} (not finite); "
                                              f"last finite logs: {logs[-1:]}")

@@ -46,18 +46,18 @@ class TokenizerTraining(nn.Module):
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
         bev = batch[BEV]
         out = self.tokenizer(bev)
-        logs = {"loss": out[OUT_LOSS], "rec": out[OUT_REC_LOSS], "perplexity_l1": out[OUT_PERPLEXITY][0]}
+        logs = {OUT_LOSS: out[OUT_LOSS], "rec": out[OUT_REC_LOSS], "perplexity_l1": out[OUT_PERPLEXITY][0]}
         if self.tokenizer.phase == "residual":
             # E is frozen, so the commitment term has nothing to train, and the codebook (VQ) term would pull
             # V2..VL back to the k-means centroids of the residuals; the phase trains on reconstruction alone.
-            logs["loss"] = self.tokenizer.config.rec_weight * out[OUT_REC_LOSS]
+            logs[OUT_LOSS] = self.tokenizer.config.rec_weight * out[OUT_REC_LOSS]
         guided = self.tokenizer.phase == "primary" and self._head and (self.guidance.heatmap_weight or self.guidance.box_weight)
         if guided:
             head = self._head[0]
             if next(head.parameters()).device != bev.device:  # kept out of .to() / prepare(): move it here
                 head.to(bev.device)
             det = head.loss(head(out[OUT_RECONSTRUCTION]), head.build_targets(batch[BOXES], bev.device))
-            logs["loss"] = (logs["loss"] + self.guidance.heatmap_weight * det[LOSS_HEATMAP]
+            logs[OUT_LOSS] = (logs[OUT_LOSS] + self.guidance.heatmap_weight * det[LOSS_HEATMAP]
                             + self.guidance.box_weight * det[LOSS_BOX])
             logs["hm"], logs["box"] = det[LOSS_HEATMAP], det[LOSS_BOX]
         return logs

@@ -179,7 +179,7 @@ class GRPOModule(nn.Module):
         l_rl = planner(cond, cond_mask, ro.trajectories, weights=rd["weights"].reshape(-1), **inputs)[OUT_LOSS]
         l_bc = planner(cond, cond_mask, rd["gt"], valid=rd["valid"], **inputs)[OUT_LOSS]
         loss = s3.world_weight * (l_clip + s3.kl_weight * kl) + s3.plan_weight * (l_rl + s3.bc_weight * l_bc)
-        out = {"loss": loss, "l_clip": l_clip, "kl": kl, "l_plan_rl": l_rl, "l_bc": l_bc,
+        out = {OUT_LOSS: loss, "l_clip": l_clip, "kl": kl, "l_plan_rl": l_rl, "l_bc": l_bc,
                "clip_fraction": stats["clip_fraction"], "ratio_mean": stats["ratio_mean"],
                "reward_mean": rd["reward"].mean(), "reward_std": rd["reward"].std(dim=1, unbiased=False).mean(),
                "advantage_abs": rd["adv"].abs().mean()}
