@@ -152,7 +152,12 @@ def main() -> None:
                 for name in ("conditions.safetensors", "conditions.json"):
                     shutil.copy(Path(tmp) / name, Path(cache_dir) / name)
         model.planner.eval().requires_grad_(False)
-        row = {"row": "refit", **variant, **score(planner_plans(model.planner)), "fit_s": round(time.time() - t0)}
+        plans = planner_plans(model.planner)
+        row = {"row": "refit", **variant, **score(plans), "fit_s": round(time.time() - t0)}
+        if model.planner.config.policy_smoothing == "none":  # the same plans with the cubic projection
+            tokens_all = sorted(plans)
+            cubic = polynomial_projection(torch.from_numpy(np.stack([plans[t] for t in tokens_all])), KEYFRAME_DT_S, 3)
+            row["cubic"] = score(dict(zip(tokens_all, cubic.numpy())))["raw"]
         if planner_kw.get("prior") == "ego_mlp":
             prior = {t: p.numpy() for (_, _, kw), toks in zip(calls, tokens)
                      for t, p in zip(toks, model.planner.prior(kw["ego"], torch.device("cpu"), kw.get("command")))}
