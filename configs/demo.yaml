@@ -106,6 +106,10 @@ stage2:
       prediction_type: sample   # the clean trajectory (epsilon needs far more steps; PlannerConfig docstring)
       world_pool: 5             # 5 x 5 cells -> one memory token with its cell embedding: 25 world tokens, not 625
       prior: cv_yaw_rate        # TPS-Drive*: denoise the residual to the kinematics' CV + yaw-rate rollout
+      policy_smoothing: cubic   # every plan projected onto a cubic in time (heading as planned): the sampled plan's
+                                # waypoint wiggle failed extended comfort; TPS-Drive* on 5 worlds, EPDMS +2.0 / +6.2
+                                # (demo worlds 0 / 1, seen) and +1.6 / +1.4 / -0.1 (learn seeds 0 / 1 / 2, held
+                                # out), L2 within +-0.02 m (README, "The plan's wiggle and extended comfort")
   # after the SFT steps: the detached planner fitted on the trained VLM's own decoded f_t of every training
   # sample, cached once (training/planner_fit.py)
   planner_fit:

@@ -5,7 +5,7 @@
 The run's VLM and planner are untouched: the val keyframes are planned once as sampled (the run's
 policy with policy_smoothing "none"; cached in --cache when given), then each smoothing is the same
 `polynomial_projection` TPSDrive.plan applies. Prints one JSON line per smoothing: ST-P3 L2 / CR
-averages and EPDMS with its sub-scores (scripts/refit_planner.py's Scorer).
+averages, EPDMS with its sub-scores (scripts/refit_planner.py's Scorer) and PDMS.
 """
 import argparse
 import json
@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from tpsdrive.constants import KEYFRAME_DT_S
+from tpsdrive.eval.pdm.evaluate import score_scenes
 from tpsdrive.planner.smoothing import POLICY_SMOOTHINGS, SMOOTHING_DEGREES, polynomial_projection
 from tpsdrive.vlm.inference import TPSDrive, reader_of_run, run_config_of
 
@@ -52,7 +53,9 @@ def main() -> None:
     raw = torch.from_numpy(np.stack([plans[t] for t in tokens]))
     for smoothing in POLICY_SMOOTHINGS:
         out = raw if smoothing == "none" else polynomial_projection(raw, KEYFRAME_DT_S, SMOOTHING_DEGREES[smoothing])
-        print(json.dumps({"smoothing": smoothing, **score(dict(zip(tokens, out.numpy())))["raw"]}), flush=True)
+        plans_s = dict(zip(tokens, out.numpy()))
+        pdms = score_scenes(score.scenes, plans_s, "v1", refs=score.refs)["pdms"]
+        print(json.dumps({"smoothing": smoothing, **score(plans_s)["raw"], "pdms": round(pdms, 4)}), flush=True)
 
 
 if __name__ == "__main__":
