@@ -38,6 +38,7 @@ stage0:
   steps: 100              # the demo's budget (<= 13 min on 2 cores); learn.yaml trains longer
   batch_size: 8
   lr: 0.002
+  save_every: 50          # a checkpoint mid-stage (Stage 0 / 1 and the head too): a kill loses at most half a stage
 tokenizer:
   downsample: 4
   hidden_channels: 64
@@ -54,14 +55,17 @@ stage1_primary:
   steps: 100
   batch_size: 8
   lr: 0.002
+  save_every: 50
 stage1_residual:
   steps: 60
   batch_size: 8
   lr: 0.002
+  save_every: 30
 head_finetune:
   steps: 60
   batch_size: 8
   lr: 0.001
+  save_every: 30
 # Stage 2: tpsdrive train sft --tokenizer runs/demo/stage1r --config configs/demo.yaml --out runs/demo/stage2
 # (two CPU processes: torchrun --nproc_per_node 2 -m tpsdrive.cli train sft ...; same result as one process
 # with grad_accum_steps: 2). The backbone is the tiny random Qwen3.5-VL (4 layers x 256 wide, LoRA).
@@ -79,7 +83,7 @@ stage2:
   warmup_steps: 10
   mixed_precision: auto   # bf16 on a GPU that has it, fp32 on the CPU
   log_every: 10
-  save_every: 50
+  save_every: 20          # mid-stage checkpoint (a kill loses at most half of the SFT)
   model:                        # its code sizes (K_1, K_l, the 25 x 25 token grid, L - 1) follow the tokenizer
     persistence_prior: false    # true: + a learned logit at each cell's current code (every level), so the forecast
                                 # copies the present by default (vlm/persistence_prior.py). Measured here (seed 0):

@@ -103,3 +103,12 @@ def test_a_preset_can_start_from_another(tmp_path):
     assert learn.stage2.planner_fit.steps == 800 and learn.stage2.planner_fit.condition == demo.stage2.planner_fit.condition
     assert learn.stage2.planner_fit.max_conditions == 512 and demo.stage2.planner_fit.max_conditions == 0
     assert learn.stage3.in_demo is False and demo.stage3.in_demo is True  # the learn preset skips Stage 3
+
+
+@pytest.mark.parametrize("preset", ["demo", "learn", "ablation"])
+def test_every_stage_of_a_cpu_preset_checkpoints_mid_stage(preset):
+    """A kill loses at most part of a stage: each training stage of the CPU presets saves before its last step."""
+    cfg = load_config(f"configs/{preset}.yaml")
+    for name in ("stage0", "stage1_primary", "stage1_residual", "head_finetune", "stage2"):
+        stage = getattr(cfg, name)
+        assert 0 < stage.save_every < stage.steps, (preset, name, stage.save_every, stage.steps)
