@@ -34,6 +34,7 @@ NOT_KEYS = {
     ("data/world/raycast.py", "class_index"),  # the world's box arrays
     ("data/world/writer.py", "index"),  # nuScenes' category table field
     ("eval/pdm/scene.py", "ego"),  # the PDM scene JSON
+    ("data/bev_precomputed.py", "tokens"),  # the features manifest (a file format of its own)
     ("eval/planning.py", "tokens"),  # the planning .npz arrays (docs/metrics.md)
     ("eval/planning.py", "valid"),  # idem
     ("experiments/tokenizer_ablation.py", "perplexity"),  # the ablation's result row

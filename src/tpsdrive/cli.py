@@ -1,4 +1,4 @@
-"""`tpsdrive` command line: generate | viz sample | train | experiment | eval planning|pdm|pdm-export|baselines|model | plan | demo.
+"""`tpsdrive` command line: generate | viz sample | bev export | train | experiment | eval planning|pdm|pdm-export|baselines|model | plan | demo.
 
 Every command fails on bad input with one line naming the bad value (exit code 2).
 """
@@ -47,6 +47,30 @@ def _cmd_viz_sample(args) -> int:
     out = draw_sample(sample, targets, args.out, bev_channel_names=reader.bev_source.channel_names,
                       grid=cfg.bev.grid)
     print(f"wrote {out}")
+    return 0
+
+
+def _cmd_bev_export(args) -> int:
+    import dataclasses
+    import json
+
+    from .configio import to_dict
+    from .data.bev_precomputed import export_bev
+    from .data.datasets import make_reader
+
+    cfg = load_config(args.config, args.set + ([f"data.version={args.version}"] if args.version else []))
+    dataroot = args.dataroot or cfg.data.dataroot
+    if not dataroot:
+        raise ConfigError("no dataset: pass --dataroot DIR or set data.dataroot in the config")
+    bev = dataclasses.replace(cfg.bev, source=args.source, features_dir="")  # the maps are made, not read back
+    out = writable_dir(args.out)
+    reader = make_reader(dataclasses.replace(cfg, bev=bev), dataroot, args.split)
+    what = (f"{args.source} (privileged, simulated perception: GT map and boxes through the noise model), data.seed "
+            f"{cfg.data.seed}, bev {json.dumps(to_dict(bev), sort_keys=True)}")
+    manifest = export_bev(reader, bev.grid, out, source=what, progress=True)
+    c, h, w = manifest.shape
+    print(f"wrote {len(reader)} maps ({c} x {h} x {w}) of split {args.split} into {out} (its manifest lists "
+          f"{len(manifest.tokens)} keyframes); read them with --set bev.source=precomputed --set bev.features_dir={out.resolve()}")
     return 0
 
 
@@ -342,6 +366,18 @@ def build_parser() -> argparse.ArgumentParser:
     vs.add_argument("--out", required=True)
     common(vs)
     vs.set_defaults(func=_cmd_viz_sample)
+
+    b = sub.add_parser("bev", help="BEV maps: export them for the precomputed source")
+    bsub = b.add_subparsers(dest="what", required=True)
+    bx = bsub.add_parser("export", help="write every keyframe's B_t of a split as <out>/<token>.safetensors + "
+                                        "manifest.json (read back with bev.source=precomputed)")
+    bx.add_argument("--source", choices=("raster",), default="raster", help="the source that makes the maps")
+    bx.add_argument("--dataroot", default=None, help="default: data.dataroot of the config")
+    bx.add_argument("--version", default=None, help="dataset version folder (default: data.version of the config)")
+    bx.add_argument("--split", required=True, help="split name (devkit split, or one of the dataroot's splits.json)")
+    bx.add_argument("--out", required=True, help="the features directory (another split may be exported into it)")
+    common(bx)
+    bx.set_defaults(func=_cmd_bev_export)
 
     t = sub.add_parser("train", help="train one stage (resumes from <out>/checkpoint-last)")
     tsub = t.add_subparsers(dest="stage", required=True)

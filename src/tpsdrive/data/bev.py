@@ -5,8 +5,9 @@ One concept over ~640 lines: the BEV a model reads (its grid, channels, noise mo
 The raster BEV is a PRIVILEGED, SIMULATED perception output: it is drawn from the ground-truth
 vector map and GT boxes of ONE frame, passed through a perception-noise model
 (`PerceptionNoiseConfig`). It stands in for BEVFormer features, which cannot be had here;
-every report that uses it must say so. Camera-based (LSS-style) and precomputed (e.g. a
-BEVFormer export) sources implement the same `BEVSource` interface.
+every report that uses it must say so. Maps computed elsewhere (e.g. a BEVFormer export, or this
+raster exported by `tpsdrive bev export`) are read by token through `KeyedBEVSource`
+(`bev_precomputed.py`).
 
 Temporal BEV (`BEVHistoryConfig`, `TemporalBEVSource`): BEVFormer's features carry the previous
 BEV aligned by the ego motion, so a planner without ego status still sees its own motion. The
@@ -259,6 +260,20 @@ class BEVSource(abc.ABC):
         rng: the only source of randomness (perception noise).
         Returns (C, H, W) float32, C = len(channel_names).
         """
+
+
+class KeyedBEVSource(abc.ABC):
+    """A BEV source whose maps exist already, one per keyframe (e.g. BEVFormer features a user exported): the
+    reader asks it by sample token instead of rendering (`bev_precomputed.PrecomputedBEVSource`)."""
+
+    @property
+    @abc.abstractmethod
+    def channel_names(self) -> tuple[str, ...]:
+        """C names, in channel order."""
+
+    @abc.abstractmethod
+    def load(self, token: str) -> np.ndarray:
+        """(C, H, W) float32 B_t of the keyframe ``token``, in its ego frame (the grid convention above)."""
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""The data sections of the config: where the dataset lives (`DataConfig`) and the raster BEV source (`BEVConfig`)."""
+"""The data sections of the config: where the dataset lives (`DataConfig`) and the BEV source (`BEVConfig`)."""
 
 from __future__ import annotations
 
@@ -33,21 +33,42 @@ class DataConfig:
             raise ValueError(f"{self.map_radius_m=} must be > 0")
 
 
+BEV_SOURCES = ("raster", "precomputed")
+
+
 @dataclass(frozen=True)
 class BEVConfig:
-    """The raster BEV source (privileged, simulated perception).
+    """The BEV B_t a model reads: which source makes it, on which grid.
 
-    grid: the BEV grid (ego frame). noise: the perception-noise model.
-    history: past keyframes' BEVs aligned into the current frame (`BEVHistoryConfig`). Off by default so
-        that a run config saved before it existed (no ``bev.history`` key) reads the channels it was
-        trained on; every preset switches it on.
+    source: ``raster`` (privileged, simulated perception: the GT map and boxes through `noise`, with the
+        aligned past keyframes of `history`), or ``precomputed`` (maps read by sample token from
+        `features_dir`, e.g. a user's BEVFormer export or `tpsdrive bev export`; `bev_precomputed.py`).
+    grid: the BEV grid (ego frame); a precomputed directory's manifest must have the same.
+    noise / history: the raster's perception-noise model and its history (`BEVHistoryConfig`; off by default so
+        that a run config saved before it existed, no ``bev.history`` key, reads the channels it was trained
+        on; every preset switches it on). Not used by ``precomputed``: its maps are B_t as exported.
+    features_dir: the precomputed source's directory.
     """
 
     grid: BEVGridConfig = field(default_factory=BEVGridConfig)
     noise: PerceptionNoiseConfig = field(default_factory=PerceptionNoiseConfig)
     history: BEVHistoryConfig = field(default_factory=BEVHistoryConfig)
+    source: str = "raster"
+    features_dir: str = ""
+
+    def __post_init__(self) -> None:
+        if self.source not in BEV_SOURCES:
+            raise ValueError(f"bev.source={self.source!r}, expected one of {BEV_SOURCES}")
+        if self.source == "precomputed" and not self.features_dir:
+            raise ValueError("bev.source=precomputed needs bev.features_dir (the directory `tpsdrive bev export` "
+                             "or the user's exporter wrote)")
 
     @property
     def channel_names(self) -> tuple[str, ...]:
-        """The C channel names of B_t: the raster's `CHANNELS`, then the history channels (if enabled)."""
+        """The C channel names of B_t: the raster's `CHANNELS`, then the history channels (if enabled); for
+        ``precomputed``, the names its manifest lists."""
+        if self.source == "precomputed":
+            from .bev_precomputed import BEVManifest
+
+            return BEVManifest.read(self.features_dir).channels
         return history_channel_names(CHANNELS, self.history)

@@ -63,9 +63,14 @@ class BEVFrames(torch.utils.data.Dataset):
 
 def make_bev_source(bev_cfg):
     """The BEV source of a `BEVConfig`: the raster source, wrapped in a `TemporalBEVSource` when
-    ``bev_cfg.history.enabled``. Its channel_names equal ``bev_cfg.channel_names``."""
+    ``bev_cfg.history.enabled``, or the precomputed maps of ``bev_cfg.features_dir``. Its channel_names equal
+    ``bev_cfg.channel_names``."""
     from .bev import RasterBEVSource, TemporalBEVSource
 
+    if bev_cfg.source == "precomputed":
+        from .bev_precomputed import PrecomputedBEVSource
+
+        return PrecomputedBEVSource(bev_cfg.features_dir, bev_cfg.grid)
     source = RasterBEVSource(grid=bev_cfg.grid, noise=bev_cfg.noise)
     return TemporalBEVSource(source, bev_cfg.history) if bev_cfg.history.enabled else source
 

@@ -115,7 +115,7 @@ from ..constants import (
 from ..errors import DatasetError
 from ..frames import Pose, global_to_ego, quaternion_yaw, wrap_angle
 from ..types import Boxes, CameraImage, EgoKinematics, Sample, Targets, Trajectory, VectorMap
-from .bev import TemporalBEVSource
+from .bev import KeyedBEVSource, TemporalBEVSource
 from .map_expansion import ExpansionMap, MapFormatError, load_expansion_map
 from .nuscenes_tables import (
     check_finite,
@@ -154,7 +154,8 @@ class NuScenesReader:
         split name (``create_splits_scenes``); splits.json wins when both have the name.
     bev_source: object with ``render(vector_map_ego, boxes_t, rng) -> (C, H, W)``, or None. It
         receives the perception copy of the boxes (backward-difference velocities). A
-        `TemporalBEVSource` adds the aligned past keyframes' channels (module docstring, "BEV").
+        `TemporalBEVSource` adds the aligned past keyframes' channels (module docstring, "BEV"); a
+        `KeyedBEVSource` (precomputed maps) is asked by sample token instead.
     delta_keyframes: Δt of the world model, in keyframes.
     map_radius_m: half-side of the map crop square (m).
     seed: base seed of the per-sample BEV rng.
@@ -384,7 +385,9 @@ class NuScenesReader:
         vmap = self._vector_map(scene, int(sample["timestamp"]), ego)
         bev = None
         source = self.bev_source
-        if isinstance(source, TemporalBEVSource):
+        if isinstance(source, KeyedBEVSource):
+            bev = source.load(token)
+        elif isinstance(source, TemporalBEVSource):
             current = self._cached_base_render(source, scene, k, vmap)
             past = [(self._cached_base_render(source, scene, k - h), ego.inverse().compose(scene.ego_poses[k - h]))
                     if k - h >= 0 else None for h in source.offsets_keyframes]  # keyframes before t only
