@@ -1,5 +1,6 @@
 """`tpsdrive eval model` in-process on the session world with a tiny random TPS-Drive run (tests/tiny_tpsdrive.py):
-the row's keys, the PDM metrics skipped without the world-state sidecar, and one-line errors with no output file."""
+the row's keys, every metric on the real nuScenes layout (no world-state sidecar), and one-line errors with no
+output file."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from fixtures import real_layout
 from tiny_tpsdrive import TINY, build_tiny_run
 from tpsdrive.cli import main
 from tpsdrive.config import load_config
@@ -54,29 +56,30 @@ def test_eval_model_writes_the_demo_row(run_dir, world, tmp_path, capsys):
     assert not list(out.parent.glob(".*.tmp")) and "wrote" in capsys.readouterr().out
 
 
-def _without_world_states(dataroot: Path, copy: Path) -> Path:
-    """A copy of the dataroot made of symlinks, without <version>/world_states (as on real nuScenes)."""
-    copy.mkdir()
-    for entry in dataroot.iterdir():
-        if entry.name != VERSION:
-            (copy / entry.name).symlink_to(entry.resolve())
-    (copy / VERSION).mkdir()
-    for entry in (dataroot / VERSION).iterdir():
-        if entry.name != "world_states":
-            (copy / VERSION / entry.name).symlink_to(entry.resolve())
-    return copy
-
-
-def test_without_the_world_state_sidecar_pdm_metrics_are_skipped(run_dir, world, tmp_path, capsys):
-    root = _without_world_states(Path(world.dataroot), tmp_path / "data")
+def test_on_real_nuscenes_layout_every_metric_is_given(run_dir, tmp_path, capsys):
+    """The real-layout fixture (v1.0-mini tables, no world-state sidecar, no light states): L2 / CR, future NDS / mAP
+    and PDMS / EPDMS from the PDM scenes built from its 2 Hz annotations (eval/pdm/export.py)."""
+    root = real_layout.build_real_layout(str(tmp_path / "real"))
     out = tmp_path / "row.json"
-    assert _eval(run_dir, str(root), out, "--max-samples", "2", "--version", VERSION) == 0
+    assert main(["eval", "model", "--checkpoint", str(run_dir / "stage2"), "--dataroot", root, "--version",
+                 real_layout.VERSION, "--split", "mini_train", "--out", str(out)]) == 0
     row = json.loads(out.read_text())
-    assert row["pdms"] is None and row["epdms"] is None
-    assert set(row["skipped"]) == {"pdms", "epdms"}
-    assert "world-state sidecar" in row["skipped"]["pdms"] and "world_states" in row["skipped"]["pdms"]
-    assert math.isfinite(row["stp3"]["L2"]["avg"]) and math.isfinite(row["nds"])
-    assert "skipped pdms" in capsys.readouterr().out
+    assert row["skipped"] == {} and row["n_keyframes"] == real_layout.N_KEYFRAMES
+    assert row["version"] == real_layout.VERSION and row["pdm_v2"]["n_scenes"] == 4  # keyframes with 8 future poses
+    for key in ("nds", "map", "pdms", "epdms"):
+        assert math.isfinite(row[key]), (key, row[key])
+    assert all(math.isfinite(v) for v in row["stp3"]["L2"].values())
+    assert "wrote" in capsys.readouterr().out
+
+
+def test_without_maps_a_run_that_read_maps_refuses_in_one_line(run_dir, tmp_path, capsys):
+    root = real_layout.build_real_layout(str(tmp_path / "real"))
+    os.remove(os.path.join(root, "maps", "expansion", f"{real_layout.LOCATION}.json"))
+    out = tmp_path / "row.json"
+    rc = main(["eval", "model", "--checkpoint", str(run_dir / "stage2"), "--dataroot", root, "--version",
+               real_layout.VERSION, "--split", "mini_train", "--out", str(out), "--max-samples", "2"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "map-expansion file not found" in err and not out.exists()  # the run read maps: required
 
 
 @pytest.mark.parametrize("what", ["checkpoint", "dataroot", "split"])

@@ -271,12 +271,31 @@ def _mirror_without_world_states(world, tmp_path) -> str:
     return str(root)
 
 
-def test_missing_sidecar_is_one_line_error(world, tmp_path):
+def test_without_the_sidecar_the_scenes_come_from_the_annotations(world, tmp_path, exported):
+    """Real nuScenes has no sidecar: the export then reads the 2 Hz annotations (`data.annotation_states`). On the
+    synthetic world both exist, so the two exports are compared: the same keyframes, expert, map and route; agents
+    at t the annotated subset of the sidecar's; the expert and constant velocity score alike on both."""
+    from tpsdrive.eval.pdm.evaluate import score_scenes
+
     root = _mirror_without_world_states(world, tmp_path)
-    with pytest.raises(DatasetError) as e:
-        ex.export_scenes(root, SPLIT)
-    msg = str(e.value)
-    assert "\n" not in msg and os.path.join(root, VERSION, "world_states") in msg and "tpsdrive generate" in msg
+    approx = ex.export_scenes(root, SPLIT)
+    assert [s.token for s in approx] == [s.token for s in exported]
+    for a, b in zip(approx, exported):
+        assert np.allclose(a.human, b.human, atol=1e-6)
+        assert [ln.token for ln in a.lanes] == [ln.token for ln in b.lanes] and a.lights == b.lights
+        assert np.allclose(a.ego.velocity, b.ego.velocity, atol=0.5)  # central vs backward difference of speed
+        sidecar_at_t = {g.token: g.states[0] for g in b.agents if np.isfinite(g.states[0]).all()}
+        for g in a.agents:
+            if np.isfinite(g.states[0]).all():
+                assert np.allclose(g.states[0][:2], sidecar_at_t[g.token][:2], atol=1e-3)  # annotations: mm rounding
+    results = {}
+    for name, scenes in (("sidecar", exported), ("annotations", approx)):
+        plans_cv = {s.token: np.column_stack([np.hypot(*s.ego.velocity) * 0.5 * np.arange(1, 9), np.zeros((8, 2))])
+                    for s in scenes}
+        results[name] = [score_scenes(scenes, plans, "v2")["epdms"] for plans in
+                         ({s.token: s.human for s in scenes}, plans_cv)]
+    print(f"\nEPDMS (expert, CV) with the sidecar {results['sidecar']}, from the annotations {results['annotations']}")
+    assert np.allclose(results["annotations"], results["sidecar"], atol=0.05), results
 
 
 def test_malformed_sidecar_is_one_line_error(tmp_path):

@@ -127,13 +127,20 @@ def test_an_extra_metric_reads_the_plans_and_the_gt(gt, tmp_path):
     assert "reward_mean" not in score(ExpertAgent(), gt, tmp_path, max_samples=N)
 
 
-def test_without_the_world_state_sidecar_the_pdm_scores_are_skipped(world, tmp_path):
+def test_without_maps_the_pdm_scores_are_skipped_with_the_reason(world, tmp_path):
+    """Data without map expansion (data.require_maps=false) has no drivable area or lanes: PDMS / EPDMS are skipped,
+    naming the missing file; the open-loop metrics are still given. (Without the world-state sidecar the PDM scenes
+    come from the annotations: tests/eval/test_pdm_export.py.)"""
     root = tmp_path / "data"
-    shutil.copytree(world.dataroot, root, ignore=shutil.ignore_patterns("world_states"))
-    reader = gt_reader(make_reader(load_config(None, []), str(root), SPLIT))
-    row = score(ConstantVelocityAgent(), reader, tmp_path / "e", max_samples=N)
-    assert row["pdms"] is None and row["stp3"] is not None and "world-state sidecar" in row["skipped"]["pdms"]
-    res = run_baselines(lambda r, split: gt_reader(make_reader(load_config(None, []), r, split)), str(root),
-                        tmp_path / "b", "synthetic_train", SPLIT)
-    assert "world-state sidecar" in res["skipped"]["epdms"] and res["rows"][0]["v2"] is None
-    assert "skipped: no world-state sidecar" in (Path(tmp_path / "b") / "tables.md").read_text()
+    shutil.copytree(world.dataroot, root, ignore=shutil.ignore_patterns("world_states", "expansion"))
+    cfg = load_config(None, ["data.require_maps=false"])
+    with pytest.warns(UserWarning):
+        reader = gt_reader(make_reader(cfg, str(root), SPLIT))
+        row = score(ConstantVelocityAgent(), reader, tmp_path / "e", max_samples=N)
+    assert row["pdms"] is None and row["stp3"] is not None and "no map-expansion file" in row["skipped"]["pdms"]
+    assert str(root / "maps" / "expansion") in row["skipped"]["epdms"]
+    with pytest.warns(UserWarning):
+        res = run_baselines(lambda r, split: gt_reader(make_reader(cfg, r, split)), str(root), tmp_path / "b",
+                            "synthetic_train", SPLIT)
+    assert "no map-expansion file" in res["skipped"]["epdms"] and res["rows"][0]["v2"] is None
+    assert "skipped: no map-expansion file" in (Path(tmp_path / "b") / "tables.md").read_text()

@@ -22,8 +22,9 @@ pose and scored by the devkit (`evaluate_tokens`, token subset) over the keyfram
 
 Skipped, never a crash: "stp3" / "uniad" when the agent plans no trajectory or no planned keyframe
 has a full 3 s future; "pdms" / "epdms" (and "pdm_v1" / "pdm_v2") without a trajectory, without the
-world-state sidecar (``<dataroot>/<version>/world_states/<scene>.npz``: real nuScenes has none) or
-without a keyframe with a full 4 s future; "nds" / "map" (and the frozen-head pair) when the agent
+map-expansion files (``data.require_maps=false`` data) or without a keyframe with a full 4 s future
+(the agents come from the world-state sidecar where the synthetic world has one, else from the 2 Hz
+annotations: real nuScenes, `pdm/export.py`); "nds" / "map" (and the frozen-head pair) when the agent
 forecasts nothing, no planned keyframe has a keyframe dt later in its scene, or those carry no
 annotations (a test split); any scalar metric that comes out non-finite.
 
@@ -49,11 +50,10 @@ from pathlib import Path
 import numpy as np
 
 from ..constants import NUSCENES_FUTURE_STEPS
-from ..data.world.world_states import missing_world_states
 from .agent import Agent
 from .detection import evaluate_tokens
 from .pdm.evaluate import SCORE_NAME, PDMEvalConfig, references, score_scenes
-from .pdm.export import export_scenes
+from .pdm.export import export_scenes, missing_maps
 from .planning import PlanningInputs, build_planning_npz, evaluate_planning
 
 __all__ = ["ROW_KEYS", "RowMetric", "ScoredPlans", "Scorer", "gt_reader", "score"]
@@ -131,11 +131,10 @@ class Scorer:
         """(the PDM scenes of the scored keyframes, None) or (None, why there are none)."""
         if self._scenes is None:
             reader = self.reader
-            missing = missing_world_states(reader)
+            missing = missing_maps(reader)
             if missing:
-                self._scenes = None, (f"no world-state sidecar {missing[0]} ({len(missing)} of {len(reader._scenes)} "
-                                      "scenes lack one; the PDM scenes need the agents at 10 Hz, which only the "
-                                      "synthetic generator writes)")
+                self._scenes = None, (f"no map-expansion file {missing[0]} ({len(missing)} of {len(reader._scenes)} "
+                                      "scenes lack one; the PDM scenes need the drivable area and the lanes)")
             else:
                 wanted = {reader.sample_tokens[i] for i in self.indices}
                 scenes = [s for s in export_scenes(reader.dataroot, reader.split, version=reader.version, reader=self.gt)

@@ -3,8 +3,8 @@
     ws = load_world_states(world_states_path(reader, scene_name))   # <dataroot>/<version>/world_states/<scene>.npz
     series = ego_series(ws)                                         # (S, 7) the ego's 10 Hz states
 
-Real nuScenes has no sidecar (`missing_world_states` lists the scenes without one); the PDM scenes
-(eval/pdm/export.py) and the reward's scene terms need it.
+Real nuScenes has no sidecar: there the PDM scenes (eval/pdm/export.py) and the reward's scene terms
+read states built from the 2 Hz annotations instead (`data.annotation_states`).
 """
 
 from __future__ import annotations
@@ -93,10 +93,3 @@ def ego_series(ws: WorldStates) -> np.ndarray:
 def world_states_path(reader: NuScenesReader, scene_name: str) -> str:
     """``<dataroot>/<version>/world_states/<scene>.npz``: the sidecar the export reads a scene's agents from."""
     return os.path.join(reader.dataroot, reader.version, "world_states", f"{scene_name}.npz")
-
-
-def missing_world_states(reader: NuScenesReader) -> list[str]:
-    """The world-state sidecar files of ``reader``'s scenes that do not exist (real nuScenes has none)."""
-    return [p for p in (world_states_path(reader, s.name) for s in reader._scenes) if not os.path.isfile(p)]
-
-

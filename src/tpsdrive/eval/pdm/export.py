@@ -1,4 +1,4 @@
-"""Export synthetic-world keyframes from a dataset ON DISK into PDM scenes (``scene.PDMScene``).
+"""Export keyframes of a dataset ON DISK into PDM scenes (``scene.PDMScene``): the synthetic world, or real nuScenes.
 
 Frames and units (as in ``scene``): every output array is in the ego (rear-axle) frame of the
 keyframe t, x forward, y left, metres / radians / m/s / m/s^2; time index k = 0 .. 40 means
@@ -16,8 +16,12 @@ Data source of each field:
 
 - ``token``: the sample token. ``previous``: the sample 0.5 s earlier in the scene (``sample.prev``,
   i.e. keyframe k - 1; None at k = 0), its ego pose expressed in the frame at t.
-- ``agents``: the world-state sidecar ``<dataroot>/<version>/world_states/<scene>.npz``
-  (``data.world.writer.write_world_states``; read by ``data.world.world_states``), objects 1 .. A-1 (0 is the ego) at steps
+- ``agents``: the scene's 10 Hz world states (``scene_world_states``): the world-state sidecar
+  ``<dataroot>/<version>/world_states/<scene>.npz`` when it exists (the synthetic world:
+  ``data.world.writer.write_world_states``; read by ``data.world.world_states``), else states built
+  from the 2 Hz annotations and ego poses (real nuScenes: ``data.annotation_states``, agents
+  interpolated linearly between keyframes, 5 steps per keyframe interval; its docstring lists the
+  approximations). Objects 1 .. A-1 (0 is the ego) at steps
   s .. s + 40 (s = the keyframe's step, found by its timestamp). x, y = box centre, yaw, and
   (vx, vy) = speed * (cos, sin)(yaw), all moved into the frame at t; NaN rows where ``present`` is
   False. Kept: objects within ``radius_m`` of the ego (same step) at any present step of the
@@ -64,7 +68,8 @@ Data source of each field:
   route centre line is cut to arc lengths within ``radius_m`` of the ego's projection at t.
 - ``lights``: every light named by an output lane or lying in the disc; 41 states at
   t + k * 0.1 s from the traffic-light sidecar as the reader parses it: the state at tau = the last
-  change with t_us <= tau, 'unknown' when there is none or the light is not in the sidecar.
+  change with t_us <= tau, 'unknown' when there is none or the light is not in the sidecar (real
+  nuScenes has no light states: every light is 'unknown', which TLC never fails).
 
 Scenes, keyframe tokens / timestamps / ego poses and the parsed light sidecar come from the
 reader's scene index (``NuScenesReader._scenes``, ``_light_states``; no public accessor yet), so
@@ -84,6 +89,7 @@ import shapely
 from shapely.geometry import LineString, Point, Polygon
 
 from ...constants import NAVSIM_FUTURE_STEPS, STEPS_PER_KEYFRAME
+from ...data.annotation_states import annotation_world_states
 from ...data.map_matching import MapInfo, locate, map_info, route_lanes, route_neighbourhood, route_polyline
 from ...data.nuscenes import NuScenesReader
 from ...data.world.world_states import WorldStates, ego_series, load_world_states, world_states_path
@@ -148,9 +154,26 @@ class _SceneContext:
     radius_m: float
 
 
+def scene_world_states(reader: NuScenesReader, scene) -> WorldStates:
+    """The scene's 10 Hz states: its world-state sidecar when the dataset has one (the synthetic world), else built
+    from the 2 Hz annotations and ego poses (`data.annotation_states`: real nuScenes)."""
+    path = world_states_path(reader, scene.name)
+    return load_world_states(path) if os.path.exists(path) else annotation_world_states(reader, scene)
+
+
+def _map_path(reader: NuScenesReader, location: str) -> str:
+    return os.path.join(reader.dataroot, "maps", "expansion", f"{location}.json")
+
+
+def missing_maps(reader: NuScenesReader) -> list[str]:
+    """The map-expansion files of ``reader``'s scenes that do not exist (the PDM scenes cannot be built without)."""
+    return list(dict.fromkeys(p for p in (_map_path(reader, s.location) for s in reader._scenes)
+                              if not os.path.isfile(p)))
+
+
 def _scene_context(reader: NuScenesReader, scene, speed_limit_mps: float, radius_m: float) -> _SceneContext:
-    ws = load_world_states(world_states_path(reader, scene.name))
-    info = map_info(os.path.join(reader.dataroot, "maps", "expansion", f"{scene.location}.json"))
+    ws = scene_world_states(reader, scene)
+    info = map_info(_map_path(reader, scene.location))
     series = ego_series(ws)
     route = route_lanes(info, series[:, :3])
     return _SceneContext(scene.name, list(scene.sample_tokens), np.asarray(scene.timestamps), list(scene.ego_poses), ws,
