@@ -36,3 +36,10 @@ stage2:
       lora: {r: 4, alpha: 8.0, dropout: 0.0}
     planner: {cond_dim: 64, d_model: 32, n_layers: 1, n_heads: 2, ffn_mult: 2, dropout: 0.0, num_train_timesteps: 20,
               num_inference_steps: 4}
+camera_bev:                 # the camera BEV encoder (bev.source: camera): the tiny world's 64 x 36 images
+  image_size: [36, 64]
+  stride: 4
+  depth_bins: 12
+  image_channels: 8
+  bev_channels: 8
+  hidden_channels: 8

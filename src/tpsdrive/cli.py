@@ -63,10 +63,14 @@ def _cmd_bev_export(args) -> int:
     if not dataroot:
         raise ConfigError("no dataset: pass --dataroot DIR or set data.dataroot in the config")
     bev = dataclasses.replace(cfg.bev, source=args.source, features_dir="")  # the maps are made, not read back
+    if args.source == "camera" and not bev.camera_dir:
+        raise ConfigError("bev export --source camera needs the encoder: --set bev.camera_dir=DIR (a `tpsdrive train "
+                          "bev` output)")
     out = writable_dir(args.out)
     reader = make_reader(dataclasses.replace(cfg, bev=bev), dataroot, args.split)
     what = (f"{args.source} (privileged, simulated perception: GT map and boxes through the noise model), data.seed "
-            f"{cfg.data.seed}, bev {json.dumps(to_dict(bev), sort_keys=True)}")
+            f"{cfg.data.seed}" if args.source == "raster" else f"camera (the learned encoder of {bev.camera_dir})")
+    what += f", bev {json.dumps(to_dict(bev), sort_keys=True)}"
     manifest = export_bev(reader, bev.grid, out, source=what, progress=True)
     c, h, w = manifest.shape
     print(f"wrote {len(reader)} maps ({c} x {h} x {w}) of split {args.split} into {out} (its manifest lists "
@@ -107,6 +111,15 @@ def _cmd_train(args) -> int:
         frames = _frames(cfg, dataroot, cfg.data.train_split)
         train_detector(cfg, frames, out, resume=not args.restart)
         print(f"wrote {out}/detector")
+    elif args.stage == "bev":
+        from .data.datasets import make_reader
+        from .training.stage_bev import CAMERA_BEV_DIR, CameraFrames, train_camera_bev
+
+        if not dataroot:
+            raise ConfigError("no dataset: pass --dataroot DIR or set data.dataroot in the config")
+        frames = CameraFrames(make_reader(cfg, dataroot, cfg.data.train_split, with_bev=False), cfg, progress=True)
+        train_camera_bev(cfg, frames, out, resume=not args.restart)
+        print(f"wrote {out}/{CAMERA_BEV_DIR}; read it with --set bev.source=camera --set bev.camera_dir={out.resolve()}")
     elif args.stage == "all":
         from .training.pipeline import Pipeline
 
@@ -371,7 +384,8 @@ def build_parser() -> argparse.ArgumentParser:
     bsub = b.add_subparsers(dest="what", required=True)
     bx = bsub.add_parser("export", help="write every keyframe's B_t of a split as <out>/<token>.safetensors + "
                                         "manifest.json (read back with bev.source=precomputed)")
-    bx.add_argument("--source", choices=("raster",), default="raster", help="the source that makes the maps")
+    bx.add_argument("--source", choices=("raster", "camera"), default="raster",
+                    help="the source that makes the maps (camera: the encoder of bev.camera_dir)")
     bx.add_argument("--dataroot", default=None, help="default: data.dataroot of the config")
     bx.add_argument("--version", default=None, help="dataset version folder (default: data.version of the config)")
     bx.add_argument("--split", required=True, help="split name (devkit split, or one of the dataroot's splits.json)")
@@ -381,6 +395,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("train", help="train one stage (resumes from <out>/checkpoint-last)")
     tsub = t.add_subparsers(dest="stage", required=True)
+    tb = tsub.add_parser("bev", help="the camera BEV encoder (six cameras -> BEV features; bev.source: camera)")
     td = tsub.add_parser("detector", help="Stage 0: the CenterPoint head on current-frame BEV")
     tt = tsub.add_parser("tokenizer", help="Stage 1: the agent-centric tokenizer")
     tt.add_argument("--phase", choices=("primary", "residual"), required=True)
@@ -398,7 +413,7 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_argument("--head", default=None, help="head fine-tuned on decoded features, for the forecast boxes")
     tg = tsub.add_parser("grpo", help="Stage 3: reward-driven refinement (GRPO) of a Stage-2 model")
     tg.add_argument("--sft", required=True, help="the `train sft` output dir to refine (its model and run_config)")
-    for q in (tall, td, tt, th, ts, tg):
+    for q in (tall, tb, td, tt, th, ts, tg):
         q.add_argument("--out", required=True)
         q.add_argument("--dataroot", default=None, help="default: data.dataroot of the config")
         q.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")

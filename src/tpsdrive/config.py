@@ -17,6 +17,7 @@ from pathlib import Path
 
 from . import configio
 from .data.bev import BEVGridConfig
+from .data.bev_camera import CameraBEVConfig
 from .data.configuration import BEVConfig, DataConfig  # re-exported: sections of TPSDriveConfig
 from .data.world.generate import WorldConfig
 from .configio import build, to_dict  # re-exported for the layers above (training, experiments, cli)
@@ -188,6 +189,9 @@ class TPSDriveConfig:
     data: DataConfig = field(default_factory=DataConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
     bev: BEVConfig = field(default_factory=BEVConfig)
+    # the camera BEV encoder (bev.source: camera) and its training (`tpsdrive train bev`); grid follows bev
+    camera_bev: CameraBEVConfig = field(default_factory=CameraBEVConfig)
+    stage_bev: TrainConfig = field(default_factory=lambda: TrainConfig(steps=600, batch_size=4, lr=2e-3))
     detector: CenterPointConfig = field(default_factory=CenterPointConfig)  # grid, in_channels follow bev
     stage0: TrainConfig = field(default_factory=lambda: TrainConfig(steps=300, batch_size=8, lr=2e-3))
     tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)  # input_size, in_channels follow bev
@@ -211,13 +215,18 @@ class TPSDriveConfig:
             if self.detector.grid != BEVGridConfig():
                 raise ValueError(f"detector.grid={self.detector.grid} differs from bev.grid={self.bev.grid}; set bev.grid only")
             object.__setattr__(self, "detector", dataclasses.replace(self.detector, grid=self.bev.grid))
+        if self.camera_bev.grid != self.bev.grid:
+            if self.camera_bev.grid != BEVGridConfig():
+                raise ValueError(f"camera_bev.grid={self.camera_bev.grid} differs from bev.grid={self.bev.grid}; set bev.grid only")
+            object.__setattr__(self, "camera_bev", dataclasses.replace(self.camera_bev, grid=self.bev.grid))
         shape = (self.bev.grid.height, self.bev.grid.width)
         if tuple(self.tokenizer.input_size) != shape:
             if tuple(self.tokenizer.input_size) != TokenizerConfig().input_size:
                 raise ValueError(f"tokenizer.input_size={self.tokenizer.input_size} differs from the BEV grid {shape}")
             object.__setattr__(self, "tokenizer", dataclasses.replace(self.tokenizer, input_size=shape))
         # One channel count: detector and tokenizer read C of the BEV (history channels included).
-        c = len(self.bev.channel_names)
+        # (the camera source's channels are its encoder's, known before it is trained: camera_bev.bev_channels)
+        c = self.camera_bev.bev_channels if self.bev.source == "camera" else len(self.bev.channel_names)
         for name, sub, default in (("detector", self.detector, CenterPointConfig().in_channels),
                                    ("tokenizer", self.tokenizer, TokenizerConfig().in_channels)):
             if sub.in_channels != c:
@@ -227,7 +236,8 @@ class TPSDriveConfig:
                 object.__setattr__(self, name, dataclasses.replace(sub, in_channels=c))
         self._derive_code_sizes()
         for rules, resolved in (("rec_channel_weights", "channel_weights"), ("rec_cell_focus", "cell_focus")):
-            values = self.stage1.channel_weights(tuple(self.bev.channel_names), rules)
+            names = self.camera_bev.channel_names if self.bev.source == "camera" else self.bev.channel_names
+            values = self.stage1.channel_weights(tuple(names), rules)
             if values and getattr(self.tokenizer, resolved) and values != getattr(self.tokenizer, resolved):
                 raise ValueError(f"tokenizer.{resolved} and stage1.{rules} disagree; set stage1's only")
             if values:
@@ -235,14 +245,14 @@ class TPSDriveConfig:
 
 
     def _apply_run_seed(self, seed: int) -> None:
-        """Every training seed = `seed`: Stage 0, Stage 1 (both phases), the head fine-tune, Stage 2 (its data
+        """Every training seed = `seed`: the camera encoder, Stage 0, Stage 1 (both phases), the head fine-tune, Stage 2 (its data
         order, the heads' and the backbone's initialisation) and Stage 3. The planner fit keeps its own
         (`stage2.planner_fit.seed`), as the ablation's seeds always did, so its earlier runs still resume.
         A section seed set to another value than its default beside the run seed is an error (which one wins?).
         """
         r = dataclasses.replace
         s2 = self.stage2
-        sections = {"stage0": self.stage0, "stage1_primary": self.stage1_primary,
+        sections = {"stage_bev": self.stage_bev, "stage0": self.stage0, "stage1_primary": self.stage1_primary,
                     "stage1_residual": self.stage1_residual, "head_finetune": self.head_finetune, "stage2": s2,
                     "stage2.model": s2.model, "stage2.model.vlm": s2.model.vlm, "stage3": self.stage3}
         for name, section in sections.items():  # every section seed defaults to 0
@@ -250,7 +260,8 @@ class TPSDriveConfig:
                 raise ValueError(f"seed={seed} and {name}.seed={section.seed}: set the run seed or the section's, "
                                  "not both")
         model = r(s2.model, seed=seed, vlm=r(s2.model.vlm, seed=seed))
-        for name, value in (("stage0", r(self.stage0, seed=seed)), ("stage1_primary", r(self.stage1_primary, seed=seed)),
+        for name, value in (("stage_bev", r(self.stage_bev, seed=seed)), ("stage0", r(self.stage0, seed=seed)),
+                            ("stage1_primary", r(self.stage1_primary, seed=seed)),
                             ("stage1_residual", r(self.stage1_residual, seed=seed)),
                             ("head_finetune", r(self.head_finetune, seed=seed)),
                             ("stage2", r(s2, seed=seed, model=model)), ("stage3", r(self.stage3, seed=seed))):

@@ -276,6 +276,23 @@ class KeyedBEVSource(abc.ABC):
         """(C, H, W) float32 B_t of the keyframe ``token``, in its ego frame (the grid convention above)."""
 
 
+class SensorBEVSource(abc.ABC):
+    """A BEV source that reads the keyframe's sensors, e.g. a learned camera encoder (`bev_camera.CameraBEVSource`):
+    the reader hands it the keyframe's cameras and, for temporal fusion, the previous keyframe's."""
+
+    @property
+    @abc.abstractmethod
+    def channel_names(self) -> tuple[str, ...]:
+        """C names, in channel order."""
+
+    @abc.abstractmethod
+    def from_cameras(self, token: str, cameras: dict, previous_token: str | None = None, previous_cameras=None,
+                     past_to_current: Pose | None = None) -> np.ndarray:
+        """(C, H, W) float32 B_t in the ego frame at t. cameras: ``Sample.cameras`` of the keyframe; previous_cameras:
+        a callable giving the previous keyframe's (in its own ego frame), None at a scene start; past_to_current:
+        the previous ego frame in the current one."""
+
+
 @dataclass(frozen=True)
 class PerceptionNoiseConfig:
     """Perception-noise model of the raster BEV (on by default).

@@ -33,7 +33,7 @@ class DataConfig:
             raise ValueError(f"{self.map_radius_m=} must be > 0")
 
 
-BEV_SOURCES = ("raster", "precomputed")
+BEV_SOURCES = ("raster", "precomputed", "camera")
 
 
 @dataclass(frozen=True)
@@ -41,13 +41,15 @@ class BEVConfig:
     """The BEV B_t a model reads: which source makes it, on which grid.
 
     source: ``raster`` (privileged, simulated perception: the GT map and boxes through `noise`, with the
-        aligned past keyframes of `history`), or ``precomputed`` (maps read by sample token from
-        `features_dir`, e.g. a user's BEVFormer export or `tpsdrive bev export`; `bev_precomputed.py`).
+        aligned past keyframes of `history`), ``precomputed`` (maps read by sample token from
+        `features_dir`, e.g. a user's BEVFormer export or `tpsdrive bev export`; `bev_precomputed.py`), or
+        ``camera`` (the learned six-camera encoder of `camera_dir`, `tpsdrive train bev`; `bev_camera.py`).
     grid: the BEV grid (ego frame); a precomputed directory's manifest must have the same.
     noise / history: the raster's perception-noise model and its history (`BEVHistoryConfig`; off by default so
         that a run config saved before it existed, no ``bev.history`` key, reads the channels it was trained
         on; every preset switches it on). Not used by ``precomputed``: its maps are B_t as exported.
-    features_dir: the precomputed source's directory.
+    features_dir: the precomputed source's directory. camera_dir: the camera source's encoder (a `train bev`
+        output directory or its ``camera_bev/`` export).
     """
 
     grid: BEVGridConfig = field(default_factory=BEVGridConfig)
@@ -55,6 +57,7 @@ class BEVConfig:
     history: BEVHistoryConfig = field(default_factory=BEVHistoryConfig)
     source: str = "raster"
     features_dir: str = ""
+    camera_dir: str = ""
 
     def __post_init__(self) -> None:
         if self.source not in BEV_SOURCES:
@@ -71,4 +74,11 @@ class BEVConfig:
             from .bev_precomputed import BEVManifest
 
             return BEVManifest.read(self.features_dir).channels
+        if self.source == "camera":
+            if not self.camera_dir:
+                raise ValueError("bev.source=camera: the channels are the encoder's; set bev.camera_dir (the "
+                                 "`tpsdrive train bev` output)")
+            from .bev_camera import camera_bev_config
+
+            return camera_bev_config(self.camera_dir).channel_names
         return history_channel_names(CHANNELS, self.history)

@@ -63,7 +63,8 @@ class BEVFrames(torch.utils.data.Dataset):
 
 def make_bev_source(bev_cfg):
     """The BEV source of a `BEVConfig`: the raster source, wrapped in a `TemporalBEVSource` when
-    ``bev_cfg.history.enabled``, or the precomputed maps of ``bev_cfg.features_dir``. Its channel_names equal
+    ``bev_cfg.history.enabled``, the precomputed maps of ``bev_cfg.features_dir`` or the camera encoder of
+    ``bev_cfg.camera_dir``. Its channel_names equal
     ``bev_cfg.channel_names``."""
     from .bev import RasterBEVSource, TemporalBEVSource
 
@@ -71,15 +72,25 @@ def make_bev_source(bev_cfg):
         from .bev_precomputed import PrecomputedBEVSource
 
         return PrecomputedBEVSource(bev_cfg.features_dir, bev_cfg.grid)
+    if bev_cfg.source == "camera":
+        from .bev_camera import load_camera_source
+
+        if not bev_cfg.camera_dir:
+            raise ValueError("bev.source=camera needs bev.camera_dir: train the encoder first (`tpsdrive train bev "
+                             "--out DIR`, or `tpsdrive train all`, which trains it into <out>/bev)")
+
+        return load_camera_source(bev_cfg.camera_dir, bev_cfg.grid)
     source = RasterBEVSource(grid=bev_cfg.grid, noise=bev_cfg.noise)
     return TemporalBEVSource(source, bev_cfg.history) if bev_cfg.history.enabled else source
 
 
-def make_reader(cfg, dataroot: str, split: str | None):
-    """The nuScenes reader of a config: its version, Δt, map crop and BEV source (`make_bev_source`)."""
+def make_reader(cfg, dataroot: str, split: str | None, with_bev: bool = True):
+    """The nuScenes reader of a config: its version, Δt, map crop and BEV source (`make_bev_source`; none when
+    not ``with_bev``: samples then carry no BEV)."""
     from .nuscenes import NuScenesReader
 
-    return NuScenesReader(str(dataroot), cfg.data.version, split=split, bev_source=make_bev_source(cfg.bev),
+    return NuScenesReader(str(dataroot), cfg.data.version, split=split,
+                          bev_source=make_bev_source(cfg.bev) if with_bev else None,
                           delta_keyframes=cfg.data.delta_keyframes, map_radius_m=cfg.data.map_radius_m,
                           seed=cfg.data.seed, require_maps=cfg.data.require_maps)
 

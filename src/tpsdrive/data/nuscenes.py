@@ -115,7 +115,7 @@ from ..constants import (
 from ..errors import DatasetError
 from ..frames import Pose, global_to_ego, quaternion_yaw, wrap_angle
 from ..types import Boxes, CameraImage, EgoKinematics, Sample, Targets, Trajectory, VectorMap
-from .bev import KeyedBEVSource, TemporalBEVSource
+from .bev import KeyedBEVSource, SensorBEVSource, TemporalBEVSource
 from .map_expansion import ExpansionMap, MapFormatError, load_expansion_map
 from .nuscenes_tables import (
     check_finite,
@@ -155,7 +155,8 @@ class NuScenesReader:
     bev_source: object with ``render(vector_map_ego, boxes_t, rng) -> (C, H, W)``, or None. It
         receives the perception copy of the boxes (backward-difference velocities). A
         `TemporalBEVSource` adds the aligned past keyframes' channels (module docstring, "BEV"); a
-        `KeyedBEVSource` (precomputed maps) is asked by sample token instead.
+        `KeyedBEVSource` (precomputed maps) is asked by sample token instead, a `SensorBEVSource` (the camera
+        encoder) is handed the keyframe's and the previous keyframe's cameras.
     delta_keyframes: Δt of the world model, in keyframes.
     map_radius_m: half-side of the map crop square (m).
     seed: base seed of the per-sample BEV rng.
@@ -387,6 +388,8 @@ class NuScenesReader:
         source = self.bev_source
         if isinstance(source, KeyedBEVSource):
             bev = source.load(token)
+        elif isinstance(source, SensorBEVSource):
+            bev = self._sensor_bev(source, scene, k, cameras)
         elif isinstance(source, TemporalBEVSource):
             current = self._cached_base_render(source, scene, k, vmap)
             past = [(self._cached_base_render(source, scene, k - h), ego.inverse().compose(scene.ego_poses[k - h]))
@@ -407,6 +410,19 @@ class NuScenesReader:
         )
 
     # --- per-keyframe pieces ---
+    def _sensor_bev(self, source: SensorBEVSource, scene: _Scene, k: int, cameras: dict) -> np.ndarray:
+        """``source.from_cameras`` of keyframe k with keyframe k - 1's cameras (in its ego frame) for temporal fusion."""
+        if k == 0:
+            return source.from_cameras(scene.sample_tokens[k], cameras)
+        prev_token, prev_pose = scene.sample_tokens[k - 1], scene.ego_poses[k - 1]
+
+        def previous_cameras() -> dict:
+            sample = self.nusc.get("sample", prev_token)
+            return {ch: self._camera(sample, ch, prev_pose) for ch in CAMERA_CHANNELS}
+
+        return source.from_cameras(scene.sample_tokens[k], cameras, prev_token, previous_cameras,
+                                   scene.ego_poses[k].inverse().compose(prev_pose))
+
     def _cached_base_render(self, source: TemporalBEVSource, scene: _Scene, k: int,
                             vmap: VectorMap | None = None) -> np.ndarray:
         """``_render_keyframe(source.base, ...)``, remembered for the last max(offsets) + 1 keyframes rendered.

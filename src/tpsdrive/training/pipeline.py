@@ -7,6 +7,7 @@
 `make demo` (demo.py) walks these steps and scores after the ones it reports; `tpsdrive train all`
 walks them and scores nothing. Changing the order or adding a stage is one edit here.
 
+    <out>/bev               the camera BEV encoder (only with bev.source: camera and no bev.camera_dir given)
     <out>/stage0            Stage 0: the CenterPoint head on current-frame BEV, then frozen
     <out>/stage1_primary    Stage 1, phase primary: the task-guided primary codebook (frozen head's losses)
     <out>/stage1_residual   Stage 1, phase residual: the L-1 residual codebooks, the primary frozen
@@ -28,9 +29,10 @@ from pathlib import Path
 
 from ..config import TPSDriveConfig
 
-__all__ = ["HEAD_DIR", "STAGE2_DIRS", "STAGE3_DIRS", "VARIANTS", "Pipeline", "Step", "variant_config"]
+__all__ = ["BEV_DIR", "HEAD_DIR", "STAGE2_DIRS", "STAGE3_DIRS", "VARIANTS", "Pipeline", "Step", "variant_config"]
 
 HEAD_DIR = "stage1_head"  # the head fine-tuned on decoded features
+BEV_DIR = "bev"  # the camera BEV encoder, trained first when bev.source is camera and bev.camera_dir is unset
 STAGE2_DIRS = {"tps_drive": "stage2", "tps_drive_ego": "stage2_ego"}
 STAGE3_DIRS = {"tps_drive": "stage3", "tps_drive_ego": "stage3_ego"}
 VARIANTS = (("tps_drive", "TPS-Drive", False), ("tps_drive_ego", "TPS-Drive*", True))  # key, name, ego status
@@ -47,7 +49,7 @@ def variant_config(cfg: TPSDriveConfig, ego_status: bool) -> TPSDriveConfig:
 class Step:
     """One stage of the sequence.
 
-    key: "stage0" | "stage1_primary" | "stage1_residual" | "head_finetune" | "stage2_sft_<variant>" |
+    key: "stage_bev" | "stage0" | "stage1_primary" | "stage1_residual" | "head_finetune" | "stage2_sft_<variant>" |
         "stage3_grpo_<variant>". title: what it does, printed. out: its directory. steps: its training budget.
     variant / name: the Stage-2 / 3 variant key ("tps_drive") and its table name ("TPS-Drive").
     run: trains the stage and returns its product.
@@ -67,6 +69,9 @@ class Pipeline:
     docstring). Products of earlier steps (`head`, `tokenizer`) are kept for the later ones and the caller."""
 
     def __init__(self, cfg: TPSDriveConfig, dataroot: str | Path, out: str | Path, progress: bool = True) -> None:
+        self.train_camera_bev = cfg.bev.source == "camera" and not cfg.bev.camera_dir
+        if self.train_camera_bev:  # the camera encoder is trained first, into <out>/bev, and read from there
+            cfg = dataclasses.replace(cfg, bev=dataclasses.replace(cfg.bev, camera_dir=str(Path(out).resolve() / BEV_DIR)))
         self.cfg, self.dataroot, self.out, self.progress = cfg, Path(dataroot), Path(out), progress
         self.head = self.tokenizer = self.tuned_head = None
 
@@ -84,7 +89,9 @@ class Pipeline:
 
     def steps(self) -> list[Step]:
         cfg, out = self.cfg, self.out
-        steps = [
+        steps = [Step("stage_bev", "the camera BEV encoder (bev.source: camera)", out / BEV_DIR, cfg.stage_bev.steps,
+                      self._stage_bev)] if self.train_camera_bev else []
+        steps += [
             Step("stage0", "Stage 0: CenterPoint head on current-frame BEV", out / "stage0", cfg.stage0.steps,
                  self._stage0),
             Step("stage1_primary", "Stage 1: task-guided primary codebook", out / "stage1_primary",
@@ -108,6 +115,14 @@ class Pipeline:
         return steps
 
     # -- the stages --------------------------------------------------------------------------------
+
+    def _stage_bev(self):
+        from ..data.datasets import make_reader
+        from .stage_bev import CameraFrames, train_camera_bev
+
+        frames = CameraFrames(make_reader(self.cfg, self.dataroot, self.cfg.data.train_split, with_bev=False), self.cfg,
+                              progress=self.progress)
+        return train_camera_bev(self.cfg, frames, self.out / BEV_DIR, progress=self.progress)
 
     def _stage0(self):
         from .stage0_detector import train_detector

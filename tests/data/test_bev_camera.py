@@ -1,0 +1,166 @@
+"""The camera BEV source (data/bev_camera.py): the lift's geometry, the temporal warp, its training, and
+``bev.source: camera`` through the whole pipeline, on the session world's rendered cameras."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from tiny_tpsdrive import TINY, sets, tiny_config
+from tpsdrive.cli import main
+from tpsdrive.data.bev import BEVGridConfig, warp_to_current
+from tpsdrive.data.bev_camera import CameraBatch, CameraBEVEncoder, CameraBEVSource, motion_vector, warp_theta
+from tpsdrive.data.bev_precomputed import BEVManifest
+from tpsdrive.data.datasets import make_reader
+from tpsdrive.frames import Pose
+from tpsdrive.training.stage_bev import CameraBEVTraining, CameraFrames, balanced_bce, collate_cameras
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+SPLIT = "synthetic_val"
+CAMERA = ["camera_bev.image_size=[90, 160]", "camera_bev.stride=2"]  # the session world's 160 x 90 images
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return tiny_config(CAMERA + [f"data.train_split={SPLIT}"])
+
+
+@pytest.fixture(scope="module")
+def reader(world, cfg):
+    return make_reader(cfg, world.dataroot, SPLIT, with_bev=False)
+
+
+@pytest.fixture(scope="module")
+def frames(reader, cfg):
+    return CameraFrames(reader, cfg)
+
+
+def test_lifted_points_project_back_to_their_pixels(reader, cfg):
+    sample, _ = reader[5]
+    frame = CameraBatch.from_cameras([sample.cameras], cfg.camera_bev)
+    enc = CameraBEVEncoder(cfg.camera_bev)
+    h, w = (s // cfg.camera_bev.stride for s in cfg.camera_bev.image_size)
+    pts = enc.lifted_points(frame, h, w)[0]  # (N, D, h, w, 3) ego frame
+    for n, ch in enumerate(cfg.camera_bev.cameras):
+        cam = sample.cameras[ch]
+        p = pts[n].reshape(-1, 3).double().numpy()
+        in_cam = cam.sensor_to_ego.inverse().apply(p)
+        uv = in_cam @ cam.intrinsic.T
+        uv = uv[:, :2] / uv[:, 2:]
+        i, j = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+        s = cfg.camera_bev.stride
+        want = np.stack([(j + 0.5) * s - 0.5, (i + 0.5) * s - 0.5], -1).reshape(1, -1, 2).repeat(len(enc.depths), 0)
+        assert np.allclose(uv, want.reshape(-1, 2), atol=1e-3), ch
+        assert np.allclose(in_cam[:, 2].reshape(len(enc.depths), -1), enc.depths.numpy()[:, None], atol=1e-4)  # depth = z
+
+
+@pytest.mark.parametrize("dx, dy, yaw", [(2.0, 0.0, 0.0), (0.0, -3.0, 0.0), (0.0, 0.0, math.pi / 2), (1.0, 2.0, math.pi)])
+def test_the_temporal_warp_matches_the_raster_warp(dx, dy, yaw):
+    """Whole-cell shifts and quarter turns: bilinear sampling is exact there, so it equals warp_to_current."""
+    grid = BEVGridConfig(resolution_m=1.0, x_extent_m=8.0, y_extent_m=8.0)
+    past = np.random.default_rng(0).standard_normal((3, 16, 16)).astype(np.float32)
+    pose = Pose.from_xy_yaw(dx, dy, yaw)  # past ego frame in the current one
+    want = warp_to_current(past, pose, grid)
+    theta = warp_theta(torch.tensor([[dx, dy, yaw]], dtype=torch.float64), grid).float()
+    sampled = torch.nn.functional.grid_sample(torch.from_numpy(past)[None], torch.nn.functional.affine_grid(
+        theta, [1, 3, 16, 16], align_corners=False), align_corners=False)[0].numpy()
+    assert np.allclose(sampled, want, atol=1e-4)
+
+
+def test_motion_vector_is_the_ego_s_mean_velocity():
+    past_in_current = Pose.from_xy_yaw(-3.0, 0.5, -0.1)  # the ego drove 3 m forward, 0.5 m right, turned 0.1 rad left
+    assert motion_vector(past_in_current, 0.5) == pytest.approx([0.6, -0.1, 0.2])
+    assert motion_vector(None).tolist() == [0.0, 0.0, 0.0]
+
+
+def test_frames_pair_each_keyframe_with_its_predecessor(frames, reader):
+    starts = [i for i, f in enumerate(frames.frames) if f.previous < 0]
+    assert len(starts) == len(reader._scenes) and starts[0] == 0
+    f = frames.frames[3]
+    assert f.previous == 2 and f.targets.dtype == torch.uint8 and f.targets.shape[0] == 17
+    assert np.hypot(*f.past_to_current[:2]) > 0.0 or np.allclose(f.motion, 0.0)  # a still ego has no motion
+    assert 0.0 < float(f.targets.float().mean()) < 0.5
+
+
+def test_training_lowers_the_loss_on_a_fixed_batch(frames, cfg):
+    torch.manual_seed(0)
+    module = CameraBEVTraining(CameraBEVEncoder(cfg.camera_bev))
+    batch = collate_cameras([frames[i] for i in (1, 7, 20, 33)])
+    opt = torch.optim.Adam(module.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(30):
+        loss = module(batch)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_balanced_bce_weighs_positives_and_negatives_alike():
+    logits = torch.zeros(1, 2, 2, 2)
+    targets = torch.tensor([[[[1.0, 0.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 0.0]]]])
+    assert float(balanced_bce(logits, targets)) == pytest.approx(math.log(2))
+    logits[0, 0, 0, 0] = 10.0  # channel 0: its one positive nearly right, its negatives at log 2; channel 1 has none
+    want = 0.5 * (0.5 * (math.log1p(math.exp(-10.0)) + math.log(2)) + math.log(2))
+    assert float(balanced_bce(logits, targets)) == pytest.approx(want, rel=1e-5)
+
+
+def test_the_source_reads_in_any_order_alike_and_exports_bit_identical(world, cfg, tmp_path):
+    torch.manual_seed(0)
+    enc_dir = tmp_path / "enc"
+    CameraBEVEncoder(cfg.camera_bev).save_pretrained(enc_dir / "camera_bev")
+    cam = ["bev.source=camera", f"bev.camera_dir={enc_dir}"]
+    ccfg = tiny_config(CAMERA + cam)
+    assert ccfg.detector.in_channels == ccfg.tokenizer.in_channels == cfg.camera_bev.bev_channels
+    forward = make_reader(ccfg, world.dataroot, SPLIT)
+    idx = [3, 2, 1, 0, 40, 39]
+    backward = make_reader(ccfg, world.dataroot, SPLIT)
+    a = {i: forward[i][0].bev for i in sorted(idx)}
+    b = {i: backward[i][0].bev for i in idx}
+    assert isinstance(forward.bev_source, CameraBEVSource)
+    assert all(np.array_equal(a[i], b[i]) for i in idx) and a[0].shape == (8, 32, 32) and a[0].dtype == np.float32
+    assert not np.array_equal(a[2], a[3])
+    out = tmp_path / "features"
+    assert main(["bev", "export", "--source", "camera", "--dataroot", world.dataroot, "--split", SPLIT, "--out", str(out),
+                 *sets(TINY + CAMERA + cam)]) == 0
+    manifest = BEVManifest.read(out)
+    assert manifest.channels == cfg.camera_bev.channel_names and "camera (the learned encoder" in manifest.source
+    pre = make_reader(tiny_config(CAMERA + ["bev.source=precomputed", f"bev.features_dir={out}"]), world.dataroot, SPLIT)
+    assert all(np.array_equal(pre[i][0].bev, a[i]) for i in (0, 3, 40))
+
+
+def test_train_all_with_the_camera_source_runs_every_stage(world, tmp_path, capsys):
+    budget = ["stage_bev.steps=2", "stage_bev.batch_size=2", "stage0.steps=1", "stage1_primary.steps=1",
+              "stage1_residual.steps=1", "head_finetune.steps=1", "stage2.steps=1", "stage2.batch_size=2",
+              "stage2.planner_fit.steps=1", "stage2.planner_fit.warmup_steps=0", "stage2.planner_fit.max_conditions=2",
+              "stage2.variants=[tps_drive_ego]", "stage3.in_demo=false", f"data.train_split={SPLIT}"]
+    out = tmp_path / "run"
+    assert main(["train", "all", "--dataroot", world.dataroot, "--out", str(out),
+                 *sets(TINY + CAMERA + budget + ["bev.source=camera"])]) == 0
+    rc = json.loads((out / "stage2_ego" / "run_config.json").read_text())
+    assert rc["bev"]["source"] == "camera" and rc["bev"]["camera_dir"] == str((out / "bev").resolve())
+    assert (out / "bev" / "camera_bev" / "model.safetensors").is_file()
+    assert main(["eval", "model", "--checkpoint", str(out / "stage2_ego"), "--dataroot", world.dataroot, "--split", SPLIT,
+                 "--out", str(tmp_path / "row.json"), "--max-samples", "3"]) == 0
+    assert json.loads((tmp_path / "row.json").read_text())["skipped"] == {}
+
+
+def test_bad_camera_inputs_are_one_line(world, cfg, tmp_path, capsys):
+    with pytest.raises(ValueError, match="needs bev.camera_dir"):
+        make_reader(tiny_config(CAMERA + ["bev.source=camera"]), world.dataroot, SPLIT)
+    enc = CameraBEVEncoder(tiny_config(["camera_bev.image_size=[36, 64]", "camera_bev.stride=4"]).camera_bev)
+    enc.save_pretrained(tmp_path / "small")
+    src = make_reader(tiny_config(["bev.source=camera", f"bev.camera_dir={tmp_path / 'small'}"]), world.dataroot, SPLIT)
+    with pytest.raises(ValueError, match="image is 160 x 90 px, the encoder reads 64 x 36"):
+        src[0]
+    capsys.readouterr()
+    assert main(["train", "detector", "--dataroot", world.dataroot, "--out", str(tmp_path / "o"),
+                 *sets(TINY + ["bev.source=camera", f"bev.camera_dir={tmp_path / 'nothing'}", "stage0.steps=1"])]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "config.json" in err[0] and str(tmp_path / "nothing") in err[0], err
