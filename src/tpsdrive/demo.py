@@ -16,9 +16,11 @@ resumes from its checkpoint, so a second run reuses what the first one trained. 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -35,6 +37,10 @@ QUICK_OVERRIDES = ("data.n_scenes=5", "stage0.steps=3", "stage1_primary.steps=3"
 
 PRIVILEGED_BEV_NOTE = ("The BEV is a privileged, simulated perception output (ground-truth map and agents of the "
                        "present frame plus a perception-noise model), standing in for BEVFormer features.")
+CAMERA_BEV_NOTE = ("The BEV is learned from the six cameras (bev.source: camera, data/bev_camera.py: lift-splat with "
+                   "temporal fusion, trained on the clean raster's map and occupancy layers of the training split); the "
+                   "data summary and pictures below show the raster.")
+PRECOMPUTED_BEV_NOTE = "The BEV is read from precomputed maps (bev.source: precomputed, bev.features_dir)."
 
 
 def run_demo(cfg: TPSDriveConfig, out: Path) -> Path:
@@ -48,7 +54,8 @@ def run_demo(cfg: TPSDriveConfig, out: Path) -> Path:
     gen_s = ensure_world(cfg, dataroot)
 
     print("[demo] reading it back through the nuScenes reader, with the raster BEV")
-    reader = make_reader(cfg, dataroot, "synthetic_all")
+    raster = dataclasses.replace(cfg.bev, source="raster")  # the data summary and pictures show the raster
+    reader = make_reader(SimpleNamespace(data=cfg.data, bev=raster), dataroot, "synthetic_all")
     commands = collections.Counter()
     classes = collections.Counter()
     conditions = collections.Counter()
@@ -76,7 +83,7 @@ def run_demo(cfg: TPSDriveConfig, out: Path) -> Path:
         "# tpsdrive demo report", "",
         f"Synthetic world: {cfg.data.n_scenes} scenes (seed {cfg.data.seed}), {len(reader)} keyframes, "
         f"generated in {gen_s:.0f} s (0 = reused).", "",
-        f"> {PRIVILEGED_BEV_NOTE}", "",
+        f"> {PRIVILEGED_BEV_NOTE if cfg.bev.source == 'raster' else CAMERA_BEV_NOTE if cfg.bev.source == 'camera' else PRECOMPUTED_BEV_NOTE}", "",
         "| command (keyframes with a full 3 s future) | count |", "|---|---|",
         *[f"| {c} | {commands[c]} |" for c in COMMANDS], "",
         "| class | GT boxes |", "|---|---|", *[f"| {c} | {classes[c]} |" for c in DETECTION_CLASSES], "",
@@ -185,7 +192,8 @@ def _train_and_evaluate(cfg: TPSDriveConfig, dataroot: Path, out: Path, on_repor
                                                      indent=1, default=float))
 
     pipe = Pipeline(cfg, dataroot, out)
-    stage1 = _Stage1Report(cfg, dataroot, out)
+    cfg = pipe.cfg  # with bev.source: camera, it names the encoder the pipeline trains first
+    stage1 = None
     stage1_lines: list[str] = []
     for step in pipe.steps():
         print(f"[demo] {step.title}")
@@ -193,6 +201,7 @@ def _train_and_evaluate(cfg: TPSDriveConfig, dataroot: Path, out: Path, on_repor
         step.run()
         runtime[step.key] = time.perf_counter() - t0
         if step.key == "stage1_residual":
+            stage1 = _Stage1Report(cfg, dataroot, out)  # val BEV frames (after a camera encoder exists)
             stage1.tokenizer_rows(pipe.head, pipe.tokenizer)
         elif step.key == "head_finetune":
             stage1_lines = stage1.lines(pipe.tuned_head, pipe.tokenizer)

@@ -23,6 +23,8 @@ Frames and shapes (B samples, N cameras, D depth bins, (h, w) the image feature 
    its own ego frame) are warped into the current ego frame with the ego poses (bilinear ``grid_sample``;
    cells that come from outside the old grid read 0), concatenated with the current ones and fused by a
    conv; with no previous keyframe (a scene start) the current features stand in (BEVFormer's choice).
+   In training the previous frame's features take no gradient (BEVFormer's history BEV is computed under
+   no_grad too).
    The ego motion over [t - 0.5 s, t] (vx, vy in m/s / 10, yaw rate in rad/s) enters every cell through
    a linear layer, as BEVFormer adds the CAN bus to every BEV query. Only data up to t is read.
 4. **Training targets** (`training/stage_bev.py`): the clean raster's map and occupancy layers of the
@@ -254,13 +256,15 @@ class CameraBEVEncoder(PreTrained, nn.Module):
         depth = x[:, :cfg.depth_bins].softmax(1).view(b, n, cfg.depth_bins, h, w)
         context = x[:, cfg.depth_bins:].view(b, n, cfg.image_channels, h, w)
         cell, inside = self._cells(frame, h, w)
-        values = depth[:, :, :, None] * context[:, :, None]  # (B, N, D, C_img, h, w)
-        values = values.permute(0, 1, 2, 4, 5, 3)[inside]  # (P, C_img)
-        batch_index = torch.arange(b, device=x.device).view(b, 1, 1, 1, 1).expand_as(cell)[inside]
-        flat = batch_index * (grid.height * grid.width) + cell[inside]
-        bev = torch.zeros(b * grid.height * grid.width, cfg.image_channels, dtype=values.dtype, device=x.device)
-        bev.index_add_(0, flat, values)
-        bev = bev.view(b, grid.height, grid.width, cfg.image_channels).permute(0, 3, 1, 2)
+        # (B, N, D, h, w, C_img) in point order, summed into (B H W + 1) rows: points outside the grid go to the last
+        # row, which is dropped (cheaper than gathering the inside points)
+        values = depth[..., None] * context.permute(0, 1, 3, 4, 2)[:, :, None]
+        cells = b * grid.height * grid.width
+        flat = torch.arange(b, device=x.device).view(b, 1, 1, 1, 1) * (grid.height * grid.width) + cell
+        flat = torch.where(inside, flat, torch.full_like(flat, cells))
+        bev = torch.zeros(cells + 1, cfg.image_channels, dtype=values.dtype, device=x.device)
+        bev.index_add_(0, flat.reshape(-1), values.reshape(-1, cfg.image_channels))
+        bev = bev[:cells].view(b, grid.height, grid.width, cfg.image_channels).permute(0, 3, 1, 2)
         return self.bev_net(bev)
 
     # -- temporal fusion and the output ---------------------------------------------------------------
@@ -279,8 +283,12 @@ class CameraBEVEncoder(PreTrained, nn.Module):
 
     def features(self, current: CameraBatch, previous: CameraBatch | None, past_to_current: torch.Tensor,
                  motion: torch.Tensor) -> torch.Tensor:
-        """(B, C, H, W): the source's output (no previous frame: pass None for the whole batch)."""
-        prev = self.single(previous) if previous is not None and self.config.temporal else None
+        """(B, C, H, W): the source's output (no previous frame: pass None for the whole batch). The previous frame's
+        features take no gradient, as BEVFormer obtains its history BEV under no_grad: half the training cost."""
+        prev = None
+        if previous is not None and self.config.temporal:
+            with torch.no_grad():
+                prev = self.single(previous)
         return self.fuse_frames(self.single(current), prev, past_to_current, motion)
 
 
