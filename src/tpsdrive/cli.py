@@ -53,6 +53,7 @@ def _cmd_viz_sample(args) -> int:
 def _cmd_bev_export(args) -> int:
     import dataclasses
     import json
+    from types import SimpleNamespace
 
     from .configio import to_dict
     from .data.bev_precomputed import export_bev
@@ -67,9 +68,15 @@ def _cmd_bev_export(args) -> int:
         raise ConfigError("bev export --source camera needs the encoder: --set bev.camera_dir=DIR (a `tpsdrive train "
                           "bev` output)")
     out = writable_dir(args.out)
-    reader = make_reader(dataclasses.replace(cfg, bev=bev), dataroot, args.split)
-    what = (f"{args.source} (privileged, simulated perception: GT map and boxes through the noise model), data.seed "
-            f"{cfg.data.seed}" if args.source == "raster" else f"camera (the learned encoder of {bev.camera_dir})")
+    reader = make_reader(SimpleNamespace(data=cfg.data, bev=bev), dataroot, args.split)  # the stages' sizes are not read
+    if args.source == "raster":
+        what = (f"raster (privileged, simulated perception: GT map and boxes through the noise model), data.seed "
+                f"{cfg.data.seed}")
+    else:
+        from .pretrained import state_sha256
+
+        what = (f"camera (the learned encoder of {bev.camera_dir}, weights sha256 "
+                f"{state_sha256(reader.bev_source.encoder.state_dict())[:16]})")
     what += f", bev {json.dumps(to_dict(bev), sort_keys=True)}"
     manifest = export_bev(reader, bev.grid, out, source=what, progress=True)
     c, h, w = manifest.shape

@@ -219,6 +219,8 @@ class TPSDriveConfig:
             if self.camera_bev.grid != BEVGridConfig():
                 raise ValueError(f"camera_bev.grid={self.camera_bev.grid} differs from bev.grid={self.bev.grid}; set bev.grid only")
             object.__setattr__(self, "camera_bev", dataclasses.replace(self.camera_bev, grid=self.bev.grid))
+        if self.bev.source == "camera" and self.bev.camera_dir:
+            self._check_camera_encoder()
         shape = (self.bev.grid.height, self.bev.grid.width)
         if tuple(self.tokenizer.input_size) != shape:
             if tuple(self.tokenizer.input_size) != TokenizerConfig().input_size:
@@ -243,6 +245,20 @@ class TPSDriveConfig:
             if values:
                 object.__setattr__(self, "tokenizer", dataclasses.replace(self.tokenizer, **{resolved: values}))
 
+
+    def _check_camera_encoder(self) -> None:
+        """A trained encoder at bev.camera_dir must be the one camera_bev describes (its channel count sizes the
+        detector and the tokenizer); not yet trained (the pipeline trains it there first) is fine."""
+        from .data.bev_camera import CONFIG_NAME, camera_bev_config, encoder_dir
+
+        if not (encoder_dir(self.bev.camera_dir) / CONFIG_NAME).is_file():
+            return
+        saved = camera_bev_config(self.bev.camera_dir)
+        if saved != self.camera_bev:
+            diff = [f"{f.name}: {getattr(saved, f.name)} -> {getattr(self.camera_bev, f.name)}"
+                    for f in dataclasses.fields(saved) if getattr(saved, f.name) != getattr(self.camera_bev, f.name)]
+            raise ValueError(f"{encoder_dir(self.bev.camera_dir) / CONFIG_NAME}: the encoder was trained with another "
+                             f"camera_bev ({'; '.join(diff)}); set camera_bev to its values or train another")
 
     def _apply_run_seed(self, seed: int) -> None:
         """Every training seed = `seed`: the camera encoder, Stage 0, Stage 1 (both phases), the head fine-tune, Stage 2 (its data

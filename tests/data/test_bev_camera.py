@@ -54,21 +54,39 @@ def test_lifted_points_project_back_to_their_pixels(reader, cfg):
         uv = uv[:, :2] / uv[:, 2:]
         i, j = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
         s = cfg.camera_bev.stride
-        want = np.stack([(j + 0.5) * s - 0.5, (i + 0.5) * s - 0.5], -1).reshape(1, -1, 2).repeat(len(enc.depths), 0)
+        want = np.stack([j * s, i * s], -1).reshape(1, -1, 2).repeat(len(enc.depths), 0).astype(float)
         assert np.allclose(uv, want.reshape(-1, 2), atol=1e-3), ch
         assert np.allclose(in_cam[:, 2].reshape(len(enc.depths), -1), enc.depths.numpy()[:, None], atol=1e-4)  # depth = z
 
 
-@pytest.mark.parametrize("dx, dy, yaw", [(2.0, 0.0, 0.0), (0.0, -3.0, 0.0), (0.0, 0.0, math.pi / 2), (1.0, 2.0, math.pi)])
-def test_the_temporal_warp_matches_the_raster_warp(dx, dy, yaw):
-    """Whole-cell shifts and quarter turns: bilinear sampling is exact there, so it equals warp_to_current."""
-    grid = BEVGridConfig(resolution_m=1.0, x_extent_m=8.0, y_extent_m=8.0)
-    past = np.random.default_rng(0).standard_normal((3, 16, 16)).astype(np.float32)
+def test_each_feature_pixel_is_centred_on_the_image_pixel_the_lift_uses(cfg):
+    """The lift puts feature pixel (i, j) at image pixel (stride i, stride j): the centre of the image region that
+    feeds it (its receptive field, from the gradient), away from the borders."""
+    enc = CameraBEVEncoder(cfg.camera_bev)
+    for block in enc.image_net:  # the convolutions alone: a ReLU or a norm could zero part of the field
+        block[1], block[2] = torch.nn.Identity(), torch.nn.Identity()
+    h_img, w_img = cfg.camera_bev.image_size
+    images = torch.rand(1, 3, h_img, w_img, requires_grad=True)
+    out = enc.lift(enc.image_net(images))
+    i, j = out.shape[-2] // 2, out.shape[-1] // 2
+    out[0, :, i, j].sum().backward()
+    rows, cols = np.nonzero(images.grad[0].abs().sum(0).numpy())
+    s = cfg.camera_bev.stride
+    assert ((rows.min() + rows.max()) / 2, (cols.min() + cols.max()) / 2) == (s * i, s * j)
+
+
+@pytest.mark.parametrize("dx, dy, yaw, ey", [(2.0, 0.0, 0.0, 8.0), (0.0, -3.0, 0.0, 8.0), (0.0, 0.0, math.pi / 2, 8.0),
+                                           (1.0, 2.0, math.pi, 8.0), (2.0, -1.0, 0.0, 4.0), (0.0, 0.0, math.pi, 4.0)])
+def test_the_temporal_warp_matches_the_raster_warp(dx, dy, yaw, ey):
+    """Whole-cell shifts and quarter / half turns: bilinear sampling is exact there, so it equals warp_to_current
+    (square grids and one twice as long as wide)."""
+    grid = BEVGridConfig(resolution_m=1.0, x_extent_m=8.0, y_extent_m=ey)
+    past = np.random.default_rng(0).standard_normal((3, 16, int(2 * ey))).astype(np.float32)
     pose = Pose.from_xy_yaw(dx, dy, yaw)  # past ego frame in the current one
     want = warp_to_current(past, pose, grid)
     theta = warp_theta(torch.tensor([[dx, dy, yaw]], dtype=torch.float64), grid).float()
     sampled = torch.nn.functional.grid_sample(torch.from_numpy(past)[None], torch.nn.functional.affine_grid(
-        theta, [1, 3, 16, 16], align_corners=False), align_corners=False)[0].numpy()
+        theta, [1, *past.shape], align_corners=False), align_corners=False)[0].numpy()
     assert np.allclose(sampled, want, atol=1e-4)
 
 

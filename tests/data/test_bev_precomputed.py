@@ -129,7 +129,7 @@ def test_bad_feature_directories_are_one_line(world, exported, tmp_path, capsys)
 
     with pytest.raises(ValueError, match="needs bev.features_dir"):
         tiny_config(["bev.source=precomputed"])
-    with pytest.raises(ValueError, match="bev.source='camera'"):
-        tiny_config(["bev.source=camera"])
+    with pytest.raises(ValueError, match="bev.source='lidar'"):
+        tiny_config(["bev.source=lidar"])
     with pytest.raises(ValueError, match="grid"):
         PrecomputedBEVSource(exported, type(grid)(resolution_m=6.4))

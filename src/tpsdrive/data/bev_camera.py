@@ -159,7 +159,9 @@ class CameraBatch:
                 cam = cams[ch]
                 if cam.image.shape[:2] != tuple(config.image_size):
                     raise ValueError(f"camera BEV: {ch} image is {cam.image.shape[1]} x {cam.image.shape[0]} px, the "
-                                     f"encoder reads {config.image_size[1]} x {config.image_size[0]}")
+                                     f"encoder reads {config.image_size[1]} x {config.image_size[0]} (camera_bev."
+                                     "image_size; images are not resized: real nuScenes' 1600 x 900 needs an encoder "
+                                     "trained at that size)")
                 images.append(torch.from_numpy(np.ascontiguousarray(cam.image)).permute(2, 0, 1))
                 intr.append(torch.as_tensor(cam.intrinsic, dtype=torch.float32))
                 m = np.eye(4)
@@ -230,8 +232,7 @@ class CameraBEVEncoder(PreTrained, nn.Module):
         """(B, N, D, h, w, 3) ego-frame points of feature pixel (i, j) at each depth-bin centre (module docstring)."""
         dev = frame.images.device
         s = self.config.stride
-        v, u = torch.meshgrid((torch.arange(h, device=dev) + 0.5) * s - 0.5, (torch.arange(w, device=dev) + 0.5) * s - 0.5,
-                              indexing="ij")
+        v, u = torch.meshgrid(torch.arange(h, device=dev) * float(s), torch.arange(w, device=dev) * float(s), indexing="ij")
         pix = torch.stack([u, v, torch.ones_like(u)], dim=-1)  # (h, w, 3)
         rays = torch.einsum("bnij,hwj->bnhwi", torch.linalg.inv(frame.intrinsics), pix)  # z = 1
         pts = rays[:, :, None] * self.depths[None, None, :, None, None, None]  # (B, N, D, h, w, 3) camera frame

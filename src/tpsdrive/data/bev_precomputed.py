@@ -16,7 +16,8 @@ The maps are in the ego frame at t with the grid convention of `data/bev.py` (ro
 the left edge) and hold data up to t only (the exporter's duty: a temporal source aligns the PAST into t).
 The manifest is the completeness marker: it is written last (atomically) and lists the tokens whose files
 are complete, so a killed export leaves either the previous manifest or none, never a manifest that names a
-missing map. Exporting another split into the same DIR adds its tokens (shape, channels and grid must agree).
+missing map. Exporting another split into the same DIR adds its tokens (shape, channels, grid and the source
+description, which names the raster's seed and settings or the encoder's weights hash, must agree).
 """
 
 from __future__ import annotations
@@ -127,14 +128,15 @@ def export_bev(reader, grid: BEVGridConfig, directory: str | Path, source: str, 
 
     reader: a `NuScenesReader` with a BEV source; grid: its BEV grid. source: what the maps are, recorded in the manifest (e.g.
     ``"raster (privileged, simulated perception), bev config {...}"``). An existing manifest must agree on
-    shape, channels and grid; its tokens are kept (so splits can be exported one after another).
+    shape, channels, grid and source (so maps of two sources never mix); its tokens are kept (so splits can be
+    exported one after another).
     """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     old = BEVManifest.read(directory) if (directory / MANIFEST).is_file() else None
     names = tuple(reader.bev_source.channel_names)
     shape = (len(names), *grid.shape)
-    _check_agrees(old, shape, names, grid, directory)  # before any work
+    _check_agrees(old, shape, names, grid, source, directory)  # before any work: one directory, one source
     written: list[str] = []
     items: Iterable[int] = range(len(reader))
     if progress:
@@ -158,10 +160,11 @@ def export_bev(reader, grid: BEVGridConfig, directory: str | Path, source: str, 
     return manifest
 
 
-def _check_agrees(old: BEVManifest | None, shape, names, grid, directory: Path) -> None:
+def _check_agrees(old: BEVManifest | None, shape, names, grid, source: str, directory: Path) -> None:
     if old is None:
         return
-    for what, was, now in (("shape", old.shape, shape), ("channels", old.channels, names), ("grid", old.grid, grid)):
+    for what, was, now in (("shape", old.shape, shape), ("channels", old.channels, names), ("grid", old.grid, grid),
+                           ("source", old.source, source)):
         if was != now:
             raise ValueError(f"{directory / MANIFEST}: the directory holds maps of another {what} ({was}, this export "
                              f"{now}); export into an empty directory")

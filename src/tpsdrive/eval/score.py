@@ -135,6 +135,9 @@ class Scorer:
             if missing:
                 self._scenes = None, (f"no map-expansion file {missing[0]} ({len(missing)} of {len(reader._scenes)} "
                                       "scenes lack one; the PDM scenes need the drivable area and the lanes)")
+            elif not any(self.gt.nusc.get("sample", reader.sample_tokens[i])["anns"] for i in self.indices):
+                self._scenes = None, ("the scored keyframes carry no annotations (a test split?): the PDM scenes' agents "
+                                      "come from them, and a road without agents would score NC / TTC as perfect")
             else:
                 wanted = {reader.sample_tokens[i] for i in self.indices}
                 scenes = [s for s in export_scenes(reader.dataroot, reader.split, version=reader.version, reader=self.gt)

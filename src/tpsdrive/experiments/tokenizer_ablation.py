@@ -102,7 +102,8 @@ def run_tokenizer_ablation(cfg: TPSDriveConfig, out: Path, progress: bool = True
         agent_err, bg_err = split_error(err, val_agent)
         codes = torch.cat([tok.encode(val_bev[i:i + 16], levels=1) for i in range(0, len(val_bev), 16)])[:, 0]
         usage, perplexity = code_statistics(codes, cfg.tokenizer.codebook_size)
-        iou = occupancy_iou(dec_val, val_bev)
+        # the raster's occupancy channels only: learned features (bev.source camera / precomputed) have none
+        iou = occupancy_iou(dec_val, val_bev) if cfg.bev.source == "raster" else None
         rows.append({"name": name, "nds": tuned["nds"], "nds_frozen_head": frozen["nds"], "map": tuned["map"],
                      "map_frozen_head": frozen["map"], "agent_rec_err": float(agent_err),
                      "background_rec_err": float(bg_err), "code_usage": usage, "perplexity": perplexity,
@@ -146,7 +147,7 @@ def markdown_table(result: dict) -> str:
     for r in result["rows"]:
         lines.append(f"| {r['name']} | {r['nds']:.4f} | {r['nds_frozen_head']:.4f} | {r['map']:.4f} | "
                      f"{r['map_frozen_head']:.4f} | {r['agent_rec_err']:.4f} | {r['background_rec_err']:.4f} | "
-                     f"{r['agent_occupancy_iou']:.3f} | {r['code_usage']:.3f} | {r['perplexity']:.1f} |")
+                     f"{'—' if r['agent_occupancy_iou'] is None else format(r['agent_occupancy_iou'], '.3f')} | {r['code_usage']:.3f} | {r['perplexity']:.1f} |")
     ref = result["reference"]
     lines.append(f"| (raw BEV, no tokenizer) | {ref['nds']:.4f} | {ref['nds_frozen_head']:.4f} | {ref['map']:.4f} | "
                  f"{ref['map_frozen_head']:.4f} | – | – | – | – | – |")

@@ -119,9 +119,9 @@ _ABSENT = object()
 # total, so an extended run's lr re-stretches over the new total from the resumed step on (it is not a fresh run
 # of that length).
 BUDGET_KEYS = ("steps", "log_every", "save_every")
-# Not the run's identity either: where the data lies (`dataset` says what it is) and how many generator processes
-# made it.
-LOCATION_KEYS = ("dataroot", "workers")
+# Not the run's identity either: where the data lies (`dataset` says what it is), how many generator processes
+# made it, and where the BEV source's maps or encoder lie (bev.features_dir, bev.camera_dir: a moved run resumes).
+LOCATION_KEYS = ("dataroot", "workers", "camera_dir", "features_dir")
 def _resume_key(config: dict) -> dict:
     """``config`` without its budget and location keys (top level and one level down), the part a resume must
     match."""

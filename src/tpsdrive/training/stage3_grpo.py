@@ -58,7 +58,7 @@ from ..rl.reference import SnapshotReference
 from ..rl.rollouts import generate_rollouts, world_logprobs
 from ..rl.scene_rewards import SceneRewards, full_reward
 from ..vlm.decoding import DecodingConfig
-from ..vlm.inference import RECORDED_DIRS, default_detector_dir, recorded_dir, relative_dirs
+from ..vlm.inference import RECORDED_DIRS, default_detector_dir, recorded_dir, relative_dirs, resolve_bev_paths
 from ..vlm.model import TPSDriveModel
 from .loop import dataset_record, train
 from .scalars import ScalarLog
@@ -210,7 +210,7 @@ def train_grpo(cfg: TPSDriveConfig, data, sft_dir: str | Path, out: str | Path, 
     """
     sft_dir, out = Path(sft_dir), Path(out)
     s3 = cfg.stage3
-    rc2 = _stage2_run_config(sft_dir)
+    rc2 = resolve_bev_paths(_stage2_run_config(sft_dir), sft_dir)
     # the Stage-2 run's upstream dirs where they now lie (moved runs); the head is optional here (not loaded)
     doc = {k: recorded_dir(rc2, k, sft_dir) for k in RECORDED_DIRS if k in rc2 and
            (k != "head_dir" or Path(rc2[k]).exists() or (sft_dir / rc2.get(k + "_relative", "\0")).exists())}
@@ -250,7 +250,7 @@ def train_grpo(cfg: TPSDriveConfig, data, sft_dir: str | Path, out: str | Path, 
     if rc2.get("upstream_sha256"):
         doc["tokenizer_sha256"] = rc2["upstream_sha256"]  # what the Stage-2 model was trained on
     out.mkdir(parents=True, exist_ok=True)
-    doc.update(relative_dirs(doc, out))
+    doc.update(relative_dirs({**doc, "bev": run_config["bev"]}, out))
     (out / RUN_CONFIG).write_text(json.dumps({**doc, **run_config}, indent=1))
     log = ScalarLog(out)
     try:

@@ -107,7 +107,7 @@ def _resolve_model_dir(directory: str | Path) -> tuple[Path, dict]:
         raise FileNotFoundError(f"{d}: no saved TPS-Drive model (expected {d / MODEL_DIR / META_NAME} or "
                                 f"{d / META_NAME}){unfinished_hint(d / MODEL_DIR)}")
     rc_path = run_dir / RUN_CONFIG
-    return model_dir, (read_json(rc_path, dict) if rc_path.is_file() else {})
+    return model_dir, (resolve_bev_paths(read_json(rc_path, dict), run_dir) if rc_path.is_file() else {})
 
 
 def run_config_of(directory: str | Path, required: bool = False) -> dict:
@@ -149,13 +149,36 @@ RECORDED_DIRS = ("tokenizer_dir", "detector_dir", "head_dir")  # upstream direct
 RELATIVE = "_relative"  # run_config.json also records each as "<key>_relative" to the run directory
 
 
+BEV_PATHS = ("camera_dir", "features_dir")  # the BEV sources' directories a run config's `bev` section may name
+
+
 def relative_dirs(run_config: dict, run_dir: Path) -> dict:
-    """``{"<key>_relative": path relative to run_dir}`` for the `RECORDED_DIRS` a run config holds, so a run
-    directory moved together with its upstream directories still finds them (`recorded_dir`)."""
+    """``{"<key>_relative": path relative to run_dir}`` for the `RECORDED_DIRS` a run config holds (and
+    ``"bev_<path>_relative"`` for its BEV source's directory), so a run directory moved together with its
+    upstream directories still finds them (`recorded_dir`, `resolve_bev_paths`)."""
     import os
 
-    return {k + RELATIVE: os.path.relpath(run_config[k], Path(run_dir).resolve())
-            for k in RECORDED_DIRS if run_config.get(k)}
+    out = {k + RELATIVE: os.path.relpath(run_config[k], Path(run_dir).resolve())
+           for k in RECORDED_DIRS if run_config.get(k)}
+    bev = run_config.get("bev") or {}
+    out.update({f"bev_{k}{RELATIVE}": os.path.relpath(Path(bev[k]).resolve(), Path(run_dir).resolve())
+                for k in BEV_PATHS if bev.get(k)})
+    return out
+
+
+def resolve_bev_paths(run_config: dict, run_dir: Path) -> dict:
+    """``run_config`` with its ``bev.camera_dir`` / ``bev.features_dir`` found again after a move: the recorded path
+    if it exists, else the same location relative to ``run_dir`` (`relative_dirs`), else as recorded (the source then
+    names the missing directory)."""
+    bev = run_config.get("bev")
+    if not isinstance(bev, dict):
+        return run_config
+    fixed = dict(bev)
+    for k in BEV_PATHS:
+        relative = run_config.get(f"bev_{k}{RELATIVE}")
+        if bev.get(k) and not Path(bev[k]).exists() and relative and (Path(run_dir) / relative).exists():
+            fixed[k] = str((Path(run_dir) / relative).resolve())
+    return {**run_config, "bev": fixed}
 
 
 def recorded_dir(run_config: dict, key: str, run_dir: Path) -> str:
