@@ -182,3 +182,21 @@ def test_bad_camera_inputs_are_one_line(world, cfg, tmp_path, capsys):
                  *sets(TINY + ["bev.source=camera", f"bev.camera_dir={tmp_path / 'nothing'}", "stage0.steps=1"])]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "config.json" in err[0] and str(tmp_path / "nothing") in err[0], err
+
+
+def test_a_run_on_a_retrained_encoder_s_features_is_not_resumed(world, cfg, tmp_path, capsys):
+    """The reader's dataset_id names the encoder's weights: Stage 0 resumed after `train bev` rewrote the encoder in
+    place (other features) is refused in one line, as a resume on other data is."""
+    enc_dir = tmp_path / "enc"
+    torch.manual_seed(0)
+    CameraBEVEncoder(cfg.camera_bev).save_pretrained(enc_dir / "camera_bev")
+    args = ["train", "detector", "--dataroot", world.dataroot, "--out", str(tmp_path / "s0"),
+            *sets(TINY + CAMERA + ["bev.source=camera", f"bev.camera_dir={enc_dir}", f"data.train_split={SPLIT}",
+                                   "stage0.batch_size=2"])]
+    assert main([*args, "--set", "stage0.steps=1"]) == 0
+    torch.manual_seed(1)
+    CameraBEVEncoder(cfg.camera_bev).save_pretrained(enc_dir / "camera_bev")  # retrained in place
+    capsys.readouterr()
+    assert main([*args, "--set", "stage0.steps=2"]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if "tpsdrive: error" in ln]
+    assert len(err) == 1 and "camera encoder" in err[0], err

@@ -34,6 +34,7 @@ Frames and shapes (B samples, N cameras, D depth bins, (h, w) the image feature 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -45,7 +46,7 @@ from torch import nn
 from ..constants import CAMERA_CHANNELS, KEYFRAME_DT_S
 from ..frames import Pose
 from ..fileio import FileFormatError, read_json
-from ..pretrained import CONFIG_NAME, PreTrained
+from ..pretrained import CONFIG_NAME, PreTrained, state_sha256
 from ..types import CameraImage
 from .bev import MAP_CHANNELS, OCCUPANCY_CHANNELS, BEVGridConfig, SensorBEVSource
 
@@ -308,6 +309,11 @@ class CameraBEVSource(SensorBEVSource):
     @property
     def channel_names(self) -> tuple[str, ...]:
         return self.config.channel_names
+
+    @functools.cached_property
+    def identity(self) -> str:
+        """What the maps are: the encoder's weights hash (the reader's dataset_id records it)."""
+        return f"camera encoder {state_sha256(self.encoder.state_dict())}"
 
     @torch.no_grad()
     def _single(self, token: str, cameras) -> torch.Tensor:

@@ -108,6 +108,11 @@ class PrecomputedBEVSource(KeyedBEVSource):
     def channel_names(self) -> tuple[str, ...]:
         return self.manifest.channels
 
+    @property
+    def identity(self) -> str:
+        """What the maps are: the manifest's source (the reader's dataset_id records it)."""
+        return f"precomputed: {self.manifest.source}"
+
     def load(self, token: str) -> np.ndarray:
         path = feature_path(self.directory, token)
         if token not in self._tokens:

@@ -348,8 +348,14 @@ class NuScenesReader:
 
     @property
     def dataset_id(self) -> dict:
-        """What a training run records about its data: {"version", "split", "keyframes", "sha256"} (`fingerprint`)."""
-        return {"version": self.version, "split": self.split, "keyframes": len(self), "sha256": self.fingerprint}
+        """What a training run records about its data: {"version", "split", "keyframes", "sha256"} (`fingerprint`),
+        and "bev_source" where the BEV source says what its maps are (a learned encoder's weights hash, a precomputed
+        export's source), so a run is not resumed on the features of a retrained encoder or another export."""
+        out = {"version": self.version, "split": self.split, "keyframes": len(self), "sha256": self.fingerprint}
+        identity = getattr(self.bev_source, "identity", None)
+        if identity:
+            out["bev_source"] = identity
+        return out
 
     # --- indexing ---
     def __len__(self) -> int:
