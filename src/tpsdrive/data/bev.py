@@ -548,13 +548,19 @@ def ego_motion_planes(past_to_current: Pose, offset_keyframes: int, grid: BEVGri
 
     The past ego origin sits at ``past_to_current.translation[:2]`` in the current frame, so the ego moved by
     minus that: v = -translation / (h * 0.5 s) (current ego frame), yaw rate = -yaw / (h * 0.5 s)."""
-    dt = offset_keyframes * KEYFRAME_DT_S
-    values = (-past_to_current.translation[0] / dt / VELOCITY_SCALE_MPS,
-              -past_to_current.translation[1] / dt / VELOCITY_SCALE_MPS,
-              -wrap_angle(past_to_current.yaw) / dt / YAW_RATE_SCALE_RPS)
+    values = ego_motion(past_to_current, offset_keyframes * KEYFRAME_DT_S)
     if not np.all(np.isfinite(values)):
         raise ValueError(f"ego_motion_planes: non-finite ego motion {values} (pose ego(t - h) -> ego(t) has NaN)")
-    return np.broadcast_to(np.asarray(values, dtype=np.float32)[:, None, None], (3, *grid.shape)).copy()
+    return np.broadcast_to(values[:, None, None], (3, *grid.shape)).copy()
+
+
+def ego_motion(past_to_current: Pose, dt_s: float) -> np.ndarray:
+    """(3,) float32 the ego's mean (vx / VELOCITY_SCALE_MPS, vy / VELOCITY_SCALE_MPS, yaw rate / YAW_RATE_SCALE_RPS)
+    over the last ``dt_s`` seconds, in the current ego frame, from the pose ego(t - dt) -> ego(t) (the past origin
+    sits at its translation, so the ego moved by minus that)."""
+    return np.array([-past_to_current.translation[0] / dt_s / VELOCITY_SCALE_MPS,
+                     -past_to_current.translation[1] / dt_s / VELOCITY_SCALE_MPS,
+                     -wrap_angle(past_to_current.yaw) / dt_s / YAW_RATE_SCALE_RPS], dtype=np.float32)
 
 
 def ego_footprint_raster(past_to_current: Pose, grid: BEVGridConfig) -> np.ndarray:

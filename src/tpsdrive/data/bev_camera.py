@@ -48,10 +48,7 @@ from ..frames import Pose
 from ..fileio import FileFormatError, read_json
 from ..pretrained import CONFIG_NAME, PreTrained, state_sha256
 from ..types import CameraImage
-from .bev import MAP_CHANNELS, OCCUPANCY_CHANNELS, BEVGridConfig, SensorBEVSource
-
-VELOCITY_SCALE_MPS = 10.0  # the motion input's vx, vy are m/s / 10
-
+from .bev import MAP_CHANNELS, OCCUPANCY_CHANNELS, BEVGridConfig, SensorBEVSource, ego_motion
 
 @dataclass(frozen=True)
 class CameraBEVConfig:
@@ -177,13 +174,9 @@ class CameraBatch:
 
 
 def motion_vector(past_to_current: Pose | None, dt_s: float = KEYFRAME_DT_S) -> np.ndarray:
-    """(3,) the ego's mean (vx / 10, vy / 10, yaw rate) over [t - dt, t] in the current frame; 0 without a past."""
-    if past_to_current is None:
-        return np.zeros(3, dtype=np.float32)
-    t = past_to_current.translation
-    # the past origin sits at t in the current frame: the ego moved by -t
-    return np.array([-t[0] / dt_s / VELOCITY_SCALE_MPS, -t[1] / dt_s / VELOCITY_SCALE_MPS,
-                     -past_to_current.yaw / dt_s], dtype=np.float32)
+    """(3,) the encoder's motion input: `bev.ego_motion` over [t - dt, t] (the raster's ego-motion planes' values);
+    0 without a past."""
+    return np.zeros(3, dtype=np.float32) if past_to_current is None else ego_motion(past_to_current, dt_s)
 
 
 def warp_theta(past_to_current: torch.Tensor, grid: BEVGridConfig) -> torch.Tensor:
