@@ -117,12 +117,17 @@ stage2:
   # after the SFT steps: the detached planner fitted on the trained VLM's own decoded f_t of every training
   # sample, cached once (training/planner_fit.py)
   planner_fit:
-    steps: 300                  # the 13-minute budget; over three fit seeds of one SFT model 300 steps gave EPDMS
-    batch_size: 32              # 50.7 / 52.9 / 55.6, 1,200 steps 56.7 / 57.4 (README): longer helps where time allows
+    steps: 1200                 # over four fit seeds of one SFT model (world seed 0, synthetic_val: seen) 300 steps gave
+                                # L2 0.67-0.73 m / EPDMS 45.6-61.0 (two of four below constant velocity's 52.0), 1,200
+                                # steps 0.57-0.65 m / 52.2-60.6 for ~100 s more; on worlds 1 / 2 (held out) every fit
+                                # of either length beat CV alike: the longer fit buys robustness against the jumpy
+                                # fits, not a better mean (README, "The planner fit's length")
+    batch_size: 32
     decode_batch_size: 64
     lr: 0.001
     warmup_steps: 50
     log_every: 100
+    save_every: 400             # the fit's checkpoints (its conditions are cached: a kill loses < 1 min)
 # Stage 3: tpsdrive train grpo --sft runs/demo/stage2 --config configs/demo.yaml --out runs/demo/stage3
 # 2 rounds of 2 prompts x 4 rollouts, 2 inner epochs each (about 25 s a round on 2 cores): a smoke run of
 # the stage inside the 13-minute budget (configs/ablation.yaml runs 8 rounds of 4 prompts).

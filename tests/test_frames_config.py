@@ -105,11 +105,11 @@ def test_a_preset_can_start_from_another(tmp_path):
     assert learn.stage3.in_demo is False and demo.stage3.in_demo is True  # the learn preset skips Stage 3
 
 
-@pytest.mark.parametrize("preset", ["demo", "learn", "ablation", "camera"])
+@pytest.mark.parametrize("preset", ["demo", "learn", "ablation", "camera", "camera_prompt"])
 def test_every_stage_of_a_cpu_preset_checkpoints_mid_stage(preset):
     """A kill loses at most part of a stage: each training stage of the CPU presets saves before its last step."""
     cfg = load_config(f"configs/{preset}.yaml")
     camera = ("stage_bev",) if cfg.bev.source == "camera" else ()
-    for name in (*camera, "stage0", "stage1_primary", "stage1_residual", "head_finetune", "stage2"):
-        stage = getattr(cfg, name)
+    for name in (*camera, "stage0", "stage1_primary", "stage1_residual", "head_finetune", "stage2", "planner_fit"):
+        stage = cfg.stage2.planner_fit if name == "planner_fit" else getattr(cfg, name)
         assert 0 < stage.save_every < stage.steps, (preset, name, stage.save_every, stage.steps)

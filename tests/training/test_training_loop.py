@@ -120,3 +120,66 @@ def test_raising_steps_extends_a_finished_run(tmp_path):
     with pytest.raises(CheckpointMismatchError, match="train.lr"):  # anything else still refuses
         train(Toy(), _data(), dataclasses.replace(longer, lr=0.5), tmp_path / "run",
               rc(dataclasses.replace(longer, lr=0.5)), progress=False)
+
+
+def test_ema_is_the_result_and_resumes_exactly(tmp_path):
+    """With ema_decay the returned module and the export hold the hand-computed moving average of the raw
+    weights (diffusers' warm-up: decay_s = min(decay, (1 + s) / (10 + s)), 0 at the first update), the
+    checkpoint keeps the raw weights beside it, and an interrupted run ends with the same average."""
+    import dataclasses
+
+    from tpsdrive.training.checkpoint import load_ema
+
+    decay = 0.8
+    cfg = TrainConfig(steps=12, batch_size=8, lr=0.1, seed=3, ema_decay=decay)
+    raw_cfg = dataclasses.replace(cfg, ema_decay=0.0)
+    torch.manual_seed(0)
+    trajectory = []  # the raw weights after every step, from a run without the average (same losses)
+    for s in range(1, cfg.steps + 1):
+        torch.manual_seed(0)
+        m = Toy()
+        train(m, _data(), dataclasses.replace(raw_cfg, steps=cfg.steps), tmp_path / f"raw{s}", {}, progress=False,
+              stop_at=s)
+        trajectory.append(torch.cat([m.lin.weight.detach().flatten(), m.lin.bias.detach()]))
+    expected = trajectory[0].clone()
+    for s in range(2, cfg.steps + 1):
+        d = min(decay, s / (s + 9))  # diffusers: step = optimization_step - 1, (1 + step) / (10 + step)
+        expected = d * expected + (1 - d) * trajectory[s - 1]
+
+    exported = []
+    torch.manual_seed(0)
+    m = Toy()
+    logs = train(m, _data(), cfg, tmp_path / "ema", {}, progress=False,
+                 on_save=lambda ckpt: exported.append(m.lin.weight.detach().clone()))
+    got = torch.cat([m.lin.weight.detach().flatten(), m.lin.bias.detach()])
+    torch.testing.assert_close(got, expected)
+    assert not torch.allclose(got, trajectory[-1]), "the average is not the last weights"
+    torch.testing.assert_close(exported[0], m.lin.weight.detach())  # the export is the average too
+    raw_state = load_checkpoint(tmp_path / "ema" / LAST)[0]
+    torch.testing.assert_close(torch.cat([raw_state["lin.weight"].flatten(), raw_state["lin.bias"]]), trajectory[-1])
+    assert set(load_ema(tmp_path / "ema" / LAST)) == {"lin.weight", "lin.bias"}
+
+    torch.manual_seed(0)
+    train(Toy(), _data(), cfg, tmp_path / "resumed", {}, progress=False, stop_at=5)  # interrupted mid-run
+    resumed = Toy()
+    assert [r["loss"] for r in train(resumed, _data(), cfg, tmp_path / "resumed", {}, progress=False)] == \
+        [r["loss"] for r in logs]
+    assert torch.equal(resumed.lin.weight, m.lin.weight) and torch.equal(resumed.lin.bias, m.lin.bias)
+    again = Toy()  # a finished run called again hands back the average, not the raw weights
+    train(again, _data(), cfg, tmp_path / "resumed", {}, progress=False)
+    assert torch.equal(again.lin.weight, m.lin.weight)
+
+
+def test_turning_ema_on_for_a_run_trained_without_it_is_refused(tmp_path):
+    import dataclasses
+
+    import pytest
+
+    from tpsdrive.training.loop import CheckpointMismatchError
+
+    cfg = TrainConfig(steps=4, batch_size=4)
+    train(Toy(), _data(), cfg, tmp_path / "run", {}, progress=False, stop_at=2)
+    with pytest.raises(CheckpointMismatchError, match="no moving average of 'lin.weight'"):
+        train(Toy(), _data(), dataclasses.replace(cfg, ema_decay=0.9), tmp_path / "run", {}, progress=False)
+    with pytest.raises(ValueError, match="ema_decay=1.0 must lie in"):
+        TrainConfig(ema_decay=1.0)

@@ -5,6 +5,7 @@
     <dir>/optimizer.json          the optimizer state's non-tensor parts (param groups, scalars)
     <dir>/trainer_state.json      step, seed, the loss log so far
     <dir>/config.json             the resolved config of the run
+    <dir>/ema.safetensors         (runs with `ema_decay`) the moving average of each trainable parameter, by name
 
 Tensors that share memory (tied weights, e.g. a VLM's embedding and LM head) are stored once;
 the other names are listed as aliases in model.safetensors' metadata and restored on load.
@@ -65,9 +66,12 @@ def _optimizer_from_flat(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
     return {"state": state, "param_groups": meta["param_groups"]}
 
 
+EMA_FILE = "ema.safetensors"
+
+
 def save_checkpoint(path: str | Path, model_state: dict[str, torch.Tensor], optimizer_state: dict | None,
-                    trainer_state: dict, config: dict) -> Path:
-    """Write a checkpoint directory atomically; returns its path."""
+                    trainer_state: dict, config: dict, ema_state: dict[str, torch.Tensor] | None = None) -> Path:
+    """Write a checkpoint directory atomically; returns its path. `ema_state`: parameter name -> its average."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     if tmp.exists():
@@ -79,6 +83,8 @@ def save_checkpoint(path: str | Path, model_state: dict[str, torch.Tensor], opti
         tensors, meta = _optimizer_to_flat(optimizer_state)
         write_safetensors({k: v.cpu() for k, v in tensors.items()}, str(tmp / "optimizer.safetensors"))
         (tmp / "optimizer.json").write_text(json.dumps(meta))
+    if ema_state is not None:
+        write_safetensors({k: v.detach().cpu().contiguous() for k, v in ema_state.items()}, str(tmp / EMA_FILE))
     (tmp / "trainer_state.json").write_text(json.dumps(trainer_state))
     (tmp / "config.json").write_text(json.dumps(config, indent=1))
     if path.exists():
@@ -108,3 +114,9 @@ def load_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict | N
     trainer_state = read_json(path / "trainer_state.json", dict)
     config = read_json(path / "config.json", dict)
     return model_state, optimizer_state, trainer_state, config
+
+
+def load_ema(path: str | Path) -> dict[str, torch.Tensor] | None:
+    """The moving averages a checkpoint directory keeps (parameter name -> tensor), or None when it keeps none."""
+    path = Path(path) / EMA_FILE
+    return read_safetensors(path) if path.is_file() else None

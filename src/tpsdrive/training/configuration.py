@@ -29,8 +29,14 @@ class TrainConfig:
     # "fp32" | "bf16" | "fp16" | "auto" (bf16 on a CUDA device that supports it, else fp32); Accelerate's
     # autocast. The config wins over `accelerate launch --mixed_precision`.
     mixed_precision: str = "fp32"
+    # exponential moving average of the trained weights (diffusers' EMAModel, its warm-up (1 + s) / (10 + s) capped
+    # at this decay): 0 = off; else the run's result (export, returned module) is the average, the checkpoint
+    # keeps the raw weights beside it (`ema.safetensors`) so a resumed or extended run continues both exactly
+    ema_decay: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"{self.ema_decay=} must lie in [0, 1) (0 = no moving average)")
         if self.steps < 1 or self.batch_size < 1:
             raise ValueError(f"{self.steps=} and {self.batch_size=} must be >= 1")
         if self.grad_accum_steps < 1 or self.batch_size < self.grad_accum_steps:

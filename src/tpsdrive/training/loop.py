@@ -17,6 +17,11 @@ seeded from (seed, s, p). A run of N processes x A micro-batches therefore compu
 gradients as any other factorisation of the same N*A parts (a 2-process run = a 1-process run
 with 2 micro-batches, up to float summation order; a test). Logged values are the means over
 the micro-batches and processes of a step.
+
+With `ema_decay` > 0 the loop also keeps an exponential moving average of the trained parameters
+(diffusers' EMAModel, as diffusion policies keep one): the run's result -- the module handed back
+and what `on_save` exports -- is the average, while the checkpoint keeps the raw weights and the
+average side by side, so a resumed or extended run continues both exactly.
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ import torch
 from torch import nn
 
 from ..keys import OUT_LOSS
-from .checkpoint import load_checkpoint, save_checkpoint
+from .checkpoint import load_checkpoint, load_ema, save_checkpoint
 from .configuration import TrainConfig
 
 LAST = "checkpoint-last"
@@ -185,7 +190,8 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
     last = out_dir / LAST
     if resume and not last.is_dir() and last.with_name(LAST + ".old").is_dir():  # a save interrupted mid-rename
         last = last.with_name(LAST + ".old")
-    params = [p for p in module.parameters() if p.requires_grad]
+    named = [(n, p) for n, p in module.named_parameters() if p.requires_grad]
+    params = [p for _, p in named]
     if not params:
         raise ValueError("the module has no trainable parameters")
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -209,7 +215,12 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
         if opt_state is not None:
             optimizer.load_state_dict(opt_state)
         start, logs = int(state["step"]), list(state["logs"])
+        averages = _saved_averages(last, [n for n, _ in named]) if cfg.ema_decay else None
         if start >= cfg.steps:
+            if averages is not None:  # a finished run's result is the average
+                with torch.no_grad():
+                    for (n, p) in named:
+                        p.copy_(averages[n])
             lost = export is None or not Path(export).exists()
             if on_save is not None and lost and accelerator.is_main_process:
                 on_save(last)  # the export of a finished run, written again (it was lost)
@@ -223,6 +234,9 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate)
     # The loader is not prepared: the sampler already shards each global batch by rank.
     module, optimizer = accelerator.prepare(module, optimizer)
+    ema = _ema(params, cfg)  # after prepare: the averages live on the parameters' device
+    if ema is not None and start:
+        ema.load_state_dict({"shadow_params": [averages[n].to(p.device) for n, p in named], "optimization_step": start})
     bar = None
     if progress and accelerator.is_main_process:
         from tqdm import tqdm
@@ -233,11 +247,13 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
         accelerator.wait_for_everyone()
         if accelerator.is_main_process:
             unwrapped = accelerator.unwrap_model(module)
-            ckpt = save_checkpoint(out_dir / LAST, unwrapped.state_dict(), optimizer.state_dict(),
-                                   {"step": step, "seed": cfg.seed, "logs": logs, "data_source": data_source},
-                                   run_config)
-            if on_save is not None and step >= cfg.steps:  # exports only of a finished run
-                on_save(ckpt)
+            save_checkpoint(out_dir / LAST, unwrapped.state_dict(), optimizer.state_dict(),
+                            {"step": step, "seed": cfg.seed, "logs": logs, "data_source": data_source},
+                            run_config, None if ema is None else {n: a for (n, _), a in zip(named, ema.shadow_params)})
+        if ema is not None and step >= cfg.steps:
+            ema.copy_to(params)  # the finished run's result (export, returned module) is the average
+        if on_save is not None and step >= cfg.steps and accelerator.is_main_process:  # exports only of a finished run
+            on_save(out_dir / LAST)
         accelerator.wait_for_everyone()
 
     step = start
@@ -265,6 +281,8 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
         if cfg.grad_clip > 0:
             accelerator.clip_grad_norm_(params, cfg.grad_clip)
         optimizer.step()
+        if ema is not None:
+            ema.step(params)
         means = torch.stack([sums[k] for k in sums]).to(accelerator.device) / micro  # (keys,)
         if world > 1:
             means = accelerator.reduce(means, reduction="mean")
@@ -290,6 +308,26 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
             f.write("\n".join(json.dumps(r) for r in logs) + "\n")
     accelerator.unwrap_model(module).to("cpu")  # callers get their module back where they built it
     return logs
+
+
+def _ema(params: list[nn.Parameter], cfg: TrainConfig):
+    """diffusers' EMAModel over the trained parameters when cfg.ema_decay > 0, else None."""
+    if not cfg.ema_decay:
+        return None
+    from diffusers.training_utils import EMAModel
+
+    return EMAModel(params, decay=cfg.ema_decay, foreach=True)
+
+
+def _saved_averages(checkpoint: Path, names: list[str]) -> dict[str, torch.Tensor]:
+    """The moving averages a checkpoint keeps of the parameters `names` (one EMA update per optimizer step, so
+    the average's step count is the checkpoint's step)."""
+    saved = load_ema(checkpoint)
+    missing = [n for n in names if saved is None or n not in saved]
+    if missing:
+        raise CheckpointMismatchError(f"{checkpoint} keeps no moving average of {missing[0]!r} (+{len(missing) - 1} "
+                                      "more): it was trained without ema_decay; restart (--restart) to train with it")
+    return saved
 
 
 def _to_device(batch, device):
