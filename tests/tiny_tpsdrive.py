@@ -80,3 +80,25 @@ def build_tiny_run(cfg, root: Path) -> Path:
           "bev": to_dict(cfg.bev), "stage2": to_dict(cfg.stage2)}
     (root / "stage2" / "run_config.json").write_text(json.dumps(rc))
     return root
+
+
+def fake_checkpoint(directory, pad_rows: int = 64):
+    """A tiny Qwen3.5-VL saved like a real checkpoint (Hugging Face format: config + safetensors + tokenizer +
+    preprocessor config), the directory a user's Qwen3.5-VL-2B download would be. -> (directory, embedding rows).
+
+    Its embedding has `pad_rows` rows beyond the tokenizer, as real Qwen checkpoints do.
+    """
+    import torch
+
+    from tpsdrive.vlm import build_tiny_tokenizer, tiny_hf_config, tiny_image_processor
+    from tpsdrive.vlm.backbone import family_classes
+
+    tok = build_tiny_tokenizer()
+    hf = tiny_hf_config("qwen3_5", TINY_VLM, tok)
+    hf.text_config.vocab_size = len(tok) + pad_rows
+    torch.manual_seed(1)
+    family_classes("qwen3_5")[1]._from_config(hf).save_pretrained(str(directory))
+    tok.save_pretrained(str(directory))
+    tiny_image_processor(TINY_VLM.patch_size, TINY_VLM.temporal_patch_size, TINY_VLM.spatial_merge_size,
+                         TINY_VLM.min_pixels, TINY_VLM.max_pixels).save_pretrained(str(directory))
+    return directory, len(tok) + pad_rows

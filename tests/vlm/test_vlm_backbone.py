@@ -14,7 +14,7 @@ import pytest
 import torch
 from PIL import Image
 
-from tiny_tpsdrive import TINY_VLM
+from tiny_tpsdrive import TINY_VLM, fake_checkpoint
 from tpsdrive.vlm import (
     IMAGE_PLACEHOLDER,
     QWEN_SPECIAL_TOKENS,
@@ -294,25 +294,6 @@ def test_save_load_round_trip_reproduces_logits(tmp_path):
     assert re.trainable_parameter_counts()["total"] == 0
     again = Backbone.from_pretrained(tmp_path / "vlm", trainable=True)
     assert again.trainable_parameter_counts()["total"] == bb.trainable_parameter_counts()["total"]
-
-
-def fake_checkpoint(directory, pad_rows: int = 64):
-    """A tiny model saved like a real checkpoint: config + safetensors + tokenizer + preprocessor config.
-
-    Its embedding has `pad_rows` rows beyond the tokenizer, as real Qwen checkpoints do.
-    """
-    from tpsdrive.vlm import tiny_hf_config, tiny_image_processor
-    from tpsdrive.vlm.backbone import family_classes
-
-    tok = build_tiny_tokenizer()
-    hf = tiny_hf_config("qwen3_5", SMALL, tok)
-    hf.text_config.vocab_size = len(tok) + pad_rows
-    torch.manual_seed(1)
-    family_classes("qwen3_5")[1]._from_config(hf).save_pretrained(str(directory))
-    tok.save_pretrained(str(directory))
-    tiny_image_processor(SMALL.patch_size, SMALL.temporal_patch_size, SMALL.spatial_merge_size, SMALL.min_pixels,
-                         SMALL.max_pixels).save_pretrained(str(directory))
-    return directory, len(tok) + pad_rows
 
 
 def test_local_checkpoint_directory_round_trip(tmp_path):
