@@ -169,14 +169,40 @@ def test_train_all_with_the_camera_source_runs_every_stage(world, tmp_path, caps
     assert json.loads((tmp_path / "row.json").read_text())["skipped"] == {}
 
 
+def test_an_image_of_another_size_is_resized_with_its_intrinsics(reader, cfg):
+    """Real nuScenes' 1600 x 900 images reach an encoder trained at another size: `resize_camera` keeps pixel
+    centres aligned. The session world's cameras blown up 2x (each pixel a 2 x 2 block, K' = S(2) K with the
+    centre shift) come back to exactly the original images and intrinsics, and the encoder's features of the
+    two batches are equal; a 90 x 160 encoder reads 180 x 320 images without error."""
+    import dataclasses
+
+    from tpsdrive.data.bev_camera import resize_camera
+
+    sample, _ = reader[3]
+    big = {}
+    for ch, cam in sample.cameras.items():
+        k = np.array(cam.intrinsic, dtype=np.float64)
+        k2 = np.array([[2.0, 0, 0.5], [0, 2.0, 0.5], [0, 0, 1]]) @ k  # u' = 2 (u + 0.5) - 0.5
+        big[ch] = dataclasses.replace(cam, image=cam.image.repeat(2, 0).repeat(2, 1), intrinsic=k2)
+    small_batch = CameraBatch.from_cameras([sample.cameras], cfg.camera_bev)
+    big_batch = CameraBatch.from_cameras([big], cfg.camera_bev)
+    assert torch.equal(big_batch.images, small_batch.images)
+    torch.testing.assert_close(big_batch.intrinsics, small_batch.intrinsics)
+    enc = CameraBEVEncoder(cfg.camera_bev).eval()
+    with torch.no_grad():
+        torch.testing.assert_close(enc.single(big_batch), enc.single(small_batch))
+    # a point's pixel follows the image: project through K and K' of a 1600 x 900 -> 256 x 144 resize
+    k = torch.tensor([[1266.4, 0.0, 816.3], [0.0, 1266.4, 491.5], [0.0, 0.0, 1.0]])
+    img, k_small = resize_camera(torch.zeros(3, 900, 1600), k, (144, 256))
+    assert img.shape == (3, 144, 256)
+    p = torch.tensor([1.5, -0.7, 12.0])
+    uv, uv_small = (k @ p)[:2] / p[2], (k_small @ p)[:2] / p[2]
+    torch.testing.assert_close(uv_small, 0.16 * (uv + 0.5) - 0.5)
+
+
 def test_bad_camera_inputs_are_one_line(world, cfg, tmp_path, capsys):
     with pytest.raises(ValueError, match="needs bev.camera_dir"):
         make_reader(tiny_config(CAMERA + ["bev.source=camera"]), world.dataroot, SPLIT)
-    enc = CameraBEVEncoder(tiny_config(["camera_bev.image_size=[36, 64]", "camera_bev.stride=4"]).camera_bev)
-    enc.save_pretrained(tmp_path / "small")
-    src = make_reader(tiny_config(["bev.source=camera", f"bev.camera_dir={tmp_path / 'small'}"]), world.dataroot, SPLIT)
-    with pytest.raises(ValueError, match="image is 160 x 90 px, the encoder reads 64 x 36"):
-        src[0]
     capsys.readouterr()
     assert main(["train", "detector", "--dataroot", world.dataroot, "--out", str(tmp_path / "o"),
                  *sets(TINY + ["bev.source=camera", f"bev.camera_dir={tmp_path / 'nothing'}", "stage0.steps=1"])]) == 2

@@ -13,8 +13,8 @@ alignment that of BEVFormer (Li et al., ECCV 2022).
 Frames and shapes (B samples, N cameras, D depth bins, (h, w) the image feature map = image / ``stride``):
 
 1. **Lift.** A small CNN maps each image (3, H_img, W_img) to per-pixel depth logits (D) and context
-   features (C_img) on the (h, w) map. Feature pixel (i, j) is the image point u = (j + 0.5) stride - 0.5,
-   v = (i + 0.5) stride - 0.5; at depth d (the camera's z, bin centres ``depth_bins``) it is the camera
+   features (C_img) on the (h, w) map. Feature pixel (i, j) is the image point u = stride j, v = stride i
+   (the centre of its receptive field, a test); at depth d (the camera's z, bin centres ``depth_bins``) it is the camera
    point d K^-1 (u, v, 1), taken into the ego frame at t by the camera's ``sensor_to_ego``.
 2. **Splat.** Each of the N D h w points carries softmax(depth)_d x context (C_img) and is summed into the
    BEV cell that holds its (x, y) (data/bev.py's grid convention: row 0 the front edge, col 0 the left
@@ -55,7 +55,8 @@ class CameraBEVConfig:
     """Configuration of `CameraBEVEncoder` (module docstring).
 
     grid: the output BEV grid (must equal bev.grid). cameras: the channels read, in order.
-    image_size: (H_img, W_img) of every image (the dataset's; images of another size are refused).
+    image_size: (H_img, W_img) the encoder reads; an image of another size (real nuScenes' 1600 x 900) is
+        resized to it and its intrinsics scaled to match (`resize_camera`).
     stride: image / feature-map ratio (a power of 2; the CNN halves log2(stride) times).
     depth_min_m / depth_max_m / depth_bins: the D depth-bin centres, evenly spaced.
     image_channels: C_img, the lifted context features. bev_channels: C, the output features.
@@ -139,6 +140,24 @@ def _block(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.GroupNorm(groups, c_out), nn.ReLU())
 
 
+def resize_camera(image: torch.Tensor, intrinsic: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """An image (3, H, W) resized to ``size`` = (H', W') and its (3, 3) intrinsics K made to match.
+
+    Pixel centres stay aligned (torch's ``align_corners=False``): image point u maps to u' = s (u + 0.5) - 0.5
+    with s = W' / W (rows alike with H' / H), so K' = [[s_x, 0, (s_x - 1) / 2], [0, s_y, (s_y - 1) / 2],
+    [0, 0, 1]] K. Shrinking averages each output pixel's footprint (``area``: no aliasing, exact for whole
+    factors); enlarging is bilinear.
+    """
+    (h, w), (h2, w2) = image.shape[1:], size
+    sy, sx = h2 / h, w2 / w
+    if sx <= 1 and sy <= 1:
+        out = F.interpolate(image[None], size=(h2, w2), mode="area")[0]
+    else:
+        out = F.interpolate(image[None], size=(h2, w2), mode="bilinear", align_corners=False)[0]
+    scale = torch.tensor([[sx, 0.0, (sx - 1) / 2], [0.0, sy, (sy - 1) / 2], [0.0, 0.0, 1.0]], dtype=intrinsic.dtype)
+    return out, scale @ intrinsic
+
+
 @dataclass
 class CameraBatch:
     """One frame of B samples' N cameras as tensors: images (B, N, 3, H_img, W_img) float in [0, 1],
@@ -155,18 +174,17 @@ class CameraBatch:
         for cams in frames:
             for ch in config.cameras:
                 cam = cams[ch]
-                if cam.image.shape[:2] != tuple(config.image_size):
-                    raise ValueError(f"camera BEV: {ch} image is {cam.image.shape[1]} x {cam.image.shape[0]} px, the "
-                                     f"encoder reads {config.image_size[1]} x {config.image_size[0]} (camera_bev."
-                                     "image_size; images are not resized: real nuScenes' 1600 x 900 needs an encoder "
-                                     "trained at that size)")
-                images.append(torch.from_numpy(np.ascontiguousarray(cam.image)).permute(2, 0, 1))
-                intr.append(torch.as_tensor(cam.intrinsic, dtype=torch.float32))
+                image = torch.from_numpy(np.ascontiguousarray(cam.image)).permute(2, 0, 1).float()  # (3, H, W)
+                intrinsic = torch.as_tensor(cam.intrinsic, dtype=torch.float32)
+                if tuple(image.shape[1:]) != tuple(config.image_size):
+                    image, intrinsic = resize_camera(image, intrinsic, config.image_size)
+                images.append(image)
+                intr.append(intrinsic)
                 m = np.eye(4)
                 m[:3, :3], m[:3, 3] = cam.sensor_to_ego.rotation, cam.sensor_to_ego.translation
                 ext.append(torch.as_tensor(m, dtype=torch.float32))
         b, n = len(frames), len(config.cameras)
-        return cls(torch.stack(images).view(b, n, 3, *config.image_size).float() / 255.0,
+        return cls(torch.stack(images).view(b, n, 3, *config.image_size) / 255.0,
                    torch.stack(intr).view(b, n, 3, 3), torch.stack(ext).view(b, n, 4, 4))
 
     def to(self, device) -> CameraBatch:
