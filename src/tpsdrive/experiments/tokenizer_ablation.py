@@ -14,8 +14,9 @@ Each is scored on the val split's decoded current-frame BEV:
 - primary-codebook usage (fraction of codes used on val) and perplexity;
 - agent occupancy IoU: cells occupied (any occupancy channel > 0.5) in the decoded BEV vs in the
   input BEV — squared error alone rewards a blurred output that erases the small agents.
-A reference row scores the heads on the raw (un-tokenized) BEV. The BEV is the privileged,
-simulated raster (see README).
+A reference row scores the heads on the raw (un-tokenized) BEV. The BEV is the config's source: the
+privileged, simulated raster, or learned features (bev.source camera / precomputed; no occupancy IoU
+then: they have no occupancy channels).
 """
 
 from __future__ import annotations
@@ -52,6 +53,14 @@ def score_head(nusc, split: str, head: CenterPointHead, frames: BEVFrames, bev: 
     preds = predict_all(head, bev)
     predictions = {f.token: p for f, p in zip(frames.frames, preds)}
     return evaluate_split(nusc, split, predictions, {f.token: f.ego_pose for f in frames.frames}, out)
+
+
+# what the scored BEV is, per bev.source (the table's last line)
+BEV_NOTES = {
+    "raster": "BEV = privileged, simulated raster perception (GT map + agents of the present frame + noise)",
+    "camera": "BEV = the learned camera encoder's features (bev.source camera: six cameras -> lift-splat-shoot)",
+    "precomputed": "BEV = precomputed feature maps (bev.source precomputed; their manifest names their source)",
+}
 
 
 def run_tokenizer_ablation(cfg: TPSDriveConfig, out: Path, progress: bool = True) -> dict:
@@ -112,7 +121,7 @@ def run_tokenizer_ablation(cfg: TPSDriveConfig, out: Path, progress: bool = True
         np.save(out / name / "val_primary_codes.npy", codes.numpy())
     result = {"rows": rows, "reference": reference, "runtime_s": time.perf_counter() - t0,
               "n_train": len(train_frames), "n_val": len(val_frames),
-              "note": "BEV = privileged, simulated raster perception (GT map + agents of the present frame + noise)"}
+              "note": BEV_NOTES.get(cfg.bev.source, f"BEV = bev.source {cfg.bev.source}")}
     (out / "results.json").write_text(json.dumps(result, indent=1))
     (out / "results.md").write_text(markdown_table(result))
     from .ablation_plots import plot_ablation
