@@ -288,3 +288,39 @@ def test_cell_focus_weights_the_cells_a_channel_marks():
     assert not torch.allclose(out["rec_loss"], err.mean())
     with pytest.raises(ValueError, match="cell_focus"):
         tiny_config(cell_focus=(1.0,) * (C - 1))
+
+
+def test_latent_rec_weight_adds_the_decoders_error_on_the_unquantized_latent_in_the_primary_phase():
+    """loss(w) - loss(0) = w * L_rec(D(e), B) in the primary phase (same forward otherwise); the residual phase's
+    loss is unchanged; and the term is what trains D on e: training with it lowers L_rec(D(e)) more."""
+    from tpsdrive.tokenizer.losses import reconstruction_loss
+
+    torch.manual_seed(0)
+    base = AgentCentricTokenizer(tiny_config()).eval()
+    torch.manual_seed(0)
+    with_term = AgentCentricTokenizer(tiny_config(latent_rec_weight=2.0)).eval()
+    bev = bev_batch(2)
+    out0, out2 = base(bev), with_term(bev)
+    extra = reconstruction_loss(base.decoder(base.embed(bev)), bev)
+    torch.testing.assert_close(out2[OUT_LOSS] - out0[OUT_LOSS], 2.0 * extra)
+    torch.testing.assert_close(out2[OUT_RECONSTRUCTION], out0[OUT_RECONSTRUCTION])
+    base.set_phase("residual"), with_term.set_phase("residual")
+    torch.testing.assert_close(with_term(bev)[OUT_LOSS], base(bev)[OUT_LOSS])
+    with pytest.raises(ValueError, match="latent_rec_weight"):
+        tiny_config(latent_rec_weight=-1.0)
+
+    def latent_error_after_training(weight: float) -> float:
+        torch.manual_seed(0)
+        tok = AgentCentricTokenizer(tiny_config(latent_rec_weight=weight)).train()
+        opt = torch.optim.Adam([p for p in tok.parameters() if p.requires_grad], lr=3e-3)
+        gen = torch.Generator().manual_seed(0)
+        for step in range(30):
+            opt.zero_grad()
+            tok(bev_batch(8, seed=step % 4), generator=gen)[OUT_LOSS].backward()
+            opt.step()
+        tok.eval()
+        with torch.no_grad():
+            x = bev_batch(8, seed=50)
+            return float(reconstruction_loss(tok.decoder(tok.embed(x)), x))
+
+    assert latent_error_after_training(1.0) < latent_error_after_training(0.0)

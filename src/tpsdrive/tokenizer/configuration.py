@@ -58,6 +58,12 @@ class TokenizerConfig:
         1 + max_c cell_focus_c * [target_c > 0.5], so the cells a small but important channel marks
         (the ego's past footprints, ~8 of 10,000 cells) count as much as the rest of the map instead
         of vanishing in the cell mean. `TPSDriveConfig` fills it from `stage1.rec_cell_focus`.
+    latent_rec_weight: weight of one more L_rec term in the primary phase, on D(e): the decoder applied
+        to the encoder's UNQUANTIZED output (0 = the paper's L_primary). The straight-through estimator
+        trains E on e but D only ever decodes V1 codes, and D(e) came out 4.4x worse than D(q^(1)) (README,
+        the tokenizer ablation): the frozen decoder then turns residual levels that bring sum q closer to
+        e into a worse map. With this term D also learns the neighbourhood of its codes (a departure from
+        the paper's objective, off in every preset).
     """
 
     in_channels: int = 22
@@ -79,6 +85,7 @@ class TokenizerConfig:
     rec_weight: float = 1.0
     channel_weights: tuple[float, ...] = ()
     cell_focus: tuple[float, ...] = ()
+    latent_rec_weight: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "input_size", tuple(int(s) for s in self.input_size))  # JSON gives lists
@@ -104,8 +111,9 @@ class TokenizerConfig:
                 raise ValueError(f"TokenizerConfig: {name}={getattr(self, name)} must be >= 1")
         if self.search_chunk_rows < 0:
             raise ValueError(f"TokenizerConfig: {self.search_chunk_rows=} must be >= 0")
-        if self.beta < 0 or self.rec_weight < 0:
-            raise ValueError(f"TokenizerConfig: {self.beta=} and {self.rec_weight=} must be >= 0")
+        if self.beta < 0 or self.rec_weight < 0 or self.latent_rec_weight < 0:
+            raise ValueError(f"TokenizerConfig: {self.beta=}, {self.rec_weight=} and {self.latent_rec_weight=} must "
+                             "be >= 0")
         if self.codebook_update not in CODEBOOK_UPDATES:
             raise ValueError(f"TokenizerConfig: {self.codebook_update=} must be one of {CODEBOOK_UPDATES}")
         if self.init not in CODEBOOK_INITS:

@@ -179,12 +179,16 @@ class AgentCentricTokenizer(PreTrained, nn.Module):
             cell_weight = 1 + (self.cell_focus * (bev > 0.5)).amax(1)
         rec_loss = reconstruction_loss(rec, bev, weight=cell_weight, channel_weight=self.channel_weight)
         vq, commit = qo.vq_loss.sum(), qo.commit_loss.sum()
+        loss = cfg.rec_weight * rec_loss + vq + cfg.beta * commit
+        if cfg.latent_rec_weight and self.phase == "primary":  # D on the unquantized e too (config docstring)
+            loss = loss + cfg.latent_rec_weight * reconstruction_loss(self.decoder(e), bev, weight=cell_weight,
+                                                                      channel_weight=self.channel_weight)
         return {
             OUT_RECONSTRUCTION: rec,
             OUT_CODES: qo.codes.reshape(b, h, w, -1).permute(0, 3, 1, 2),
             OUT_QUANTIZED: q,
             OUT_EMBEDDING: e,
-            OUT_LOSS: cfg.rec_weight * rec_loss + vq + cfg.beta * commit,
+            OUT_LOSS: loss,
             OUT_REC_LOSS: rec_loss,
             OUT_VQ_LOSS: vq,
             OUT_COMMIT_LOSS: commit,
