@@ -15,6 +15,7 @@ from tpsdrive.config import load_config
 from tpsdrive.data.datasets import BEVFrames, make_reader
 from tpsdrive.experiments.tokenizer_ablation import stack_bev
 from tpsdrive.tokenizer.model import AgentCentricTokenizer
+from tpsdrive.training.head_finetune import decode_all
 
 
 def batched(fn, x: torch.Tensor, size: int = 16) -> torch.Tensor:
@@ -31,7 +32,7 @@ def main() -> None:
             e = batched(tok.embed, bev)  # (M, D', H', W')
             codes = batched(tok.encode, bev)  # (M, L, H', W')
             levels = range(1, codes.shape[1] + 1)
-            err = {f"{k} level(s)": float((batched(lambda c: tok.decode(c, k), codes) - bev).square().mean()) for k in levels}
+            err = {f"{k} level(s)": float((decode_all(tok, bev, k) - bev).square().mean()) for k in levels}
             err["D(e)"] = float((batched(tok.decoder, e) - bev).square().mean())
             latent = {k: float((tok.quantized_from_codes(codes, k) - e).square().sum(1).mean() / e.square().sum(1).mean())
                       for k in levels}

@@ -177,12 +177,12 @@ class AgentCentricTokenizer(PreTrained, nn.Module):
         cell_weight = None
         if self.cell_focus is not None:  # (B, H, W): 1 + the largest focus of a channel marking the cell
             cell_weight = 1 + (self.cell_focus * (bev > 0.5)).amax(1)
-        rec_loss = reconstruction_loss(rec, bev, weight=cell_weight, channel_weight=self.channel_weight)
+        l_rec = lambda x: reconstruction_loss(x, bev, weight=cell_weight, channel_weight=self.channel_weight)  # noqa: E731
+        rec_loss = l_rec(rec)
         vq, commit = qo.vq_loss.sum(), qo.commit_loss.sum()
         loss = cfg.rec_weight * rec_loss + vq + cfg.beta * commit
         if cfg.latent_rec_weight and self.phase == "primary":  # D on the unquantized e too (config docstring)
-            loss = loss + cfg.latent_rec_weight * reconstruction_loss(self.decoder(e), bev, weight=cell_weight,
-                                                                      channel_weight=self.channel_weight)
+            loss = loss + cfg.latent_rec_weight * l_rec(self.decoder(e))
         return {
             OUT_RECONSTRUCTION: rec,
             OUT_CODES: qo.codes.reshape(b, h, w, -1).permute(0, 3, 1, 2),
