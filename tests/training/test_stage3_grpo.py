@@ -221,3 +221,27 @@ def test_stage3_seeds_experiment_scores_stage2_once_and_every_seed(world, sft_di
     assert main(args) == 0
     again = json.loads((out / "results.json").read_text())
     assert again["stage2"] == res["stage2"] and again["stage3"] == res["stage3"]
+
+
+def test_residual_inputs_run_through_sft_and_grpo_and_stay_frozen_in_stage3(world, tmp_path):
+    """stage2.model.residual_inputs: SFT trains the tables (they leave zero), Stage 3's rollouts and log-probs
+    read B_t's residual codes (the first inner epoch's ratio is exactly 1: the scoring pass saw what the
+    decoder saw) and leave the tables frozen, like the other parts pi_ref does not snapshot."""
+    from tpsdrive.data.datasets import make_reader
+    from tpsdrive.tokenizer.model import AgentCentricTokenizer
+    from tpsdrive.training.stage2_sft import train_sft
+
+    over = TINY + STEPS + GRPO + ["stage2.model.residual_inputs=true"]
+    cfg = load_config(None, over)
+    torch.manual_seed(0)
+    AgentCentricTokenizer(cfg.tokenizer).set_phase("residual").save_pretrained(str(tmp_path / "stage1" / "tokenizer"))
+    train_sft(cfg, make_reader(cfg, world.dataroot, SPLIT), tmp_path / "stage1", tmp_path / "stage2", progress=False)
+    sft = TPSDriveModel.from_pretrained(tmp_path / "stage2" / "model")
+    assert sft.residual_inputs is not None and float(sft.residual_inputs.table.weight.abs().max()) > 0
+    out = tmp_path / "s3"
+    assert main(["train", "grpo", "--sft", str(tmp_path / "stage2"), "--out", str(out), "--dataroot", world.dataroot,
+                 *sets(over)]) == 0
+    after = TPSDriveModel.from_pretrained(out / "model")
+    assert torch.equal(after.residual_inputs.table.weight, sft.residual_inputs.table.weight)
+    first = logs(out)[0]
+    assert first["ratio_mean"] == pytest.approx(1.0, abs=1e-6) and first["kl"] == pytest.approx(0.0, abs=1e-6)

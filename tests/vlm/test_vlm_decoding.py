@@ -446,6 +446,89 @@ def test_shifted_persistence_prior_copies_the_row_ahead_and_matches_a_full_forwa
     torch.testing.assert_close(lp[m], out.logprobs[m], atol=1e-4, rtol=1e-4)
 
 
+# -- B_t's residual codes in the input ----------------------------------------------------------
+
+def test_residual_inputs_enter_the_prefill_of_both_steppers_and_match_a_full_forward(bb):
+    """residual_inputs: the current map's cells get + sum_l E_l[z(l)_n]; the cached and the recompute decode
+    agree, a teacher-forced pass with the same offsets reproduces the decode's states and log-probs (images in
+    the prompt, so the image placeholders must survive the offsets), zero tables decode as the plain model."""
+    from tpsdrive.vlm.residual_inputs import ResidualInputEmbedding
+
+    levels, k_res = 2, 8
+    batch = map_prompts(bb, texts=TEXTS[:2])
+    b = batch["input_ids"].shape[0]
+    cur_res = torch.randint(0, k_res, (b, levels, N), generator=torch.Generator().manual_seed(4))
+    zero = ResidualInputEmbedding(levels, k_res, bb.hidden_size)
+    plain = generate(ConstrainedDecoder(bb, N), batch, greedy=True, max_scene_tokens=120)
+    same = ConstrainedDecoder(bb, N, residual_inputs=zero).generate(
+        batch["input_ids"], batch["attention_mask"], pixel_values=batch["pixel_values"],
+        image_grid_thw=batch["image_grid_thw"], config=DecodingConfig(greedy=True, max_scene_tokens=120),
+        current_residual=cur_res)
+    assert torch.equal(same.generated, plain.generated)
+    torch.testing.assert_close(same.world_hidden, plain.world_hidden, atol=1e-5, rtol=1e-5)
+
+    emb = ResidualInputEmbedding(levels, k_res, bb.hidden_size)
+    with torch.no_grad():
+        emb.table.weight.normal_(0, 1.0, generator=torch.Generator().manual_seed(6))
+    dec = ConstrainedDecoder(bb, N, residual_inputs=emb)
+    with pytest.raises(ValueError, match="pass current_residual"):
+        generate(dec, batch, greedy=True, max_scene_tokens=120)
+
+    def run(**cfg):
+        gen = cfg.pop("generator", None)
+        return dec.generate(batch["input_ids"], batch["attention_mask"], pixel_values=batch["pixel_values"],
+                            image_grid_thw=batch["image_grid_thw"], config=DecodingConfig(**cfg), generator=gen,
+                            current_residual=cur_res)
+
+    out = run(greedy=False, temperature=0.7, max_scene_tokens=200, generator=torch.Generator().manual_seed(3))
+    again = run(greedy=False, temperature=0.7, max_scene_tokens=200, generator=torch.Generator().manual_seed(3),
+                use_cache=False)
+    check_structure(dec, out, N)
+    assert torch.equal(out.generated, again.generated)
+    torch.testing.assert_close(out.world_hidden, again.world_hidden, atol=1e-4, rtol=1e-4)
+    greedy = run(greedy=True, max_scene_tokens=120)
+    assert not torch.allclose(greedy.world_hidden, plain.world_hidden, atol=1e-3)  # the offsets reach the states
+    with torch.no_grad():
+        offsets = emb(out.sequences, cur_res, bb.vocab)  # (B, T', D): nonzero on the N map cells only
+        full = bb(input_ids=out.sequences, attention_mask=out.attention_mask, pixel_values=batch["pixel_values"],
+                  image_grid_thw=batch["image_grid_thw"], input_offsets=offsets)
+    assert int(offsets.abs().sum(-1).gt(0).sum(1).min()) == int(offsets.abs().sum(-1).gt(0).sum(1).max()) == N
+    t, g = out.prompt_length, out.generated.shape[1]
+    lp = masked_logprobs(full.logits[:, t - 1: t - 1 + g], dec.allowed_masks(out, full_vocab=True), temperature=0.7)
+    lp = lp.gather(2, out.generated[..., None])[..., 0]
+    torch.testing.assert_close(lp[out.generated_mask], out.logprobs[out.generated_mask], atol=1e-4, rtol=1e-4)
+    for i in range(b):
+        s = int(out.scene_lengths[i])
+        torch.testing.assert_close(out.world_hidden[i], full.hidden_states[i, t + s + 2: t + s + 2 + N],
+                                   atol=1e-4, rtol=1e-4)
+
+
+def test_residual_input_offsets_sit_on_the_map_cells_and_name_bad_codes(bb):
+    from tpsdrive.vlm.residual_inputs import ResidualInputEmbedding
+
+    batch = map_prompts(bb, texts=TEXTS[:2], images=False)
+    ids = batch["input_ids"]
+    emb = ResidualInputEmbedding(2, 8, bb.hidden_size)
+    with torch.no_grad():
+        emb.table.weight.copy_(torch.randn(16, bb.hidden_size, generator=torch.Generator().manual_seed(1)))
+    res = torch.tensor([[[1] * N, [2] * N], [[3] * N, [7] * N]])  # (B=2, L-1=2, N)
+    out = emb(ids, res, bb.vocab)
+    start = ids.eq(bb.vocab.marker_id("<bev>")).float().argmax(1) + 1
+    for i, (a, c) in enumerate(((1, 2), (3, 7))):
+        want = emb.table.weight[a] + emb.table.weight[8 + c]  # level 2's codes index rows 8..15
+        cells = torch.arange(int(start[i]), int(start[i]) + N)
+        torch.testing.assert_close(out[i, cells], want.expand(N, -1))
+        rest = torch.ones(ids.shape[1], dtype=torch.bool)
+        rest[cells] = False
+        assert (out[i, rest] == 0).all()
+    with pytest.raises(ValueError, match=r"span \[1, 8\], outside \[0, 8\)"):
+        emb(ids, res + (res == 7).long(), bb.vocab)
+    with pytest.raises(ValueError, match=r"must be \(B, 2, N\)"):
+        emb(ids, res[:, :1], bb.vocab)
+    with pytest.raises(ValueError, match="input_offsets must be"):
+        bb(input_ids=ids, attention_mask=batch["attention_mask"], input_offsets=out[:, :-1])
+
+
 def test_current_codes_reads_the_prompt_map_and_names_what_is_missing(bb):
     from tpsdrive.vlm.persistence_prior import current_codes
 

@@ -273,3 +273,32 @@ def test_a_moved_run_loads_and_a_replaced_tokenizer_is_refused(run_dir, cfg, tmp
     with pytest.raises(ValueError, match="is not the one .* was trained with") as e:
         TPSDrive.from_pretrained(moved / "stage2")
     assert "\n" not in str(e.value) and rc["upstream_sha256"][:12] in str(e.value)
+
+
+def test_residual_inputs_reach_the_plan_and_zero_tables_plan_as_the_plain_model(run_dir, items, tmp_path):
+    """TPSDrive.plan hands its own encoding of B_t's residual levels to the decoder: zero tables give the plain
+    model's forecast and plan exactly, non-zero ones change the hidden states the planner reads."""
+    import shutil
+
+    from tpsdrive.vlm.inference import TPSDrive
+    from tpsdrive.vlm.model import TPSDriveModel
+
+    base = TPSDriveModel.from_pretrained(run_dir / "stage2" / "model")
+    plans = {}
+    for name, scale in (("plain", None), ("zero", 0.0), ("random", 1.0)):
+        model = base
+        if scale is not None:
+            model = TPSDriveModel(dataclasses.replace(base.config, residual_inputs=True), backbone=base.backbone,
+                                  planner=base.planner)
+            model.residual_heads.load_state_dict(base.residual_heads.state_dict())
+            with torch.no_grad():
+                model.residual_inputs.table.weight.normal_(0, 1.0, generator=torch.Generator().manual_seed(0)).mul_(scale)
+        run = tmp_path / name / "stage2"
+        shutil.copytree(run_dir / "stage2", run)
+        shutil.rmtree(run / "model")
+        model.save_pretrained(run / "model")
+        plans[name] = TPSDrive.from_pretrained(run, detector_dir=run_dir / "stage0").plan([s for s, _ in items])
+    for p, z in zip(plans["plain"], plans["zero"]):
+        np.testing.assert_array_equal(p.world_codes, z.world_codes)
+        np.testing.assert_allclose(p.trajectory, z.trajectory, atol=1e-5)
+    assert any(not np.allclose(p.trajectory, r.trajectory, atol=1e-4) for p, r in zip(plans["plain"], plans["random"]))

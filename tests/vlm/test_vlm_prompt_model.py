@@ -676,3 +676,47 @@ def test_scheduled_sampling_losses_are_the_losses_of_the_mixed_sequence(base_mod
 def test_scheduled_sampling_probability_is_checked():
     with pytest.raises(ValueError, match="scheduled_sampling=1.0"):
         model_cfg(scheduled_sampling=1.0)
+
+
+def test_residual_inputs_start_as_the_plain_model_train_reach_the_loss_and_round_trip(base_model, tmp_path):
+    """residual_inputs: zero tables give the plain model's losses exactly; the tables get a gradient from the
+    first step; once non-zero, B_t's residual codes change the losses (and scheduled sampling's argmax reads
+    them too); saved and loaded; a batch without CURRENT_RESIDUAL_CODES is refused by name."""
+    from tpsdrive.keys import ATTENTION_MASK, CURRENT_RESIDUAL_CODES
+
+    plain = fit(fresh(base_model)).eval()
+    cfg = dataclasses.replace(plain.config, residual_inputs=True)
+    model = TPSDriveModel(cfg, backbone=plain.backbone, planner=plain.planner).eval()
+    model.residual_heads.load_state_dict(plain.residual_heads.state_dict())
+    batch, _ = make_batch(model, seed=11)
+    cur = torch.randint(0, K_RES // 2, (4, LEVELS, N), generator=torch.Generator().manual_seed(1))  # half unused
+    batch[CURRENT_RESIDUAL_CODES] = cur
+    gen = lambda: torch.Generator().manual_seed(5)  # noqa: E731 - the planner's noise, the same for every call
+    want = plain(batch, generator=gen())
+    got = model(batch, generator=gen())
+    for k in (OUT_LOSS, OUT_L_SCENE, OUT_L_WORLD, OUT_L_PLAN):
+        assert float(got[k].detach()) == float(want[k].detach()), k
+    got[OUT_LOSS].backward()
+    grad = model.residual_inputs.table.weight.grad  # ((L-1) * K_res, D)
+    used = torch.zeros(LEVELS * K_RES, dtype=torch.bool)
+    used[(cur + torch.arange(LEVELS)[None, :, None] * K_RES).flatten()] = True
+    assert float(grad[used].abs().sum(-1).min()) > 0 and float(grad[~used].abs().max()) == 0
+    model.zero_grad(set_to_none=True)
+    with torch.no_grad():
+        model.residual_inputs.table.weight.normal_(0, 1.0, generator=torch.Generator().manual_seed(2))
+    moved = model(batch, generator=gen())
+    other = model({**batch, CURRENT_RESIDUAL_CODES: (cur + 1) % K_RES}, generator=gen())
+    assert float(moved[OUT_L_WORLD]) != float(other[OUT_L_WORLD])
+    assert not torch.equal(model.world_argmax(batch), plain.world_argmax(batch))
+    # only the current map's tokens move: the offsets are zero at every other position
+    offsets = model.input_offsets(batch[INPUT_IDS], cur)
+    assert int(offsets.abs().sum(-1).gt(0).sum(1).max()) == N
+    assert batch[ATTENTION_MASK].shape == offsets.shape[:2]
+    model.save_pretrained(tmp_path / "m")
+    again = TPSDriveModel.from_pretrained(tmp_path / "m")
+    assert torch.equal(again.residual_inputs.table.weight, model.residual_inputs.table.weight)
+    assert float(again(batch, generator=gen())[OUT_L_WORLD]) == pytest.approx(float(moved[OUT_L_WORLD]), abs=1e-5)
+    with pytest.raises(KeyError, match="current_residual_codes"):
+        model({k: v for k, v in batch.items() if k != CURRENT_RESIDUAL_CODES}, generator=gen())
+    with pytest.raises(ValueError, match="needs residual levels"):
+        TPSDriveModel(dataclasses.replace(cfg, num_residual_levels=0), backbone=plain.backbone)

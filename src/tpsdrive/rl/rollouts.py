@@ -32,7 +32,16 @@ from dataclasses import dataclass
 
 import torch
 
-from ..keys import ATTENTION_MASK, COMMAND, EGO_STATUS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES, PLANNER_EGO
+from ..keys import (
+    ATTENTION_MASK,
+    COMMAND,
+    CURRENT_RESIDUAL_CODES,
+    EGO_STATUS,
+    IMAGE_GRID_THW,
+    INPUT_IDS,
+    PIXEL_VALUES,
+    PLANNER_EGO,
+)
 from ..vlm.decoding import ConstrainedDecoder, DecodingConfig
 
 __all__ = ["Rollouts", "generate_rollouts", "repeat_prompts", "world_logprobs"]
@@ -55,6 +64,7 @@ class Rollouts:
     image_grid_thw: torch.Tensor | None = None
     ego: torch.Tensor | None = None
     command: torch.Tensor | None = None
+    current_residual: torch.Tensor | None = None  # (R, L-1, N) B_t's residual codes (the model's residual inputs)
 
     def planner_inputs(self) -> dict[str, torch.Tensor | None]:
         """The planner's ego / command inputs of every rollout row (None where it reads none)."""
@@ -70,7 +80,7 @@ def repeat_prompts(batch: dict, group_size: int) -> dict:
     ids, mask = batch[INPUT_IDS], batch[ATTENTION_MASK]
     b = ids.shape[0]
     out = {INPUT_IDS: ids.repeat_interleave(group_size, 0), ATTENTION_MASK: mask.repeat_interleave(group_size, 0)}
-    for key in (EGO_STATUS, COMMAND):
+    for key in (EGO_STATUS, COMMAND, CURRENT_RESIDUAL_CODES):
         if batch.get(key) is not None:
             out[key] = batch[key].repeat_interleave(group_size, 0)
     if batch.get(PIXEL_VALUES) is not None:
@@ -105,14 +115,17 @@ def _positions(prompt_length: int, scene_lengths: torch.Tensor, n: int, a: int) 
 
 def world_logprobs(model, sequences: torch.Tensor, attention_mask: torch.Tensor, world_positions: torch.Tensor,
                    world_codes: torch.Tensor, temperature: float, pixel_values: torch.Tensor | None = None,
-                   image_grid_thw: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """(R, N) log-probs of the sampled codes (module docstring) and the (R, T', D) hidden states."""
+                   image_grid_thw: torch.Tensor | None = None,
+                   current_residual: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(R, N) log-probs of the sampled codes (module docstring) and the (R, T', D) hidden states;
+    current_residual (R, L-1, N) when the model reads B_t's residual codes (residual_inputs)."""
     bb = model.backbone
     was_training = bb.training
     bb.eval()
     try:
         out = bb(input_ids=sequences, attention_mask=attention_mask, pixel_values=pixel_values,
-                 image_grid_thw=image_grid_thw, compute_logits=False)
+                 image_grid_thw=image_grid_thw, compute_logits=False,
+                 input_offsets=model.input_offsets(sequences, current_residual))
     finally:
         bb.train(was_training)
     hidden = out.hidden_states  # (R, T', D)
@@ -132,7 +145,8 @@ def generate_rollouts(model, decoder: ConstrainedDecoder, batch: dict, group_siz
         raise ValueError("generate_rollouts: decoding.greedy=True gives G identical rollouts; sample instead")
     rep = repeat_prompts(batch, group_size)
     out = decoder.generate(rep[INPUT_IDS], rep[ATTENTION_MASK], pixel_values=rep.get(PIXEL_VALUES),
-                           image_grid_thw=rep.get(IMAGE_GRID_THW), config=decoding, generator=generator)
+                           image_grid_thw=rep.get(IMAGE_GRID_THW), config=decoding, generator=generator,
+                           current_residual=rep.get(CURRENT_RESIDUAL_CODES))
     n, a = decoder.num_world_tokens, len(decoder.action_ids)
     world, cond_pos, cond_mask = _positions(out.prompt_length, out.scene_lengths, n, a)
     cond, mask = out.condition()
@@ -145,4 +159,4 @@ def generate_rollouts(model, decoder: ConstrainedDecoder, batch: dict, group_siz
                     prompt_length=out.prompt_length, world_positions=world, world_codes=out.world_codes,
                     cond_positions=cond_pos, cond_mask=cond_mask, trajectories=traj,
                     pixel_values=rep.get(PIXEL_VALUES), image_grid_thw=rep.get(IMAGE_GRID_THW), ego=inputs[PLANNER_EGO],
-                    command=inputs[COMMAND])
+                    command=inputs[COMMAND], current_residual=rep.get(CURRENT_RESIDUAL_CODES))

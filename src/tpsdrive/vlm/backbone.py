@@ -170,7 +170,8 @@ class Backbone(PreTrained, nn.Module):
                 pixel_values: torch.Tensor | None = None, image_grid_thw: torch.Tensor | None = None,
                 mm_token_type_ids: torch.Tensor | None = None, inputs_embeds: torch.Tensor | None = None,
                 position_ids: torch.Tensor | None = None, cache=None, use_cache: bool = False,
-                compute_logits: bool = True, logits_to_keep: int = 0) -> BackboneOutput:
+                compute_logits: bool = True, logits_to_keep: int = 0,
+                input_offsets: torch.Tensor | None = None) -> BackboneOutput:
         """One pass of the LM (and of the ViT when pixel_values are given).
 
         input_ids (B, T) | inputs_embeds (B, T, D); attention_mask (B, T) 1 = token;
@@ -179,10 +180,29 @@ class Backbone(PreTrained, nn.Module):
         input_ids when omitted); position_ids: M-RoPE positions (3, B, T) (derived when omitted);
         cache / use_cache: transformers' cache for incremental decoding.
         logits_to_keep: 0 = logits at every position, k = the last k only.
+        input_offsets (B, T, D): added to the input embeddings of input_ids (residual_inputs.py: B_t's
+        residual codes at the current map; 0 elsewhere); input_ids still give the positions and the
+        image placeholders.
         """
         inner = self.hf_model.model
         if cache is None:
             inner.rope_deltas = None  # transformers caches M-RoPE offsets between calls; a fresh pass recomputes
+        if input_offsets is not None:
+            if input_ids is None or inputs_embeds is not None:
+                raise ValueError("Backbone.forward: input_offsets are added to the embeddings of input_ids; pass "
+                                 "input_ids and no inputs_embeds")
+            if tuple(input_offsets.shape) != (*input_ids.shape, self.hidden_size):
+                raise ValueError(f"Backbone.forward: input_offsets must be {(*input_ids.shape, self.hidden_size)}, "
+                                 f"got {tuple(input_offsets.shape)}")
+            if mm_token_type_ids is None and image_grid_thw is not None:
+                mm_token_type_ids = self.processor.mm_token_type_ids(input_ids)
+            if position_ids is None and cache is None:  # from the ids, as transformers would (it sees embeddings only)
+                position_ids, inner.rope_deltas = self.rope_index(input_ids, image_grid_thw, attention_mask)
+            emb = self.embed(input_ids)
+            inputs_embeds = emb + input_offsets.to(emb.dtype)
+            # transformers' VL models take input_ids or inputs_embeds, not both (Qwen3-VL raises); the image
+            # placeholders are then found by their embedding, which the zero offset there leaves intact
+            input_ids = None
         if mm_token_type_ids is None and input_ids is not None and image_grid_thw is not None:
             mm_token_type_ids = self.processor.mm_token_type_ids(input_ids)
         if position_ids is None and cache is None and self.spatial_grid is not None and input_ids is not None:

@@ -369,13 +369,14 @@ class TPSDrive(Agent):
         seqs = [self.builder.prefix_from_sample(s, current[i, 0]) for i, s in enumerate(samples)]
         batch = self.builder.collate(seqs, padding_side="left")
         cfg = dataclasses.replace(self.decoding, greedy=bool(greedy))
+        cur_res = current[:, 1:].reshape(b, current.shape[1] - 1, -1)  # (B, L-1, N) B_t's residual codes
         out = self.decoder.generate(batch[INPUT_IDS], batch[ATTENTION_MASK], pixel_values=batch.get(PIXEL_VALUES),
-                                    image_grid_thw=batch.get(IMAGE_GRID_THW), config=cfg, generator=generator)
+                                    image_grid_thw=batch.get(IMAGE_GRID_THW), config=cfg, generator=generator,
+                                    current_residual=cur_res)
         t_dec = clock()
         primary = out.world_codes.cpu()  # (B, N)
         levels = [primary]
         if self.model.config.num_residual_levels:
-            cur_res = current[:, 1:].reshape(b, current.shape[1] - 1, -1)  # (B, L-1, N) B_t's residual codes
             res = self.model.residual_code_logits(out.world_hidden.float(), cur_res).argmax(-1)  # (B, N, L-1)
             levels += list(res.permute(2, 0, 1).cpu())
         world = torch.stack(levels, 1).reshape(b, -1, h, w).long()  # (B, L, H', W')

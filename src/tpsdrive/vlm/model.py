@@ -114,12 +114,14 @@ from .backbone import Backbone, _effective_weight, build_backbone
 from .configuration import VLMConfig
 from .persistence_prior import PersistencePrior, ShiftedPersistencePrior, current_codes
 from .prompt import IGNORE_INDEX, PromptConfig, SequenceBuilder
+from .residual_inputs import ResidualInputEmbedding
 
 PRIMARY_LOGITS = ("spatial", "full")
 EGO_DIM = 5  # vx, vy, ax, ay, yaw rate (EgoKinematics.vector)
 LEGACY_FORMAT = "tpsdrive.world_model/1"  # world_model.json's format before pretrained.py's
 META_NAME = "world_model.json"
 HEADS_NAME = "residual_heads.safetensors"
+RESIDUAL_INPUTS_NAME = "residual_inputs.safetensors"
 PRIOR_NAME = "persistence_prior.safetensors"
 
 # (the keys of the dict `TPSDriveModel.forward` returns are in tpsdrive.keys: OUT_LOSS, OUT_L_*)
@@ -175,6 +177,9 @@ class WorldModelConfig:
         (0,) = the same cell only (PersistencePrior).
     persistence_gate: each shift's weight also depends on the state predicting the code (a linear
         map, zero-initialised), so the model picks the shift per sample.
+    residual_inputs: B_t's residual codes enter the VLM's input: each current cell's input embedding
+        gets + sum_l E_l[z(l)_n] (residual_inputs.py; zero-initialised tables, saved as
+        residual_inputs.safetensors). False = the prompt holds the primary codes only (the paper's).
     scheduled_sampling: p in [0, 1), the probability that a world input token is the model's
         own teacher-forced argmax instead of the true code during training (module docstring);
         0 = plain teacher forcing.
@@ -203,6 +208,7 @@ class WorldModelConfig:
     persistence_prior: bool = False
     persistence_shifts: tuple[int, ...] = (0,)
     persistence_gate: bool = False
+    residual_inputs: bool = False
     scheduled_sampling: float = 0.0
     seed: int = 0
 
@@ -344,6 +350,10 @@ class TPSDriveModel(PreTrained, nn.Module):
                                         d if cfg.persistence_gate else 0))
         self.residual_persistence = (PersistencePrior(levels=cfg.num_residual_levels)
                                      if cfg.persistence_prior and cfg.num_residual_levels else None)
+        if cfg.residual_inputs and not cfg.num_residual_levels:
+            raise ValueError("TPSDriveModel: residual_inputs=True needs residual levels (num_residual_levels=0)")
+        self.residual_inputs = (ResidualInputEmbedding(cfg.num_residual_levels, cfg.residual_codebook_size, d)
+                                if cfg.residual_inputs else None)  # zero-initialised: no draw from the RNG
         self.builder = SequenceBuilder.from_backbone(self.backbone, cfg.prompt, cfg.num_cells)
         self.backbone.spatial_grid = None
         if cfg.prompt.bev_positions == "grid":
@@ -377,8 +387,19 @@ class TPSDriveModel(PreTrained, nn.Module):
         from .decoding import ConstrainedDecoder
 
         return ConstrainedDecoder(self.backbone, num_world_tokens=self.config.num_cells, action_ids=self.action_ids,
-                                  persistence=self.persistence,
+                                  persistence=self.persistence, residual_inputs=self.residual_inputs,
                                   template=self.builder.template)
+
+    def input_offsets(self, input_ids: torch.Tensor, current_residual: torch.Tensor | None) -> torch.Tensor | None:
+        """(B, T) ids holding the current map, (B, L-1, N) its residual codes -> (B, T, D) offsets to the
+        input embeddings (residual_inputs.py), or None when the model has no residual inputs."""
+        if self.residual_inputs is None:
+            return None
+        if current_residual is None:
+            raise KeyError(f"residual_inputs=True: the prompt's residual codes are needed; pass batch["
+                           f"{CURRENT_RESIDUAL_CODES!r}] ({input_ids.shape[0]}, {self.config.num_residual_levels}, "
+                           f"{self.config.num_cells})")
+        return self.residual_inputs(input_ids, current_residual, self.backbone.vocab)
 
     def condition_segments(self, cond_mask: torch.Tensor) -> torch.Tensor:
         """(B, S) mask of f_t = [world (N), scene (S_b), action (A)] -> (B, S) SEGMENT_* ids.
@@ -475,10 +496,10 @@ class TPSDriveModel(PreTrained, nn.Module):
     def world_argmax(self, batch: dict[str, torch.Tensor], input_ids: torch.Tensor | None = None) -> torch.Tensor:
         """(B, N) teacher-forced argmax codes (0..K-1) of the future primary codes given the inputs
         (default batch[INPUT_IDS]); each from the state one position before the code."""
-        hidden = self.backbone(input_ids=batch[INPUT_IDS] if input_ids is None else input_ids,
-                               attention_mask=batch[ATTENTION_MASK], pixel_values=batch.get(PIXEL_VALUES),
-                               image_grid_thw=batch.get(IMAGE_GRID_THW), compute_logits=False).hidden_states
         ids = batch[INPUT_IDS] if input_ids is None else input_ids
+        hidden = self.backbone(input_ids=ids, attention_mask=batch[ATTENTION_MASK], pixel_values=batch.get(PIXEL_VALUES),
+                               image_grid_thw=batch.get(IMAGE_GRID_THW), compute_logits=False,
+                               input_offsets=self.input_offsets(ids, batch.get(CURRENT_RESIDUAL_CODES))).hidden_states
         return self.world_code_logits(_select(hidden, batch[WORLD_POSITIONS] - 1), ids).argmax(-1)  # (B, N)
 
     def world_code_logits(self, h_pred: torch.Tensor, input_ids: torch.Tensor, full_vocab: bool = False) -> torch.Tensor:
@@ -540,7 +561,8 @@ class TPSDriveModel(PreTrained, nn.Module):
             input_ids, fed = self.feed_own_predictions(batch, cfg.scheduled_sampling)
         out = self.backbone(input_ids=input_ids, attention_mask=batch[ATTENTION_MASK],
                             pixel_values=batch.get(PIXEL_VALUES), image_grid_thw=batch.get(IMAGE_GRID_THW),
-                            compute_logits=False)
+                            compute_logits=False,
+                            input_offsets=self.input_offsets(input_ids, batch.get(CURRENT_RESIDUAL_CODES)))
         hidden = out.hidden_states  # (B, T, D)
         head = self.lm_head_weight()  # (V, D)
 
@@ -600,6 +622,7 @@ class TPSDriveModel(PreTrained, nn.Module):
     #     backbone/                      Backbone.save_pretrained (adapter, tokenizer, tiny base)
     #     residual_heads.safetensors     g_l weights
     #     persistence_prior.safetensors  beta (and beta_l of the residual levels) of the persistence prior
+    #     residual_inputs.safetensors    E_2..E_L of the current map's residual codes (residual_inputs=True)
     #     planner/                       DiffusionPlanner.save_pretrained (weights + normaliser + config)
     config_class = WorldModelConfig
     meta_name = META_NAME
@@ -613,6 +636,9 @@ class TPSDriveModel(PreTrained, nn.Module):
         write_safetensors({k: v.detach().cpu().contiguous() for k, v in self.residual_heads.state_dict().items()},
                           directory / HEADS_NAME)
         self.planner.save_pretrained(directory / "planner")
+        if self.residual_inputs is not None:
+            write_safetensors({k: v.detach().cpu().contiguous() for k, v in self.residual_inputs.state_dict().items()},
+                              directory / RESIDUAL_INPUTS_NAME)
         if self.persistence is not None:
             tensors = {f"primary_{k}" if k != "beta" else k: v.detach().cpu().reshape(-1 if k == "beta" else v.shape)
                        .contiguous() for k, v in self.persistence.state_dict().items()}
@@ -638,6 +664,10 @@ class TPSDriveModel(PreTrained, nn.Module):
 
     def load_parts(self, directory: Path, meta: dict, trainable: bool = False, pretrained_path: str | None = None) -> None:
         self.residual_heads.load_state_dict(read_safetensors(directory / HEADS_NAME))
+        if self.residual_inputs is not None:
+            if not (directory / RESIDUAL_INPUTS_NAME).is_file():
+                raise FileNotFoundError(f"{directory}: config.residual_inputs=True but no {RESIDUAL_INPUTS_NAME}")
+            self.residual_inputs.load_state_dict(read_safetensors(directory / RESIDUAL_INPUTS_NAME))
         if self.persistence is not None:
             if not (directory / PRIOR_NAME).is_file():
                 raise FileNotFoundError(f"{directory}: config.persistence_prior={self.config.persistence_prior} but no "
@@ -653,7 +683,7 @@ class TPSDriveModel(PreTrained, nn.Module):
             self.train()
         else:
             self.residual_heads.requires_grad_(False)
-            for prior in (self.persistence, self.residual_persistence):
+            for prior in (self.persistence, self.residual_persistence, self.residual_inputs):
                 if prior is not None:
                     prior.requires_grad_(False)
             self.planner.requires_grad_(False)

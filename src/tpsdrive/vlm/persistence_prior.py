@@ -58,11 +58,11 @@ from torch import nn
 
 from .vocab import BEV_OPEN, SpatialVocab
 
-__all__ = ["PersistencePrior", "ShiftedPersistencePrior", "current_codes"]
+__all__ = ["PersistencePrior", "ShiftedPersistencePrior", "current_codes", "current_map_positions"]
 
 
-def current_codes(input_ids: torch.Tensor, vocab: SpatialVocab, num_cells: int) -> torch.Tensor:
-    """(B, T) token ids holding the prompt's current map -> (B, N) its codes in [0, K), raster order.
+def current_map_positions(input_ids: torch.Tensor, vocab: SpatialVocab, num_cells: int) -> torch.Tensor:
+    """(B, T) token ids holding the prompt's current map -> (B, N) the positions of its N cells, raster order.
 
     The map is the first `<bev>` of each row followed by N `<bev_k>` ids (prompt.py); padding
     on either side is allowed. A row without it raises.
@@ -70,15 +70,20 @@ def current_codes(input_ids: torch.Tensor, vocab: SpatialVocab, num_cells: int) 
     opened = input_ids == vocab.marker_id(BEV_OPEN)  # (B, T)
     if not bool(opened.any(1).all()):
         rows = (~opened.any(1)).nonzero().flatten().tolist()
-        raise ValueError(f"persistence prior: rows {rows[:8]} hold no current map ({BEV_OPEN} marker missing)")
+        raise ValueError(f"rows {rows[:8]} hold no current map ({BEV_OPEN} marker missing)")
     start = opened.float().argmax(1) + 1  # (B,) first current cell
     cols = start[:, None] + torch.arange(num_cells, device=input_ids.device)  # (B, N)
     if int(cols.max()) >= input_ids.shape[1]:
-        raise ValueError(f"persistence prior: a prompt ends before its {num_cells} current cells")
-    ids = input_ids.gather(1, cols)
-    if not bool(vocab.is_bev(ids).all()):
-        raise ValueError(f"persistence prior: the {num_cells} ids after {BEV_OPEN} are not all <bev_k> codes")
-    return ids - vocab.bev_start
+        raise ValueError(f"a prompt ends before its {num_cells} current cells")
+    if not bool(vocab.is_bev(input_ids.gather(1, cols)).all()):
+        raise ValueError(f"the {num_cells} ids after {BEV_OPEN} are not all <bev_k> codes")
+    return cols
+
+
+def current_codes(input_ids: torch.Tensor, vocab: SpatialVocab, num_cells: int) -> torch.Tensor:
+    """(B, T) token ids holding the prompt's current map -> (B, N) its codes in [0, K), raster order
+    (`current_map_positions`)."""
+    return input_ids.gather(1, current_map_positions(input_ids, vocab, num_cells)) - vocab.bev_start
 
 
 class PersistencePrior(nn.Module):

@@ -587,8 +587,10 @@ def collate(seqs: Sequence[EncodedSequence], pad_token_id: int, padding_side: st
         batch[RESIDUAL_CODES] = residual_codes
     if current_residual_codes is not None:
         current_residual_codes = torch.as_tensor(current_residual_codes).long()
-        if current_residual_codes.dim() != 3 or current_residual_codes.shape[0] != b or current_residual_codes.shape[2] != n:
-            raise ValueError(f"collate: current_residual_codes must be ({b}, L-1, {n}), got "
+        # (a prefix batch holds no world codes: N is then the current map's, not checked here)
+        if (current_residual_codes.dim() != 3 or current_residual_codes.shape[0] != b
+                or (n and current_residual_codes.shape[2] != n)):
+            raise ValueError(f"collate: current_residual_codes must be ({b}, L-1, {n or 'N'}), got "
                              f"{tuple(current_residual_codes.shape)}")
         batch[CURRENT_RESIDUAL_CODES] = current_residual_codes
     if trajectory is not None:

@@ -118,7 +118,7 @@ class ConstrainedDecoder:
     """
 
     def __init__(self, backbone, num_world_tokens: int, action_ids: Sequence[int] | None = None,
-                 template: SceneTemplate | None = None, persistence=None) -> None:
+                 template: SceneTemplate | None = None, persistence=None, residual_inputs=None) -> None:
         if backbone.vocab is None:
             raise ValueError("ConstrainedDecoder: the backbone has no spatial vocabulary (build it with num_codes=K)")
         self.bb = backbone
@@ -130,6 +130,7 @@ class ConstrainedDecoder:
                                         num_ids=backbone.num_embeddings)
         self.num_world_tokens = int(num_world_tokens)
         self.persistence = persistence
+        self.residual_inputs = residual_inputs  # ResidualInputEmbedding (vlm/residual_inputs.py) or None
 
     @property
     def columns(self) -> torch.Tensor:
@@ -152,8 +153,12 @@ class ConstrainedDecoder:
     def generate(self, input_ids: torch.Tensor, attention_mask: torch.Tensor | None = None,
                  pixel_values: torch.Tensor | None = None, image_grid_thw: torch.Tensor | None = None,
                  mm_token_type_ids: torch.Tensor | None = None, config: DecodingConfig | None = None,
-                 generator: torch.Generator | None = None) -> ReasoningOutput:
-        """Decode scene, world and action segments for a batch of prompt prefixes (module docstring)."""
+                 generator: torch.Generator | None = None,
+                 current_residual: torch.Tensor | None = None) -> ReasoningOutput:
+        """Decode scene, world and action segments for a batch of prompt prefixes (module docstring).
+
+        current_residual (B, L-1, N): the prompts' residual codes of B_t, required when the decoder has
+        residual inputs (their offsets enter the prefill)."""
         cfg = config or DecodingConfig()
         t_start = time.perf_counter()
         tb = self.tables
@@ -178,6 +183,12 @@ class ConstrainedDecoder:
                              f"{ids[:, -1].tolist()}")
         b = ids.shape[0]
         n, q = self.num_world_tokens, tb.num_states
+        offsets = None
+        if self.residual_inputs is not None:
+            if current_residual is None:
+                raise ValueError("ConstrainedDecoder.generate: this model reads B_t's residual codes (residual_inputs); "
+                                 f"pass current_residual ({b}, L-1, {n})")
+            offsets = self.residual_inputs(ids, current_residual.to(device), self.vocab)  # (B, T, D)
         gen_max = int(tb.gen_length(cfg.max_scene_tokens))
         positions, _ = bb.rope_index(ids, image_grid_thw.to(device) if image_grid_thw is not None else None, mask)
         positions = positions.to(device)
@@ -208,9 +219,10 @@ class ConstrainedDecoder:
             merged.__enter__()
             norms.__enter__()
             if cfg.use_cache:
-                stepper = CachedStepper(bb, ids, mask, positions, pixel_values, image_grid_thw, mm, gen_max, embed_rows)
+                stepper = CachedStepper(bb, ids, mask, positions, pixel_values, image_grid_thw, mm, gen_max, embed_rows,
+                                        offsets)
             else:
-                stepper = RecomputeStepper(bb, ids, mask, positions, pixel_values, image_grid_thw, mm, gen_max)
+                stepper = RecomputeStepper(bb, ids, mask, positions, pixel_values, image_grid_thw, mm, gen_max, offsets)
             h = stepper.prefill()
             marks = {"prefill": clock(device)}
             hidden = torch.zeros(b, gen_max, h.shape[-1], dtype=h.dtype, device=device)

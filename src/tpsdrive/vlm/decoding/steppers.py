@@ -13,7 +13,8 @@ from .fast_paths import FastLinearAttention
 class RecomputeStepper:
     """Reference stepper: the whole prefix through `Backbone.forward` at every step (no cache)."""
 
-    def __init__(self, bb, ids, mask, positions, pixel_values, image_grid_thw, mm_token_type_ids, gen_max) -> None:
+    def __init__(self, bb, ids, mask, positions, pixel_values, image_grid_thw, mm_token_type_ids, gen_max,
+                 input_offsets: torch.Tensor | None = None) -> None:
         b, t = ids.shape
         self.bb, self.t = bb, t
         pad = bb.tokenizer.pad_token_id or 0
@@ -22,6 +23,9 @@ class RecomputeStepper:
         self.positions = positions
         self.mm = None if mm_token_type_ids is None else torch.cat([mm_token_type_ids, mm_token_type_ids.new_zeros(b, gen_max)], 1)
         self.vision = {PIXEL_VALUES: pixel_values, IMAGE_GRID_THW: image_grid_thw}
+        # (B, T + G, D) offsets of the prompt's input embeddings (residual inputs), 0 on the generated tokens
+        self.offsets = None if input_offsets is None else torch.cat(
+            [input_offsets, input_offsets.new_zeros(b, gen_max, input_offsets.shape[-1])], 1)
 
     def prefill(self) -> torch.Tensor:
         return self._run(self.t)
@@ -35,7 +39,8 @@ class RecomputeStepper:
 
     def _run(self, n: int) -> torch.Tensor:
         out = self.bb(input_ids=self.ids[:, :n], attention_mask=self.mask[:, :n], position_ids=self.positions[:, :, :n],
-                      mm_token_type_ids=None if self.mm is None else self.mm[:, :n], compute_logits=False, **self.vision)
+                      mm_token_type_ids=None if self.mm is None else self.mm[:, :n], compute_logits=False,
+                      input_offsets=None if self.offsets is None else self.offsets[:, :n], **self.vision)
         return out.hidden_states[:, -1]
 
 
@@ -43,7 +48,7 @@ class CachedStepper:
     """Prefill into a StaticCache, then the decoder layers one token at a time (module docstring)."""
 
     def __init__(self, bb, ids, mask, positions, pixel_values, image_grid_thw, mm_token_type_ids, gen_max,
-                 embed_rows: torch.Tensor) -> None:
+                 embed_rows: torch.Tensor, input_offsets: torch.Tensor | None = None) -> None:
         from transformers import StaticCache
 
         b, t = ids.shape
@@ -58,6 +63,7 @@ class CachedStepper:
         self.is_full = [ty == "full_attention" for ty in types]
         self.cache = StaticCache(config=bb.hf_config, max_cache_len=t + gen_max)
         self.inputs = (ids, mask, positions[:, :, :t], pixel_values, image_grid_thw, mm_token_type_ids)
+        self.offsets = input_offsets  # (B, T, D) added to the prompt's embeddings at the prefill, or None
         self.embed_rows = embed_rows
         # key mask of the full-attention layers: the prompt's tokens, then one more column per step
         self.keys = torch.zeros(b, t + gen_max, dtype=torch.bool, device=ids.device)
@@ -76,7 +82,8 @@ class CachedStepper:
     def prefill(self) -> torch.Tensor:
         ids, mask, positions, pv, thw, mm = self.inputs
         out = self.bb(input_ids=ids, attention_mask=mask, pixel_values=pv, image_grid_thw=thw, mm_token_type_ids=mm,
-                      position_ids=positions, cache=self.cache, use_cache=True, compute_logits=False)
+                      position_ids=positions, cache=self.cache, use_cache=True, compute_logits=False,
+                      input_offsets=self.offsets)
         self.fast = FastLinearAttention(self.layers, self.cache).__enter__()
         return out.hidden_states[:, -1]
 
