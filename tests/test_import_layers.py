@@ -14,7 +14,7 @@ Layers, lowest first (a module may import its own layer and the ones below it):
     rl           rewards, rollouts and the GRPO objective
     configs      config (the composition root's dataclasses) and training.configuration
     training     the stages and their loop
-    apps         experiments, viz, demo
+    apps         experiments, viz, demo, closedloop
     cli
 """
 
@@ -38,7 +38,7 @@ LAYERS = (
     ("tpsdrive.rl", 5),
     ("tpsdrive.config", 6), ("tpsdrive.training.configuration", 6),
     ("tpsdrive.training", 7),
-    ("tpsdrive.experiments", 8), ("tpsdrive.viz", 8), ("tpsdrive.demo", 8),
+    ("tpsdrive.experiments", 8), ("tpsdrive.viz", 8), ("tpsdrive.demo", 8), ("tpsdrive.closedloop", 8),
     ("tpsdrive.cli", 9),
 )
 

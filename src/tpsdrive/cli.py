@@ -259,6 +259,20 @@ def _cmd_eval_baselines(args) -> int:
     return 0
 
 
+def _cmd_eval_closed_loop(args) -> int:
+    from .closedloop.evaluate import evaluate_planner, scenario_set
+
+    if args.checkpoint is not None and args.planner != "tps_drive":
+        raise ConfigError(f"--checkpoint is for --planner tps_drive, not {args.planner!r}")
+    doc = evaluate_planner(args.planner, scenario_set(args.scenarios, args.n_standard), args.out, mode=args.mode,
+                           workers=args.workers, dataroot=args.dataroot, pictures=not args.no_pictures)
+    a = doc["aggregate"]
+    print(Path(args.out, "table.md").read_text())
+    print(f"{doc['planner']} ({args.mode}): DS {a['driving_score']:.3f}, RC {a['route_completion']:.3f} over "
+          f"{a['scenes']} scenes, {a['simulated_s']:.0f} simulated s in {doc['runtime_s']:.0f} s; wrote {args.out}/")
+    return 0
+
+
 def _write_json_atomic(path: Path, doc: dict) -> None:
     """Write `doc` as JSON to `path` through a temporary file and a rename (no partial file on failure);
     non-finite floats become null (strict JSON)."""
@@ -500,6 +514,19 @@ def build_parser() -> argparse.ArgumentParser:
     mo.add_argument("--detector", default=None, help="Stage-0 detector dir (default: run_config, else ../stage0)")
     mo.add_argument("--head", default=None, help="head fine-tuned on decoded features (default: run_config's head_dir)")
     mo.set_defaults(func=_cmd_eval_model)
+
+    cl = evsub.add_parser("closed-loop", help="drive the built-in world's scenes with a planner (reactive traffic "
+                                              "or log replay): driving score, route completion, infractions")
+    cl.add_argument("--planner", required=True, help="expert | stop | route | cv | cv_yaw | ego_mlp (closedloop/evaluate.py)")
+    cl.add_argument("--scenarios", default="standard", help="standard | named | all")
+    cl.add_argument("--n-standard", type=_positive_int, default=12, help="scenes in the standard set")
+    cl.add_argument("--mode", default="reactive", help="reactive | log_replay")
+    cl.add_argument("--out", required=True)
+    cl.add_argument("--workers", type=_positive_int, default=1, help="processes, one scene each")
+    cl.add_argument("--dataroot", default=None, help="ego_mlp: the dataset whose training split it is fitted on")
+    cl.add_argument("--checkpoint", default=None, help="tps_drive: the Stage-2/3 run dir")
+    cl.add_argument("--no-pictures", action="store_true")
+    cl.set_defaults(func=_cmd_eval_closed_loop)
 
     pl = sub.add_parser("plan", help="plan one keyframe with a Stage-2 checkpoint; draw Observation / Thinking / Planning")
     pl.add_argument("--checkpoint", required=True, help="Stage-2 output dir (or its model/ dir)")

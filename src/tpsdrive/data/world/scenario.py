@@ -136,6 +136,27 @@ def build_scenario(name: str, seeds: tuple[int, ...], layout_cfg: LayoutConfig, 
 
 
 def _simulate_once(name, rng, layout_cfg, cfg, turn, attempt, seeds=()) -> Scenario:
+    start = initial_state(name, rng, layout_cfg, cfg, turn)
+    history = start.sim.run(int(round(cfg.duration_s * SIM_HZ)), rng, _attribute)
+    return Scenario(name, start.road, start.sim.agents, history, start.lighting, start.weather, start.ego_turn, attempt,
+                    seeds)
+
+
+@dataclass
+class InitialState:
+    """A scene before its first simulation step: the road, the simulator holding every agent (ego = agent 0), the
+    conditions. The scene's rng has drawn exactly what the generator draws before `TrafficSimulator.run`."""
+
+    road: RoadMap
+    sim: TrafficSimulator
+    lighting: str
+    weather: str
+    ego_turn: str
+
+
+def initial_state(name: str, rng: np.random.Generator, layout_cfg: LayoutConfig, cfg: ScenarioConfig,
+                  turn: str | None) -> InitialState:
+    """Lay out one scene and place its agents (what `build_scenario` simulates from)."""
     road = generate_layout(rng, layout_cfg, token_prefix=name)
     b = _Builder(road, rng)
     lighting = "night" if rng.random() < cfg.night_prob else "day"
@@ -195,8 +216,7 @@ def _simulate_once(name, rng, layout_cfg, cfg, turn, attempt, seeds=()) -> Scena
     _place_shoulders(b)
     _place_pedestrians(b, cfg)
     sim = TrafficSimulator(road, b.agents, connector_conflicts(road), spawner=_Spawner(road, cfg))
-    history = sim.run(int(round(cfg.duration_s * SIM_HZ)), rng, _attribute)
-    return Scenario(name, road, sim.agents, history, lighting, weather, actual_turn, attempt, seeds)
+    return InitialState(road, sim, lighting, weather, actual_turn)
 
 
 def _arm_of_shoulder(road: RoadMap, shoulder) -> int:

@@ -144,6 +144,7 @@ class Agent:
     committed: set[int] = field(default_factory=set)  # indices into route.stops
     crossing: dict[str, tuple[float, float]] = field(default_factory=dict)  # pedestrians: crosswalk -> (s_in, s_out)
     accel: float = 0.0
+    external: bool = False  # driven from outside (the closed-loop ego): `step` neither accelerates nor moves it
 
     @property
     def front_offset(self) -> float:
@@ -373,7 +374,7 @@ class TrafficSimulator:
         busy = self._crossing_peds()
         accel: dict[int, float] = {}
         for ag in self.agents:
-            if not ag.active or ag.kind == "static" or ag.tow is not None:
+            if not ag.active or ag.kind == "static" or ag.tow is not None or ag.external:
                 continue
             if ag.kind == "vehicle":
                 accel[ag.id] = self._vehicle_accel(ag, circles, busy)
@@ -408,7 +409,7 @@ class TrafficSimulator:
                 ag.active = False
                 for j in list(ag.committed):
                     self._release(ag, j)
-            else:
+            elif not ag.external:
                 ag.pose = ag.route.pose(ag.s)
         if self.spawner is not None:
             self.spawner(self, rng)

@@ -1,0 +1,1 @@
+"""Closed-loop driving in the built-in world: the planner drives, the traffic reacts (issue 17)."""

@@ -1,0 +1,194 @@
+"""`tpsdrive eval closed-loop`: one planner over a scenario set, one JSON, a markdown table, a picture per scene.
+
+    results = evaluate_planner("cv_yaw", scenario_set("standard"), out_dir, mode="reactive", workers=2)
+
+Writes into `out_dir`:
+    results.json   {"planner", "mode", "scenarios", "rollouts": [per scene: metrics.py's RolloutMetrics +
+                    the scene's description, duration, seeds, planner / world seconds], "aggregate": {...},
+                    "runtime_s"}; written once, atomically, after every scene has run
+    table.md       one row per scene and the mean (the README's closed-loop table is assembled from these)
+    <scene>.png    top-down: drivable area, lanes, the expert's logged path (dashed), the driven path
+                   (coloured by speed), a plan every 2 s, the objects' boxes at the end, infractions
+
+Aggregate: mean driving score and route completion over scenes, at-fault collisions by kind, red
+lights, off-road and wrong-way seconds summed, and at-fault collisions per km driven.
+
+Planners by name (`PLANNERS`): expert, stop, route (blind route follower), cv, cv_yaw and ego_mlp (the
+open-loop baselines; ego_mlp is fitted on `--dataroot`'s training split first, as `eval baselines`
+fits it). TPS-Drive and PDM-Closed need what the loop cannot yet give them (the BEV rendered from the
+simulator's state; a PDM scene built from it) and are refused by name with that reason.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from ..fileio import atomic_text
+from .loop import MODES, AgentPlanner, ClosedLoopPlanner, Rollout, run_closed_loop
+from .metrics import PENALTIES
+from .planners import ExpertPlanner, RoutePlanner, StopPlanner
+from .scenarios import ScenarioSpec, named_scenarios, standard_scenarios
+
+__all__ = ["PLANNERS", "SCENARIO_SETS", "evaluate_planner", "make_planner", "scenario_set"]
+
+PLANNERS = ("expert", "stop", "route", "cv", "cv_yaw", "ego_mlp", "tps_drive", "pdm_closed")
+SCENARIO_SETS = ("standard", "named", "all")
+NOT_YET = {"tps_drive": "the loop does not yet render the BEV (or cameras) from the simulator's state",
+           "pdm_closed": "the loop does not yet build a PDM scene from the simulator's state"}
+
+
+def scenario_set(name: str, n_standard: int = 12) -> list[ScenarioSpec]:
+    if name not in SCENARIO_SETS:
+        raise ValueError(f"closed loop: --scenarios {name!r}, expected one of {SCENARIO_SETS}")
+    out = []
+    if name in ("standard", "all"):
+        out += standard_scenarios(n_standard)
+    if name in ("named", "all"):
+        out += named_scenarios()
+    return out
+
+
+def make_planner(name: str, dataroot: str | None = None) -> ClosedLoopPlanner:
+    """A planner by name (module docstring); ego_mlp needs the dataroot it is fitted on."""
+    from ..eval.baselines import ConstantVelocityAgent, EgoStatusMLPAgent
+
+    if name not in PLANNERS:
+        raise ValueError(f"closed loop: --planner {name!r}, expected one of {PLANNERS}")
+    if name in NOT_YET:
+        raise ValueError(f"closed loop: --planner {name} is not available yet: {NOT_YET[name]}")
+    if name == "expert":
+        return ExpertPlanner()
+    if name == "stop":
+        return StopPlanner()
+    if name == "route":
+        return RoutePlanner()
+    if name in ("cv", "cv_yaw"):
+        return AgentPlanner(ConstantVelocityAgent(yaw_rate=name == "cv_yaw"))
+    if dataroot is None:
+        raise ValueError("closed loop: --planner ego_mlp is fitted on a dataset's training split; pass --dataroot")
+    from ..config import load_config
+    from ..data.datasets import make_reader
+
+    cfg = load_config(None, [])
+    return AgentPlanner(EgoStatusMLPAgent.fitted(make_reader(cfg, dataroot, cfg.data.train_split)))
+
+
+def _run_one(args) -> tuple[dict, Rollout]:
+    spec, planner, mode = args
+    t0 = time.perf_counter()
+    rollout = run_closed_loop(spec.build(), planner, mode)
+    row = rollout.to_dict()
+    row["wall_seconds"] = time.perf_counter() - t0
+    return row, rollout
+
+
+def aggregate(rows: list[dict]) -> dict:
+    km = sum(r["progress_m"] for r in rows) / 1000.0
+    at_fault = {k: int(sum(r["collisions"][k] for r in rows)) for k in ("pedestrian", "vehicle", "static")}
+    return {"scenes": len(rows), "driving_score": float(np.mean([r["driving_score"] for r in rows])),
+            "route_completion": float(np.mean([r["route_completion"] for r in rows])),
+            "collisions": at_fault, "collisions_per_km": sum(at_fault.values()) / km if km > 0 else float("nan"),
+            "red_lights": int(sum(r["red_lights"] for r in rows)),
+            "off_road_s": float(sum(r["off_road_s"] for r in rows)),
+            "wrong_way_s": float(sum(r["wrong_way_s"] for r in rows)),
+            "timeouts": int(sum(r["timeout"] for r in rows)), "km": km,
+            "simulated_s": float(sum(r["duration_s"] for r in rows)),
+            "wall_s": float(sum(r["wall_seconds"] for r in rows))}
+
+
+def markdown_table(planner: str, mode: str, rows: list[dict], agg: dict) -> str:
+    lines = [f"Closed loop, {mode}: {planner}", "",
+             "| scene | DS | RC | collisions at fault (ped / veh / static) | red lights | off-road s | wrong-way s |"
+             " max jerk | description |",
+             "|:---|---:|---:|---:|---:|---:|---:|---:|:---|"]
+    for r in rows:
+        c = r["collisions"]
+        lines.append(f"| {r['scene']} | {r['driving_score']:.3f} | {r['route_completion']:.3f} | {c['pedestrian']} / "
+                     f"{c['vehicle']} / {c['static']} | {r['red_lights']} | {r['off_road_s']:.1f} | {r['wrong_way_s']:.1f}"
+                     f" | {r['max_jerk']:.1f} | {r['description']} |")
+    c = agg["collisions"]
+    lines.append(f"| **mean / total ({agg['scenes']})** | **{agg['driving_score']:.3f}** | **{agg['route_completion']:.3f}**"
+                 f" | {c['pedestrian']} / {c['vehicle']} / {c['static']} | {agg['red_lights']} | {agg['off_road_s']:.1f} |"
+                 f" {agg['wrong_way_s']:.1f} | | {agg['km']:.2f} km driven |")
+    lines += ["", "DS = route completion x " + ", ".join(f"{k} {v}" for k, v in PENALTIES.items()) + " per infraction "
+              "(CARLA Leaderboard 2.0 penalties; closedloop/metrics.py)."]
+    return "\n".join(lines) + "\n"
+
+
+def picture(rollout: Rollout, path: Path) -> None:
+    """The top-down picture of one rollout (module docstring)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 7))
+    road = rollout.road
+    geoms = getattr(road.drivable, "geoms", [road.drivable])
+    for g in geoms:
+        ax.fill(*g.exterior.xy, color="0.88", zorder=0)
+    for lane in road.lanes.values():
+        xy = lane.path.polyline(1.0)
+        ax.plot(xy[:, 0], xy[:, 1], color="0.7", lw=0.5, zorder=1)
+    ax.plot(rollout.expert[:, 0], rollout.expert[:, 1], "k--", lw=1.2, label="expert (logged)", zorder=3)
+    sc = ax.scatter(rollout.ego[:, 0], rollout.ego[:, 1], c=rollout.ego[:, 3], s=4, cmap="viridis", zorder=4,
+                    label="driven")
+    for k, plan in rollout.plans[::4]:
+        ax.plot(plan[:, 0], plan[:, 1], color="tab:orange", lw=0.8, alpha=0.8, zorder=2)
+    for e in rollout.metrics.events:
+        k = min(int(round(e["t"] * 10)), len(rollout.ego) - 1)
+        ax.plot(rollout.ego[k, 0], rollout.ego[k, 1], "rx", ms=9, mew=2, zorder=5)
+        ax.annotate(e["type"], rollout.ego[k, :2], color="r", fontsize=7)
+    pad = 25.0
+    lo, hi = np.minimum(rollout.ego[:, :2].min(0), rollout.expert[:, :2].min(0)) - pad, \
+        np.maximum(rollout.ego[:, :2].max(0), rollout.expert[:, :2].max(0)) + pad
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+    m = rollout.metrics
+    ax.set_title(f"{rollout.scene} ({rollout.mode}): {rollout.planner}\nDS {m.driving_score:.2f}, RC "
+                 f"{m.route_completion:.2f}", fontsize=9)
+    fig.colorbar(sc, ax=ax, shrink=0.6, label="speed (m/s)")
+    ax.legend(loc="lower left", fontsize=7)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
+def evaluate_planner(name: str, specs: list[ScenarioSpec], out_dir: str | Path, mode: str = "reactive",
+                     workers: int = 1, dataroot: str | None = None, pictures: bool = True) -> dict:
+    """Run `name` on every scene (in parallel over `workers` processes) and write the outputs (module docstring)."""
+    if mode not in MODES:
+        raise ValueError(f"closed loop: --mode {mode!r}, expected one of {MODES}")
+    planner = make_planner(name, dataroot)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    jobs = [(spec, planner, mode) for spec in specs]
+    if workers > 1:
+        with ProcessPoolExecutor(workers) as pool:
+            done = list(pool.map(_run_one, jobs))
+    else:
+        done = [_run_one(job) for job in jobs]
+    rows = [row for row, _ in done]
+    agg = aggregate(rows)
+    if pictures:
+        for _, rollout in done:
+            picture(rollout, out / f"{rollout.scene}.png")
+    doc = {"format": "tpsdrive.closed_loop/1", "planner": planner.name, "planner_key": name, "mode": mode,
+           "scenarios": [s.name for s in specs], "rollouts": rows, "aggregate": agg,
+           "runtime_s": time.perf_counter() - t0}
+    atomic_text(out / "results.json", json.dumps(doc, indent=1, default=float) + "\n")
+    (out / "table.md").write_text(markdown_table(planner.name, mode, rows, agg))
+    return doc
+
+
+def load_results(path: str | Path) -> dict:
+    doc = json.loads(Path(path).read_text())
+    if doc.get("format") != "tpsdrive.closed_loop/1":
+        raise ValueError(f"{path}: not a closed-loop results file (format {doc.get('format')!r})")
+    return doc

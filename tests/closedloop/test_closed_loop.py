@@ -1,0 +1,211 @@
+"""The closed loop (tpsdrive.closedloop): the expert drives itself, braking and blind planners are scored as they
+must be, the referee's rules on hand-built cases, determinism, and `tpsdrive eval closed-loop` end to end."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import shapely
+
+from tpsdrive.cli import main
+from tpsdrive.closedloop.loop import AgentPlanner, run_closed_loop
+from tpsdrive.closedloop.metrics import PENALTIES, Referee, driving_score
+from tpsdrive.closedloop.planners import ExpertPlanner, RoutePlanner, StopPlanner
+from tpsdrive.closedloop.scenarios import ScenarioSpec, standard_scenarios
+from tpsdrive.closedloop.world import AgentBoxes, EgoState
+from tpsdrive.constants import EGO_ORIGIN_TO_BOX_CENTRE_M
+from tpsdrive.eval.baselines import ConstantVelocityAgent
+
+# named cases at scene indices known to suit them (closedloop/scenarios.py `named_scenarios` finds these)
+RED = ScenarioSpec("cl-red_light", (2000, 0), "left", case="red_light")
+STOPPED = ScenarioSpec("cl-stopped_vehicle", (2000, 10), "straight", case="stopped_vehicle")
+
+
+@pytest.fixture(scope="module")
+def standard():
+    return standard_scenarios(2)
+
+
+def deviation(rollout) -> np.ndarray:
+    return np.hypot(*(rollout.ego[:, :2] - rollout.expert[:, :2]).T)
+
+
+# -- the expert ---------------------------------------------------------------------------------
+
+def test_the_expert_replays_its_own_log_through_the_tracker(standard):
+    """Log replay: the expert's plans are its logged future; driven by the tracker from 0.5-s replans, the ego
+    stays within 1.6 m of the log (the tracker's lag, along the track) and commits no infraction."""
+    for spec in standard:
+        r = run_closed_loop(spec.build(), ExpertPlanner(), "log_replay")
+        d = deviation(r)
+        assert d.max() < 1.6 and d.mean() < 0.8, (spec.name, d.max(), d.mean())
+        m = r.metrics
+        assert sum(m.collisions.values()) == 0 and m.red_lights == 0 and m.off_road_s == 0 and m.wrong_way_s == 0
+        assert m.route_completion > 0.98 and m.driving_score == m.route_completion
+
+
+def test_the_expert_drives_the_reactive_world_without_infraction(standard):
+    r = run_closed_loop(standard[0].build(), ExpertPlanner(), "reactive", n_steps=100)
+    m = r.metrics
+    assert sum(m.collisions.values()) == 0 and m.red_lights == 0 and m.off_road_s == 0
+    assert m.route_completion > 0.97 and deviation(r).max() < 1.6
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", [RED, STOPPED])
+def test_the_expert_handles_the_named_cases_in_the_reactive_world(case):
+    m = run_closed_loop(case.build(), ExpertPlanner(), "reactive").metrics
+    assert sum(m.collisions.values()) == 0 and m.red_lights == 0 and m.off_road_s == 0
+    assert m.route_completion > 0.95
+
+
+# -- planners that must be punished ------------------------------------------------------------------
+
+@pytest.mark.parametrize("mode", ["reactive", "log_replay"])
+def test_a_planner_that_always_brakes_completes_nothing_and_is_never_at_fault(standard, mode):
+    r = run_closed_loop(standard[0].build(), StopPlanner(), mode)
+    m = r.metrics
+    assert m.route_completion < 0.1 and sum(m.collisions.values()) == 0 and m.red_lights == 0
+    assert r.ego[-20:, 3].max() < 0.05  # standing still at the end
+    assert m.driving_score == pytest.approx(m.route_completion)
+
+
+def test_driving_through_a_red_light_is_penalised_and_the_expert_waits():
+    blind = run_closed_loop(RED.build(), RoutePlanner(), "log_replay").metrics
+    assert blind.red_lights >= 1
+    assert any(e["type"] == "red_light" for e in blind.events)
+    assert blind.driving_score <= blind.route_completion * PENALTIES["red_light"] + 1e-9
+    expert = run_closed_loop(RED.build(), ExpertPlanner(), "log_replay").metrics
+    assert expert.red_lights == 0 and expert.route_completion > 0.98
+
+
+def test_a_planner_that_ignores_a_stopped_car_ahead_collides_with_it():
+    start = STOPPED.build()
+    parked = next(a.id for a in start.scenario.agents if a.kind == "static" and a.cls == "car" and not a.parked)
+    blind = run_closed_loop(start, RoutePlanner(), "log_replay").metrics
+    hits = [e for e in blind.events if e["type"] == "collision_vehicle" and e["agent"] == parked]
+    assert hits and hits[0]["at_fault"] and blind.collisions["vehicle"] >= 1
+    assert blind.driving_score <= blind.route_completion * PENALTIES["collision_vehicle"] + 1e-9
+    expert = run_closed_loop(STOPPED.build(), ExpertPlanner(), "log_replay").metrics
+    assert sum(expert.collisions.values()) == 0
+
+
+def test_the_same_scene_and_planner_give_the_same_rollout(standard):
+    planner = AgentPlanner(ConstantVelocityAgent(yaw_rate=True))
+    a = run_closed_loop(standard[1].build(), planner, "reactive", n_steps=80)
+    b = run_closed_loop(standard[1].build(), planner, "reactive", n_steps=80)
+    assert np.array_equal(a.ego, b.ego) and a.metrics.to_dict() == b.metrics.to_dict()
+
+
+def test_the_reactive_world_replays_the_log_when_the_ego_drives_it_exactly(standard):
+    """Nothing but the ego's driver changes: with the ego set to its logged states every step, the other agents
+    follow their logged paths to the last digit (the same rng stream, the same decisions)."""
+    from tpsdrive.closedloop.world import LogReplayWorld, ReactiveWorld
+
+    start = standard[0].build()
+    world, log = ReactiveWorld(start.scenario, start.sim, start.rng), LogReplayWorld(start.scenario)
+    for k in range(60):
+        world.set_ego(log.logged_ego(k))
+        got, want = world.boxes(), log.boxes()
+        common = np.intersect1d(got.ids, want.ids)
+        gi, wi = np.searchsorted(got.ids, common), np.searchsorted(want.ids, common)
+        np.testing.assert_allclose(got.xy[gi], want.xy[wi], atol=1e-9)
+        world.step()
+        log.step()
+
+
+# -- the referee on hand-built cases ----------------------------------------------------------------------
+
+class _Road:
+    """A straight two-lane road along x: drivable |y| <= 4, lanes at y = -1.75 (east) and +1.75 (west)."""
+
+    def __init__(self):
+        from tpsdrive.data.world.geometry import Path, Segment
+        from tpsdrive.data.world.layout import Lane
+
+        self.drivable = shapely.box(-100, -4, 300, 4)
+        self.lanes = {"east": Lane("east", Path((-100.0, -1.75, 0.0), [Segment(400.0)]), 3.5, False),
+                      "west": Lane("west", Path((300.0, 1.75, np.pi), [Segment(400.0)]), 3.5, False)}
+
+
+def _boxes(xy, yaw=0.0, kind="vehicle", cls="car", speed=0.0) -> AgentBoxes:
+    return AgentBoxes(np.array([7]), np.array([xy], float), np.array([yaw]), np.array([4.5]), np.array([1.9]),
+                      np.array([speed]), np.array([kind], dtype=object), np.array([cls], dtype=object))
+
+
+def _referee(road=None):
+    from tpsdrive.data.world.traffic import Route
+
+    route = Route.from_polyline(np.array([[-100.0, -1.75], [300.0, -1.75]]))
+    return Referee(road or _Road(), route, expert_progress_m=100.0), route
+
+
+def test_collision_fault_kinds_and_penalties_on_hand_built_contacts():
+    ego = EgoState(0.0, -1.75, 0.0, 5.0)
+    centre = EGO_ORIGIN_TO_BOX_CENTRE_M
+    ref, _ = _referee()
+    ref.observe(0.0, ego, 100.0, _boxes((centre + 4.0, -1.75)), lambda t: "green")  # a car just ahead: at fault
+    assert ref.collisions == {"pedestrian": 0, "vehicle": 1, "static": 0}
+    ref.observe(0.1, ego, 100.0, _boxes((centre + 4.0, -1.75)), lambda t: "green")
+    assert ref.collisions["vehicle"] == 1  # the same object counts once
+    ref, _ = _referee()
+    ref.observe(0.0, ego, 100.0, _boxes((centre - 4.0, -1.75)), lambda t: "green")  # hit from behind
+    ref.observe(0.0, EgoState(0.0, -1.75, 0.0, 0.0), 100.0, _boxes((centre + 4.0, -1.75), cls="pedestrian",
+                                                                    kind="pedestrian"), lambda t: "green")
+    assert sum(ref.collisions.values()) == 0 and ref.not_at_fault == 1  # (ids equal: the pedestrian is the same id)
+    ref, _ = _referee()
+    ref.observe(0.0, ego, 100.0, _boxes((centre + 3.0, -1.75), cls="traffic_cone", kind="static"), lambda t: "green")
+    assert ref.collisions["static"] == 1
+    assert driving_score(0.8, {"collision_pedestrian": 1, "collision_vehicle": 2, "collision_static": 0,
+                               "red_light": 1}) == pytest.approx(0.8 * 0.5 * 0.6 ** 2 * 0.7)
+
+
+def test_progress_counts_only_on_the_road_and_a_red_crossing_is_an_infraction():
+    from tpsdrive.data.world.traffic import Stop
+
+    ref, route = _referee()
+    route.stops = [Stop(s=110.0, connector="c", conn_s0=110.0, conn_s1=130.0, light="L", turn="straight")]
+    for k, s in enumerate(np.arange(100.0, 110.0, 1.0)):
+        ref.observe(k / 10, EgoState(s - 100.0, -1.75, 0.0, 10.0), s, _boxes((500.0, 0.0)), lambda t: "red")
+    # the front bumper (rear axle + 0.5 + 2.04 m) crossed s = 110 at red
+    assert ref.red_lights == 1
+    before = ref.progress
+    ref.observe(1.0, EgoState(10.0, 6.0, 0.0, 10.0), 111.0, _boxes((500.0, 0.0)), lambda t: "green")  # off the road
+    assert ref.off_road_steps == 1 and ref.progress == before
+    m = ref.result()
+    assert m.route_completion == pytest.approx(before / 100.0) and m.driving_score == pytest.approx(
+        m.route_completion * PENALTIES["red_light"])
+
+
+# -- the command ---------------------------------------------------------------------------------------------
+
+def test_eval_closed_loop_writes_the_json_the_table_and_a_picture(tmp_path, capsys):
+    out = tmp_path / "cl"
+    assert main(["eval", "closed-loop", "--planner", "cv_yaw", "--scenarios", "standard", "--n-standard", "1",
+                 "--mode", "log_replay", "--out", str(out)]) == 0
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["planner_key"] == "cv_yaw" and doc["mode"] == "log_replay" and len(doc["rollouts"]) == 1
+    row = doc["rollouts"][0]
+    for k in ("driving_score", "route_completion", "collisions", "red_lights", "off_road_s", "wrong_way_s", "timeout",
+              "max_jerk", "max_lateral_accel", "events", "seeds"):
+        assert k in row, k
+    assert doc["aggregate"]["driving_score"] == pytest.approx(row["driving_score"])
+    assert "| cl-1000-000 |" in (out / "table.md").read_text()
+    assert (out / f"{row['scene']}.png").stat().st_size > 10_000
+    for bad, match in ((["--planner", "tps_drive"], "not available yet"), (["--planner", "bicycle"], "expected one of"),
+                       (["--planner", "ego_mlp"], "pass --dataroot"), (["--planner", "cv", "--mode", "open"], "mode"),
+                       (["--planner", "cv", "--scenarios", "hard"], "--scenarios")):
+        capsys.readouterr()
+        assert main(["eval", "closed-loop", *bad, "--n-standard", "1", "--out", str(tmp_path / "x"), "--no-pictures"]) == 2
+        err = capsys.readouterr().err
+        assert match in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_driving_against_the_lane_direction_is_wrong_way_time():
+    ref, _ = _referee()
+    ref.observe(0.0, EgoState(0.0, 1.75, 0.0, 5.0), 100.0, _boxes((500.0, 0.0)), lambda t: "green")  # east on the west lane
+    ref.observe(0.1, EgoState(0.5, -1.75, 0.0, 5.0), 100.5, _boxes((500.0, 0.0)), lambda t: "green")  # its own lane
+    ref.observe(0.2, EgoState(1.0, -1.75, np.pi, 5.0), 101.0, _boxes((500.0, 0.0)), lambda t: "green")  # reversed
+    assert ref.wrong_way_steps == 2 and ref.off_road_steps == 0
