@@ -265,7 +265,8 @@ def _cmd_eval_closed_loop(args) -> int:
     if args.checkpoint is not None and args.planner != "tps_drive":
         raise ConfigError(f"--checkpoint is for --planner tps_drive, not {args.planner!r}")
     doc = evaluate_planner(args.planner, scenario_set(args.scenarios, args.n_standard), args.out, mode=args.mode,
-                           workers=args.workers, dataroot=args.dataroot, pictures=not args.no_pictures)
+                           workers=args.workers, dataroot=args.dataroot, pictures=not args.no_pictures,
+                           checkpoint=args.checkpoint)
     a = doc["aggregate"]
     print(Path(args.out, "table.md").read_text())
     print(f"{doc['planner']} ({args.mode}): DS {a['driving_score']:.3f}, RC {a['route_completion']:.3f} over "
@@ -517,7 +518,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     cl = evsub.add_parser("closed-loop", help="drive the built-in world's scenes with a planner (reactive traffic "
                                               "or log replay): driving score, route completion, infractions")
-    cl.add_argument("--planner", required=True, help="expert | stop | route | cv | cv_yaw | ego_mlp (closedloop/evaluate.py)")
+    cl.add_argument("--planner", required=True,
+                    help="expert | stop | route | cv | cv_yaw | ego_mlp | tps_drive (closedloop/evaluate.py)")
     cl.add_argument("--scenarios", default="standard", help="standard | named | all")
     cl.add_argument("--n-standard", type=_positive_int, default=12, help="scenes in the standard set")
     cl.add_argument("--mode", default="reactive", help="reactive | log_replay")

@@ -132,7 +132,7 @@ class _Road:
 
 def _boxes(xy, yaw=0.0, kind="vehicle", cls="car", speed=0.0) -> AgentBoxes:
     return AgentBoxes(np.array([7]), np.array([xy], float), np.array([yaw]), np.array([4.5]), np.array([1.9]),
-                      np.array([speed]), np.array([kind], dtype=object), np.array([cls], dtype=object))
+                      np.array([speed]), np.array([kind], dtype=object), np.array([cls], dtype=object), np.array([1.5]))
 
 
 def _referee(road=None):
@@ -194,7 +194,7 @@ def test_eval_closed_loop_writes_the_json_the_table_and_a_picture(tmp_path, caps
     assert doc["aggregate"]["driving_score"] == pytest.approx(row["driving_score"])
     assert "| cl-1000-000 |" in (out / "table.md").read_text()
     assert (out / f"{row['scene']}.png").stat().st_size > 10_000
-    for bad, match in ((["--planner", "tps_drive"], "not available yet"), (["--planner", "bicycle"], "expected one of"),
+    for bad, match in ((["--planner", "pdm_closed"], "not available yet"), (["--planner", "tps_drive"], "--checkpoint"), (["--planner", "bicycle"], "expected one of"),
                        (["--planner", "ego_mlp"], "pass --dataroot"), (["--planner", "cv", "--mode", "open"], "mode"),
                        (["--planner", "cv", "--scenarios", "hard"], "--scenarios")):
         capsys.readouterr()
@@ -209,3 +209,39 @@ def test_driving_against_the_lane_direction_is_wrong_way_time():
     ref.observe(0.1, EgoState(0.5, -1.75, 0.0, 5.0), 100.5, _boxes((500.0, 0.0)), lambda t: "green")  # its own lane
     ref.observe(0.2, EgoState(1.0, -1.75, np.pi, 5.0), 101.0, _boxes((500.0, 0.0)), lambda t: "green")  # reversed
     assert ref.wrong_way_steps == 2 and ref.off_road_steps == 0
+
+
+# -- TPS-Drive's inputs in the loop ----------------------------------------------------------------------------
+
+def test_the_loops_bev_is_the_readers_bev_of_the_same_state(tmp_path):
+    """With the ego on its logged path, the BEV the loop renders from the simulator's state equals the one the
+    dataset reader renders from the generated tables (noise off: the same map crop, boxes, backward velocities,
+    history warped by the same poses, ego-motion planes); the command and kinematics are the loop's own."""
+    from tpsdrive.closedloop.loop import Observation
+    from tpsdrive.closedloop.sensing import SimulatedSensing
+    from tpsdrive.closedloop.world import LogReplayWorld
+    from tpsdrive.configio import to_dict
+    from tpsdrive.data.bev import BEVHistoryConfig, PerceptionNoiseConfig
+    from tpsdrive.data.configuration import BEVConfig
+    from tpsdrive.data.datasets import make_bev_source
+    from tpsdrive.data.nuscenes import NuScenesReader
+    from tpsdrive.data.world.generate import generate
+    from tpsdrive.types import EgoKinematics
+
+    spec = standard_scenarios(1)[0]  # seeds (1000, 0), turn left: what `generate --seed 1000` makes of scene 0
+    root = tmp_path / "world"
+    generate(str(root), 1, seed=1000, workers=1)
+    bev = BEVConfig(noise=PerceptionNoiseConfig(enabled=False),
+                    history=BEVHistoryConfig(enabled=True, ego_motion=True))
+    reader = NuScenesReader(str(root), "v1.0-synthetic", split="synthetic_all", bev_source=make_bev_source(bev))
+    start = spec.build()
+    sensing = SimulatedSensing({"bev": to_dict(bev), "data": {}}, start.scenario, tmp_path)
+    world = LogReplayWorld(start.scenario)
+    for k in range(6):
+        world.k = 5 * k
+        ego = world.logged_ego(5 * k)
+        kin = EgoKinematics(np.array([ego.v, 0.0]), np.zeros(2), 0.0, "can_bus")
+        got = sensing.sample(Observation(spec.name, 5 * k, k / 2, ego, kin, 1, world), world)
+        want, _ = reader[k]
+        assert got.bev.shape == want.bev.shape
+        np.testing.assert_allclose(got.bev, want.bev, atol=1e-5, err_msg=f"keyframe {k}")

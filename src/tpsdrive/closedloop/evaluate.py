@@ -15,8 +15,9 @@ lights, off-road and wrong-way seconds summed, and at-fault collisions per km dr
 
 Planners by name (`PLANNERS`): expert, stop, route (blind route follower), cv, cv_yaw and ego_mlp (the
 open-loop baselines; ego_mlp is fitted on `--dataroot`'s training split first, as `eval baselines`
-fits it). TPS-Drive and PDM-Closed need what the loop cannot yet give them (the BEV rendered from the
-simulator's state; a PDM scene built from it) and are refused by name with that reason.
+fits it), tps_drive (a trained run, `--checkpoint`; its BEV rendered from the simulator's state by
+closedloop/sensing.py). PDM-Closed needs a PDM scene built from the simulator's state, which the loop
+does not make yet: it is refused by name with that reason.
 """
 
 from __future__ import annotations
@@ -38,8 +39,7 @@ __all__ = ["PLANNERS", "SCENARIO_SETS", "evaluate_planner", "make_planner", "sce
 
 PLANNERS = ("expert", "stop", "route", "cv", "cv_yaw", "ego_mlp", "tps_drive", "pdm_closed")
 SCENARIO_SETS = ("standard", "named", "all")
-NOT_YET = {"tps_drive": "the loop does not yet render the BEV (or cameras) from the simulator's state",
-           "pdm_closed": "the loop does not yet build a PDM scene from the simulator's state"}
+NOT_YET = {"pdm_closed": "the loop does not yet build a PDM scene from the simulator's state"}
 
 
 def scenario_set(name: str, n_standard: int = 12) -> list[ScenarioSpec]:
@@ -53,14 +53,20 @@ def scenario_set(name: str, n_standard: int = 12) -> list[ScenarioSpec]:
     return out
 
 
-def make_planner(name: str, dataroot: str | None = None) -> ClosedLoopPlanner:
-    """A planner by name (module docstring); ego_mlp needs the dataroot it is fitted on."""
+def make_planner(name: str, dataroot: str | None = None, checkpoint: str | None = None) -> ClosedLoopPlanner:
+    """A planner by name (module docstring); ego_mlp needs the dataroot it is fitted on, tps_drive its checkpoint."""
     from ..eval.baselines import ConstantVelocityAgent, EgoStatusMLPAgent
 
     if name not in PLANNERS:
         raise ValueError(f"closed loop: --planner {name!r}, expected one of {PLANNERS}")
     if name in NOT_YET:
         raise ValueError(f"closed loop: --planner {name} is not available yet: {NOT_YET[name]}")
+    if name == "tps_drive":
+        if checkpoint is None:
+            raise ValueError("closed loop: --planner tps_drive needs --checkpoint (a Stage-2/3 run dir)")
+        from .sensing import TPSDrivePlanner
+
+        return TPSDrivePlanner(checkpoint)
     if name == "expert":
         return ExpertPlanner()
     if name == "stop":
@@ -160,11 +166,12 @@ def picture(rollout: Rollout, path: Path) -> None:
 
 
 def evaluate_planner(name: str, specs: list[ScenarioSpec], out_dir: str | Path, mode: str = "reactive",
-                     workers: int = 1, dataroot: str | None = None, pictures: bool = True) -> dict:
+                     workers: int = 1, dataroot: str | None = None, pictures: bool = True,
+                     checkpoint: str | None = None) -> dict:
     """Run `name` on every scene (in parallel over `workers` processes) and write the outputs (module docstring)."""
     if mode not in MODES:
         raise ValueError(f"closed loop: --mode {mode!r}, expected one of {MODES}")
-    planner = make_planner(name, dataroot)
+    planner = make_planner(name, dataroot, checkpoint)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

@@ -63,7 +63,7 @@ class EgoState:
 @dataclass
 class AgentBoxes:
     """Every other object present at one step (global frame): ids (A,), centres (A, 2), yaw (A,), length / width
-    (A,), speed (A,), kind (A,) 'vehicle' | 'pedestrian' | 'static', cls (A,) detection class."""
+    (A,), speed (A,), kind (A,) 'vehicle' | 'pedestrian' | 'static', cls (A,) detection class, height (A,)."""
 
     ids: np.ndarray
     xy: np.ndarray
@@ -73,6 +73,7 @@ class AgentBoxes:
     speed: np.ndarray
     kind: np.ndarray
     cls: np.ndarray
+    height: np.ndarray
 
 
 def plan_from_global(ego: EgoState, poses: np.ndarray) -> np.ndarray:
@@ -115,12 +116,13 @@ def _boxes_of(agents: list[Agent], skip_ego: bool = True) -> AgentBoxes:
     rows = [ag for ag in agents if ag.active and not (skip_ego and ag.is_ego)]
     if not rows:
         z = np.zeros(0)
-        return AgentBoxes(z.astype(int), np.zeros((0, 2)), z, z, z, z, z.astype(object), z.astype(object))
+        return AgentBoxes(z.astype(int), np.zeros((0, 2)), z, z, z, z, z.astype(object), z.astype(object), z)
     centres = np.array([ag.box_centre() for ag in rows])
     return AgentBoxes(np.array([ag.id for ag in rows]), centres[:, :2], centres[:, 2],
                       np.array([ag.size[0] for ag in rows]), np.array([ag.size[1] for ag in rows]),
                       np.array([ag.v if ag.kind != "static" else 0.0 for ag in rows]),
-                      np.array([ag.kind for ag in rows], dtype=object), np.array([ag.cls for ag in rows], dtype=object))
+                      np.array([ag.kind for ag in rows], dtype=object), np.array([ag.cls for ag in rows], dtype=object),
+                      np.array([ag.size[2] for ag in rows]))
 
 
 class ReactiveWorld(World):
@@ -201,6 +203,7 @@ class LogReplayWorld(World):
         agents = scenario.agents
         self._length = np.array([ag.size[0] for ag in agents])
         self._width = np.array([ag.size[1] for ag in agents])
+        self._height = np.array([ag.size[2] for ag in agents])
         self._kind = np.array([ag.kind for ag in agents], dtype=object)
         self._cls = np.array([ag.cls for ag in agents], dtype=object)
         self._n = h.x.shape[0]
@@ -225,7 +228,8 @@ class LogReplayWorld(World):
         keep[0] = False
         idx = np.flatnonzero(keep)
         return AgentBoxes(idx, np.stack([h.x[k, idx], h.y[k, idx]], 1), h.yaw[k, idx], self._length[idx],
-                          self._width[idx], np.nan_to_num(h.speed[k, idx]), self._kind[idx], self._cls[idx])
+                          self._width[idx], np.nan_to_num(h.speed[k, idx]), self._kind[idx], self._cls[idx],
+                          self._height[idx])
 
     def logged_ego(self, k: int) -> EgoState:
         """The expert's logged state at step k (its last one beyond the log, rolled on at its last speed)."""
