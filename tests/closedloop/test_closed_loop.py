@@ -245,3 +245,36 @@ def test_the_loops_bev_is_the_readers_bev_of_the_same_state(tmp_path):
         want, _ = reader[k]
         assert got.bev.shape == want.bev.shape
         np.testing.assert_allclose(got.bev, want.bev, atol=1e-5, err_msg=f"keyframe {k}")
+
+
+def test_a_tiny_tps_drive_run_drives_through_the_command(tmp_path, monkeypatch):
+    """`eval closed-loop --planner tps_drive --checkpoint RUN`: a tiny random TPS-Drive plans every 0.5 s from the
+    loop's samples (its own BEV config, history included); the rollout is scored like any planner's."""
+    import torch
+    from tiny_tpsdrive import TINY, build_tiny_run
+
+    from tpsdrive.closedloop import evaluate
+    from tpsdrive.closedloop.sensing import TPSDrivePlanner
+    from tpsdrive.config import load_config
+
+    torch.set_num_threads(1)
+    run = build_tiny_run(load_config(None, TINY), tmp_path / "run")
+    planner = TPSDrivePlanner(run / "stage2")
+    seen = []
+    plan = planner.tps.plan
+
+    def spy(samples):
+        seen.extend(samples)
+        return plan(samples)
+
+    planner.tps.plan = spy
+    r = run_closed_loop(standard_scenarios(1)[0].build(), planner, "reactive", n_steps=16)  # 4 plans
+    assert len(r.plans) == len(seen) == 3 and all(np.isfinite(p).all() for _, p in r.plans)
+    source = planner.sensing.source
+    assert seen[0].bev.shape == (len(source.channel_names), *source.grid.shape)
+    assert not np.array_equal(seen[1].bev, seen[2].bev)  # the world moved between keyframes
+    monkeypatch.setattr(evaluate, "make_planner", lambda name, dataroot=None, checkpoint=None: planner)
+    out = tmp_path / "cl"
+    assert main(["eval", "closed-loop", "--planner", "tps_drive", "--checkpoint", str(run / "stage2"), "--n-standard",
+                 "1", "--mode", "log_replay", "--out", str(out), "--no-pictures"]) == 0
+    assert json.loads((out / "results.json").read_text())["rollouts"][0]["planner"] in ("TPS-Drive", "TPS-Drive*")
