@@ -266,7 +266,7 @@ def _cmd_eval_closed_loop(args) -> int:
         raise ConfigError(f"--checkpoint is for --planner tps_drive, not {args.planner!r}")
     doc = evaluate_planner(args.planner, scenario_set(args.scenarios, args.n_standard), args.out, mode=args.mode,
                            workers=args.workers, dataroot=args.dataroot, pictures=not args.no_pictures,
-                           checkpoint=args.checkpoint)
+                           checkpoint=args.checkpoint, pdm=not args.no_pdm)
     a = doc["aggregate"]
     print(Path(args.out, "table.md").read_text())
     print(f"{doc['planner']} ({args.mode}): DS {a['driving_score']:.3f}, RC {a['route_completion']:.3f} over "
@@ -519,7 +519,7 @@ def build_parser() -> argparse.ArgumentParser:
     cl = evsub.add_parser("closed-loop", help="drive the built-in world's scenes with a planner (reactive traffic "
                                               "or log replay): driving score, route completion, infractions")
     cl.add_argument("--planner", required=True,
-                    help="expert | stop | route | cv | cv_yaw | ego_mlp | tps_drive (closedloop/evaluate.py)")
+                    help="expert | stop | route | cv | cv_yaw | ego_mlp | pdm_closed | tps_drive (closedloop/evaluate.py)")
     cl.add_argument("--scenarios", default="standard", help="standard | named | all")
     cl.add_argument("--n-standard", type=_positive_int, default=12, help="scenes in the standard set")
     cl.add_argument("--mode", default="reactive", help="reactive | log_replay")
@@ -528,6 +528,7 @@ def build_parser() -> argparse.ArgumentParser:
     cl.add_argument("--dataroot", default=None, help="ego_mlp: the dataset whose training split it is fitted on")
     cl.add_argument("--checkpoint", default=None, help="tps_drive: the Stage-2/3 run dir")
     cl.add_argument("--no-pictures", action="store_true")
+    cl.add_argument("--no-pdm", action="store_true", help="skip the PDMS / EPDMS of every plan along the rollout")
     cl.set_defaults(func=_cmd_eval_closed_loop)
 
     pl = sub.add_parser("plan", help="plan one keyframe with a Stage-2 checkpoint; draw Observation / Thinking / Planning")

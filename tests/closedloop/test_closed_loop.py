@@ -194,7 +194,7 @@ def test_eval_closed_loop_writes_the_json_the_table_and_a_picture(tmp_path, caps
     assert doc["aggregate"]["driving_score"] == pytest.approx(row["driving_score"])
     assert "| cl-1000-000 |" in (out / "table.md").read_text()
     assert (out / f"{row['scene']}.png").stat().st_size > 10_000
-    for bad, match in ((["--planner", "pdm_closed"], "not available yet"), (["--planner", "tps_drive"], "--checkpoint"), (["--planner", "bicycle"], "expected one of"),
+    for bad, match in ((["--planner", "tps_drive"], "--checkpoint"), (["--planner", "bicycle"], "expected one of"),
                        (["--planner", "ego_mlp"], "pass --dataroot"), (["--planner", "cv", "--mode", "open"], "mode"),
                        (["--planner", "cv", "--scenarios", "hard"], "--scenarios")):
         capsys.readouterr()
@@ -276,5 +276,24 @@ def test_a_tiny_tps_drive_run_drives_through_the_command(tmp_path, monkeypatch):
     monkeypatch.setattr(evaluate, "make_planner", lambda name, dataroot=None, checkpoint=None: planner)
     out = tmp_path / "cl"
     assert main(["eval", "closed-loop", "--planner", "tps_drive", "--checkpoint", str(run / "stage2"), "--n-standard",
-                 "1", "--mode", "log_replay", "--out", str(out), "--no-pictures"]) == 0
+                 "1", "--mode", "log_replay", "--out", str(out), "--no-pictures", "--no-pdm"]) == 0
     assert json.loads((out / "results.json").read_text())["rollouts"][0]["planner"] in ("TPS-Drive", "TPS-Drive*")
+
+
+# -- NAVSIM's scorer in the loop -------------------------------------------------------------------------------
+
+def test_pdm_scores_along_a_rollout_and_pdm_closed_drives_the_loop(standard, tmp_path):
+    """Per-step PDMS / EPDMS: the expert's plans score high and a plan through the verge low in the same scene;
+    PDM-Closed, fed the record so far (constant-velocity futures), drives the scene without infraction."""
+    from tpsdrive.closedloop.pdm import PDMClosedPlanner, per_step_scores
+
+    expert = run_closed_loop(standard[0].build(), ExpertPlanner(), "log_replay", n_steps=80)
+    rows = per_step_scores(expert.scenario, expert.record, expert.lights, expert.plans_local, tmp_path)
+    assert [r["step"] for r in rows] == list(range(0, 80 - 40, 5))  # the plans with 4 s of recorded future
+    assert min(r["v1_pdms"] for r in rows) > 0.8 and min(r["v2_dac"] for r in rows) == 1.0
+    swerve = [(k, plan + np.array([0.0, 1.0, 0.0]) * np.arange(1, 9)[:, None] * 3.0) for k, plan in expert.plans_local]
+    bad = per_step_scores(expert.scenario, expert.record, expert.lights, swerve, tmp_path)
+    assert sum(r["v1_dac"] == 0.0 for r in bad) >= 0.75 * len(bad)
+    assert np.mean([r["v1_pdms"] for r in bad]) < 0.3 < np.mean([r["v1_pdms"] for r in rows]) - 0.5
+    m = run_closed_loop(standard[0].build(), PDMClosedPlanner(tmp_path), "reactive", n_steps=100).metrics
+    assert sum(m.collisions.values()) == 0 and m.red_lights == 0 and m.off_road_s == 0 and m.route_completion > 0.95

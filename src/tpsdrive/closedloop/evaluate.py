@@ -11,18 +11,21 @@ Writes into `out_dir`:
                    (coloured by speed), a plan every 2 s, the objects' boxes at the end, infractions
 
 Aggregate: mean driving score and route completion over scenes, at-fault collisions by kind, red
-lights, off-road and wrong-way seconds summed, and at-fault collisions per km driven.
+lights, off-road and wrong-way seconds summed, at-fault collisions per km driven, and the mean over
+scenes of each rollout's mean PDMS / EPDMS along it.
 
 Planners by name (`PLANNERS`): expert, stop, route (blind route follower), cv, cv_yaw and ego_mlp (the
 open-loop baselines; ego_mlp is fitted on `--dataroot`'s training split first, as `eval baselines`
 fits it), tps_drive (a trained run, `--checkpoint`; its BEV rendered from the simulator's state by
-closedloop/sensing.py). PDM-Closed needs a PDM scene built from the simulator's state, which the loop
-does not make yet: it is refused by name with that reason.
+closedloop/sensing.py), pdm_closed (closedloop/pdm.py: NAVSIM's rule-based reference planner on PDM
+scenes built from the record so far). Every rollout also gets the PDMS / EPDMS of its plans along it
+(closedloop/pdm.py `per_step_scores`; `pdm=False` skips them).
 """
 
 from __future__ import annotations
 
 import json
+import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -39,7 +42,6 @@ __all__ = ["PLANNERS", "SCENARIO_SETS", "evaluate_planner", "make_planner", "sce
 
 PLANNERS = ("expert", "stop", "route", "cv", "cv_yaw", "ego_mlp", "tps_drive", "pdm_closed")
 SCENARIO_SETS = ("standard", "named", "all")
-NOT_YET = {"pdm_closed": "the loop does not yet build a PDM scene from the simulator's state"}
 
 
 def scenario_set(name: str, n_standard: int = 12) -> list[ScenarioSpec]:
@@ -59,8 +61,10 @@ def make_planner(name: str, dataroot: str | None = None, checkpoint: str | None 
 
     if name not in PLANNERS:
         raise ValueError(f"closed loop: --planner {name!r}, expected one of {PLANNERS}")
-    if name in NOT_YET:
-        raise ValueError(f"closed loop: --planner {name} is not available yet: {NOT_YET[name]}")
+    if name == "pdm_closed":
+        from .pdm import PDMClosedPlanner
+
+        return PDMClosedPlanner(tempfile.mkdtemp(prefix="tpsdrive-pdm-closed-"))
     if name == "tps_drive":
         if checkpoint is None:
             raise ValueError("closed loop: --planner tps_drive needs --checkpoint (a Stage-2/3 run dir)")
@@ -85,11 +89,22 @@ def make_planner(name: str, dataroot: str | None = None, checkpoint: str | None 
 
 
 def _run_one(args) -> tuple[dict, Rollout]:
-    spec, planner, mode = args
+    spec, planner, mode, pdm = args
     t0 = time.perf_counter()
     rollout = run_closed_loop(spec.build(), planner, mode)
     row = rollout.to_dict()
     row["wall_seconds"] = time.perf_counter() - t0
+    if pdm:
+        from .pdm import per_step_scores
+
+        t1 = time.perf_counter()
+        with tempfile.TemporaryDirectory() as work:
+            steps = per_step_scores(rollout.scenario, rollout.record, rollout.lights, rollout.plans_local, work)
+        row["pdms_along"] = float(np.mean([r["v1_pdms"] for r in steps])) if steps else float("nan")
+        row["epdms_along"] = float(np.mean([r["v2_epdms"] for r in steps])) if steps else float("nan")
+        row["pdm_steps"] = steps
+        row["pdm_seconds"] = time.perf_counter() - t1
+    rollout.record = rollout.lights = rollout.scenario = None  # (large; not needed for the picture)
     return row, rollout
 
 
@@ -103,6 +118,8 @@ def aggregate(rows: list[dict]) -> dict:
             "off_road_s": float(sum(r["off_road_s"] for r in rows)),
             "wrong_way_s": float(sum(r["wrong_way_s"] for r in rows)),
             "timeouts": int(sum(r["timeout"] for r in rows)), "km": km,
+            "pdms_along": float(np.nanmean([r.get("pdms_along", np.nan) for r in rows])) if rows else float("nan"),
+            "epdms_along": float(np.nanmean([r.get("epdms_along", np.nan) for r in rows])) if rows else float("nan"),
             "simulated_s": float(sum(r["duration_s"] for r in rows)),
             "wall_s": float(sum(r["wall_seconds"] for r in rows))}
 
@@ -110,20 +127,25 @@ def aggregate(rows: list[dict]) -> dict:
 def markdown_table(planner: str, mode: str, rows: list[dict], agg: dict) -> str:
     lines = [f"Closed loop, {mode}: {planner}", "",
              "| scene | DS | RC | collisions at fault (ped / veh / static) | red lights | off-road s | wrong-way s |"
-             " max jerk | description |",
-             "|:---|---:|---:|---:|---:|---:|---:|---:|:---|"]
+             " max jerk | PDMS / EPDMS along | description |",
+             "|:---|---:|---:|---:|---:|---:|---:|---:|---:|:---|"]
     for r in rows:
         c = r["collisions"]
         lines.append(f"| {r['scene']} | {r['driving_score']:.3f} | {r['route_completion']:.3f} | {c['pedestrian']} / "
                      f"{c['vehicle']} / {c['static']} | {r['red_lights']} | {r['off_road_s']:.1f} | {r['wrong_way_s']:.1f}"
-                     f" | {r['max_jerk']:.1f} | {r['description']} |")
+                     f" | {r['max_jerk']:.1f} | {_pdm_cell(r)} | {r['description']} |")
     c = agg["collisions"]
     lines.append(f"| **mean / total ({agg['scenes']})** | **{agg['driving_score']:.3f}** | **{agg['route_completion']:.3f}**"
                  f" | {c['pedestrian']} / {c['vehicle']} / {c['static']} | {agg['red_lights']} | {agg['off_road_s']:.1f} |"
-                 f" {agg['wrong_way_s']:.1f} | | {agg['km']:.2f} km driven |")
+                 f" {agg['wrong_way_s']:.1f} | | {_pdm_cell(agg)} | {agg['km']:.2f} km driven |")
     lines += ["", "DS = route completion x " + ", ".join(f"{k} {v}" for k, v in PENALTIES.items()) + " per infraction "
               "(CARLA Leaderboard 2.0 penalties; closedloop/metrics.py)."]
     return "\n".join(lines) + "\n"
+
+
+def _pdm_cell(r: dict) -> str:
+    p, e = r.get("pdms_along", float("nan")), r.get("epdms_along", float("nan"))
+    return "—" if not np.isfinite(p) else f"{100 * p:.1f} / {100 * e:.1f}"
 
 
 def picture(rollout: Rollout, path: Path) -> None:
@@ -167,7 +189,7 @@ def picture(rollout: Rollout, path: Path) -> None:
 
 def evaluate_planner(name: str, specs: list[ScenarioSpec], out_dir: str | Path, mode: str = "reactive",
                      workers: int = 1, dataroot: str | None = None, pictures: bool = True,
-                     checkpoint: str | None = None) -> dict:
+                     checkpoint: str | None = None, pdm: bool = True) -> dict:
     """Run `name` on every scene (in parallel over `workers` processes) and write the outputs (module docstring)."""
     if mode not in MODES:
         raise ValueError(f"closed loop: --mode {mode!r}, expected one of {MODES}")
@@ -175,7 +197,7 @@ def evaluate_planner(name: str, specs: list[ScenarioSpec], out_dir: str | Path, 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    jobs = [(spec, planner, mode) for spec in specs]
+    jobs = [(spec, planner, mode, pdm) for spec in specs]
     if workers > 1:
         with ProcessPoolExecutor(workers) as pool:
             done = list(pool.map(_run_one, jobs))

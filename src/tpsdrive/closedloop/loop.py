@@ -123,6 +123,10 @@ class Rollout:
     world_seconds: float = 0.0
     meta: dict = field(default_factory=dict)
     road: object = None  # the scene's RoadMap (for pictures)
+    plans_local: list[tuple[int, np.ndarray]] = field(default_factory=list)  # each plan as the planner gave it
+    record: object = None  # closedloop.pdm.StateRecord: every object's 10 Hz state
+    lights: list = field(default_factory=list)  # per step {light token: state}
+    scenario: object = None  # the logged scene
 
     def to_dict(self) -> dict:
         return {"scene": self.scene, "planner": self.planner, "mode": self.mode, **self.metrics.to_dict(),
@@ -182,13 +186,20 @@ def run_closed_loop(start: Start, planner: ClosedLoopPlanner, mode: str = "react
     referee = Referee(scen.road, route, float(logged_s[-1] - logged_s[0]))
     ego = EgoState(float(h.x[0, 0]), float(h.y[0, 0]), float(h.yaw[0, 0]), float(h.speed[0, 0]),
                    float(np.nan_to_num(h.accel[0, 0])), float(np.nan_to_num(h.yaw_rate[0, 0])))
+    from .pdm import StateRecord
+
     planner.reset(scen.name)
-    states, plans, queue = [], [], []
+    world.record, world.lights = StateRecord(), []
+    light_tokens = [lt.token for lt in scen.road.lights]
+    states, plans, plans_local, queue = [], [], [], []
     t_plan = t_world = 0.0
     for k in range(n):
         world.set_ego(ego)
         s = world.route_s(ego)
-        referee.observe(k * SIM_DT_S, ego, s, world.boxes(), world.light_state)
+        boxes = world.boxes()
+        referee.observe(k * SIM_DT_S, ego, s, boxes, world.light_state)
+        world.record.add(k, ego, boxes)
+        world.lights.append({tok: world.light_state(tok) for tok in light_tokens})
         states.append((ego.x, ego.y, ego.yaw, ego.v, ego.accel, ego.yaw_rate))
         if k == n - 1:
             break
@@ -202,6 +213,7 @@ def run_closed_loop(start: Start, planner: ClosedLoopPlanner, mode: str = "react
             t_plan += time.perf_counter() - t0
             xy = ego.pose.apply(plan[:, :2])
             plans.append((k, np.concatenate([xy, wrap_angle(plan[:, 2:3] + ego.yaw)], 1)))
+            plans_local.append((k, plan))
             queue = track_plan(ego, plan)
         t0 = time.perf_counter()
         world.step()
@@ -209,6 +221,7 @@ def run_closed_loop(start: Start, planner: ClosedLoopPlanner, mode: str = "react
         ego = queue[k % STEPS_PER_PLAN_POSE]
     expert = np.stack([h.x[:n, 0], h.y[:n, 0], h.yaw[:n, 0]], 1)
     return Rollout(scen.name, planner.name, mode, np.array(states), plans, expert, referee.result(),
-                   planner_seconds=t_plan, world_seconds=t_world, road=scen.road,
+                   planner_seconds=t_plan, world_seconds=t_world, road=scen.road, plans_local=plans_local,
+                   record=world.record, lights=world.lights, scenario=scen,
                    meta={"description": scen.description(), "duration_s": round((n - 1) * SIM_DT_S, 2),
                          "seeds": list(start.spec.seeds), "attempt": scen.attempt})

@@ -87,6 +87,8 @@ class World:
     """What the loop needs of a world (module docstring)."""
 
     scenario: Scenario  # the logged scene (road, routes, the expert's log)
+    record = None  # the loop's closedloop.pdm.StateRecord of the steps so far (set by run_closed_loop)
+    lights: list[dict[str, str]] = []  # the lights' states at each step so far (set by run_closed_loop)
 
     @property
     def ego_agent(self) -> Agent:

@@ -43,7 +43,7 @@ from ...fileio import atomic_json
 from ...frames import wrap_angle
 from .comfort import comfort_ok, extended_comfort_ok, history_comfort_ok
 from .reference import PDMClosedConfig, pdm_closed_proposals
-from .scene import PLAN_DT_S, PDMEgo, PDMScene, SceneFormatError, load_scenes, load_trajectories
+from .scene import PDM_DT_S, PLAN_DT_S, PDMEgo, PDMScene, SceneFormatError, load_scenes, load_trajectories
 from .scorer import PDMScorerConfig, SceneGeometry, SubScores, score_proposals
 from .tracker import StateIndex, interpolate_plan, track
 
@@ -153,6 +153,20 @@ def scene_reference(scene: PDMScene, geom: SceneGeometry, previous_human: np.nda
         hv = dict(hsub, ep=normalised_progress(raw, best, v, cfg.scorer.progress_threshold_m))
         human[v] = {k: float(hv[k][0]) for k in SUBSCORES}
     return {"ref_raw_progress": ref, "human": human}
+
+
+def pdm_closed_plan(scene: PDMScene, cfg: PDMEvalConfig = PDMEvalConfig(), version: str = "v1") -> np.ndarray:
+    """PDM-Closed as a planner: its proposals tracked and scored in `scene` (the scene's agent rows are what the
+    scorer checks them against), the best by the version's score, as (8, 3) poses at 0.5 .. 4 s (ego frame)."""
+    _check_version(version)
+    geom = SceneGeometry(scene)
+    proposals = pdm_closed_proposals(scene, cfg.pdm_closed)  # (P, 41, 3)
+    sub = _subscores(geom, track(proposals, scene.ego), scene, None, cfg.scorer)
+    raw = sub["progress"] * _multiplicative(sub, version)
+    scored = dict(sub, ep=normalised_progress(raw, float(raw.max()), version, cfg.scorer.progress_threshold_m))
+    best = int(np.argmax(combine(scored, version)))
+    step = round(PLAN_DT_S / PDM_DT_S)
+    return proposals[best, step::step][:8].copy()
 
 
 # --- one scene --------------------------------------------------------------------------------

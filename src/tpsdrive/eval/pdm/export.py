@@ -139,7 +139,11 @@ def _ego_rows(series: np.ndarray, steps: np.ndarray, pose: Pose) -> np.ndarray:
 # One scene (all keyframes share its world states, route and map)
 # --------------------------------------------------------------------------------------------
 @dataclass
-class _SceneContext:
+class SceneContext:
+    """What `scene_at` builds a scene's PDM scenes from: its keyframes (tokens, times, ego poses), its 10 Hz world
+    states, the map, the ego's route and the lights' state changes. `export_scenes` makes one per dataset scene;
+    the closed loop (closedloop/pdm.py) makes one from a rollout."""
+
     name: str
     sample_tokens: list[str]
     timestamps: np.ndarray  # (K,) µs
@@ -171,18 +175,18 @@ def missing_maps(reader: NuScenesReader) -> list[str]:
                               if not os.path.isfile(p)))
 
 
-def _scene_context(reader: NuScenesReader, scene, speed_limit_mps: float, radius_m: float) -> _SceneContext:
+def _scene_context(reader: NuScenesReader, scene, speed_limit_mps: float, radius_m: float) -> SceneContext:
     ws = scene_world_states(reader, scene)
     info = map_info(_map_path(reader, scene.location))
     series = ego_series(ws)
     route = route_lanes(info, series[:, :3])
-    return _SceneContext(scene.name, list(scene.sample_tokens), np.asarray(scene.timestamps), list(scene.ego_poses), ws,
+    return SceneContext(scene.name, list(scene.sample_tokens), np.asarray(scene.timestamps), list(scene.ego_poses), ws,
                          series, info, route_neighbourhood(info, [r.token for r in route]),
                          route_polyline(info, route, series[:, :3]), reader._light_states.get(scene.name, {}),
                          speed_limit_mps, radius_m)
 
 
-def _exportable(ctx: _SceneContext) -> list[tuple[int, int]]:
+def _exportable(ctx: SceneContext) -> list[tuple[int, int]]:
     """(keyframe index, world step) of the keyframes with a 4 s world-state future and 8 future keyframes."""
     out = []
     for k, t_us in enumerate(ctx.timestamps):
@@ -192,7 +196,7 @@ def _exportable(ctx: _SceneContext) -> list[tuple[int, int]]:
     return out
 
 
-def _agents(ctx: _SceneContext, step: int, pose: Pose) -> list[PDMAgent]:
+def _agents(ctx: SceneContext, step: int, pose: Pose) -> list[PDMAgent]:
     ws, h = ctx.ws, slice(step, step + PDM_STEPS + 1)
     present = ws.present[h, 1:]
     dist = np.hypot(ws.x[h, 1:] - ws.x[h, :1], ws.y[h, 1:] - ws.y[h, :1])
@@ -205,7 +209,7 @@ def _agents(ctx: _SceneContext, step: int, pose: Pose) -> list[PDMAgent]:
                      float(ws.size[a, 0]), float(ws.size[a, 1]), states[:, i].copy()) for i, a in enumerate(near)]
 
 
-def _ego(ctx: _SceneContext, step: int, pose: Pose) -> PDMEgo:
+def _ego(ctx: SceneContext, step: int, pose: Pose) -> PDMEgo:
     first = max(0, step - PAST_STEPS)
     rows = _ego_rows(ctx.series, np.arange(first, step + 1), pose)
     t_s = (np.arange(first, step) - step) * PDM_DT_S
@@ -228,7 +232,7 @@ def _clip_to_disc(centerline: np.ndarray, centre: np.ndarray, radius: float) -> 
     return centerline[i0: max(i1, i0 + 1) + 1]
 
 
-def _map_crop(ctx: _SceneContext, pose: Pose) -> tuple[list, list[PDMLane], list[np.ndarray], list[str]]:
+def _map_crop(ctx: SceneContext, pose: Pose) -> tuple[list, list[PDMLane], list[np.ndarray], list[str]]:
     """drivable_area, lanes, intersections in the frame at t, and the light tokens in the crop disc."""
     info = ctx.info
     disc = Point(pose.translation[:2]).buffer(ctx.radius_m, quad_segs=16)
@@ -262,7 +266,7 @@ def light_states_over_horizon(changes: dict, tokens: list[str], t_us: int) -> di
     return out
 
 
-def _route_crop(ctx: _SceneContext, pose: Pose) -> np.ndarray:
+def _route_crop(ctx: SceneContext, pose: Pose) -> np.ndarray:
     """(N, 3) the route centre line within ``radius_m`` of arc length of the ego's projection, frame at t."""
     route = ctx.route
     if len(route) < 2:
@@ -274,7 +278,7 @@ def _route_crop(ctx: _SceneContext, pose: Pose) -> np.ndarray:
     return np.column_stack([xy, heading])
 
 
-def _check_alignment(ctx: _SceneContext, k: int, step: int) -> None:
+def _check_alignment(ctx: SceneContext, k: int, step: int) -> None:
     pose = ctx.ego_poses[k]
     gap = float(np.hypot(*(ctx.series[step, :2] - pose.translation[:2])))
     if gap > 0.1:
@@ -282,7 +286,8 @@ def _check_alignment(ctx: _SceneContext, k: int, step: int) -> None:
                            f"(sidecar and tables disagree)")
 
 
-def _scene_at(ctx: _SceneContext, k: int, step: int) -> PDMScene:
+def scene_at(ctx: SceneContext, k: int, step: int) -> PDMScene:
+    """The PDM scene of keyframe k (its 10 Hz step `step`; `_exportable` says which exist)."""
     _check_alignment(ctx, k, step)
     pose = ctx.ego_poses[k]
     future = step + STEPS_PER_KEYFRAME * np.arange(1, NAVSIM_FUTURE_STEPS + 1)
@@ -316,7 +321,7 @@ def export_scenes(dataroot: str, split: str | None, version: str = VERSION, spee
     scenes = []
     for scene in reader._scenes:
         ctx = _scene_context(reader, scene, speed_limit_mps, radius_m)
-        scenes.extend(_scene_at(ctx, k, step) for k, step in _exportable(ctx))
+        scenes.extend(scene_at(ctx, k, step) for k, step in _exportable(ctx))
     return scenes
 
 
