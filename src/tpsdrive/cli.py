@@ -264,7 +264,7 @@ def _cmd_eval_closed_loop(args) -> int:
 
     if args.checkpoint is not None and args.planner != "tps_drive":
         raise ConfigError(f"--checkpoint is for --planner tps_drive, not {args.planner!r}")
-    doc = evaluate_planner(args.planner, scenario_set(args.scenarios, args.n_standard), args.out, mode=args.mode,
+    doc = evaluate_planner(args.planner, scenario_set(args.scenarios, args.n_standard, args.duration), args.out, mode=args.mode,
                            workers=args.workers, dataroot=args.dataroot, pictures=not args.no_pictures,
                            checkpoint=args.checkpoint, pdm=not args.no_pdm)
     a = doc["aggregate"]
@@ -522,6 +522,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="expert | stop | route | cv | cv_yaw | ego_mlp | pdm_closed | tps_drive (closedloop/evaluate.py)")
     cl.add_argument("--scenarios", default="standard", help="standard | named | all")
     cl.add_argument("--n-standard", type=_positive_int, default=12, help="scenes in the standard set")
+    cl.add_argument("--duration", type=float, default=None, help="seconds of each standard scene (5-60; default 20)")
     cl.add_argument("--mode", default="reactive", help="reactive | log_replay")
     cl.add_argument("--out", required=True)
     cl.add_argument("--workers", type=_positive_int, default=1, help="processes, one scene each")

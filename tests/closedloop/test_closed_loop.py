@@ -184,7 +184,7 @@ def test_progress_counts_only_on_the_road_and_a_red_crossing_is_an_infraction():
 def test_eval_closed_loop_writes_the_json_the_table_and_a_picture(tmp_path, capsys):
     out = tmp_path / "cl"
     assert main(["eval", "closed-loop", "--planner", "cv_yaw", "--scenarios", "standard", "--n-standard", "1",
-                 "--mode", "log_replay", "--out", str(out)]) == 0
+                 "--duration", "8", "--mode", "log_replay", "--out", str(out)]) == 0
     doc = json.loads((out / "results.json").read_text())
     assert doc["planner_key"] == "cv_yaw" and doc["mode"] == "log_replay" and len(doc["rollouts"]) == 1
     row = doc["rollouts"][0]
@@ -276,7 +276,7 @@ def test_a_tiny_tps_drive_run_drives_through_the_command(tmp_path, monkeypatch):
     monkeypatch.setattr(evaluate, "make_planner", lambda name, dataroot=None, checkpoint=None: planner)
     out = tmp_path / "cl"
     assert main(["eval", "closed-loop", "--planner", "tps_drive", "--checkpoint", str(run / "stage2"), "--n-standard",
-                 "1", "--mode", "log_replay", "--out", str(out), "--no-pictures", "--no-pdm"]) == 0
+                 "1", "--duration", "6", "--mode", "log_replay", "--out", str(out), "--no-pictures", "--no-pdm"]) == 0
     assert json.loads((out / "results.json").read_text())["rollouts"][0]["planner"] in ("TPS-Drive", "TPS-Drive*")
 
 

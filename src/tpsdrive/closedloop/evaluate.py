@@ -44,12 +44,13 @@ PLANNERS = ("expert", "stop", "route", "cv", "cv_yaw", "ego_mlp", "tps_drive", "
 SCENARIO_SETS = ("standard", "named", "all")
 
 
-def scenario_set(name: str, n_standard: int = 12) -> list[ScenarioSpec]:
+def scenario_set(name: str, n_standard: int = 12, duration_s: float | None = None) -> list[ScenarioSpec]:
+    """The scenes of a set; duration_s shortens (or lengthens) the standard scenes (the named ones keep 20 s)."""
     if name not in SCENARIO_SETS:
         raise ValueError(f"closed loop: --scenarios {name!r}, expected one of {SCENARIO_SETS}")
     out = []
     if name in ("standard", "all"):
-        out += standard_scenarios(n_standard)
+        out += standard_scenarios(n_standard, duration_s=duration_s)
     if name in ("named", "all"):
         out += named_scenarios()
     return out
@@ -108,6 +109,11 @@ def _run_one(args) -> tuple[dict, Rollout]:
     return row, rollout
 
 
+def _mean_of(rows: list[dict], key: str) -> float:
+    values = [r[key] for r in rows if np.isfinite(r.get(key, np.nan))]
+    return float(np.mean(values)) if values else float("nan")
+
+
 def aggregate(rows: list[dict]) -> dict:
     km = sum(r["progress_m"] for r in rows) / 1000.0
     at_fault = {k: int(sum(r["collisions"][k] for r in rows)) for k in ("pedestrian", "vehicle", "static")}
@@ -118,8 +124,7 @@ def aggregate(rows: list[dict]) -> dict:
             "off_road_s": float(sum(r["off_road_s"] for r in rows)),
             "wrong_way_s": float(sum(r["wrong_way_s"] for r in rows)),
             "timeouts": int(sum(r["timeout"] for r in rows)), "km": km,
-            "pdms_along": float(np.nanmean([r.get("pdms_along", np.nan) for r in rows])) if rows else float("nan"),
-            "epdms_along": float(np.nanmean([r.get("epdms_along", np.nan) for r in rows])) if rows else float("nan"),
+            "pdms_along": _mean_of(rows, "pdms_along"), "epdms_along": _mean_of(rows, "epdms_along"),
             "simulated_s": float(sum(r["duration_s"] for r in rows)),
             "wall_s": float(sum(r["wall_seconds"] for r in rows))}
 
