@@ -24,6 +24,7 @@ NOT_KEYS = {
     ("training/stage2_sft.py", "bev"),  # idem
     ("training/stage3_grpo.py", "bev"),  # idem
     ("vlm/inference.py", "bev"),  # idem
+    ("closedloop/sensing.py", "bev"),  # idem
     ("data/scene/template.py", "command"),  # the scene template's field s_t.command
     ("data/sft_dataset.py", "command"),  # SFTSamples' array names and its build rows (a file format of its own)
     ("data/sft_dataset.py", "trajectory"),  # idem

@@ -39,6 +39,7 @@ from ..eval.pdm.tracker import StateIndex, TrackerConfig, simulate_plans
 from ..frames import Pose, wrap_angle
 from ..types import CameraImage, EgoKinematics, Sample
 from .metrics import Referee, RolloutMetrics
+from .record import StateRecord
 from .scenarios import Start
 from .world import STEPS_PER_PLAN_POSE, EgoState, LogReplayWorld, ReactiveWorld, World
 
@@ -186,8 +187,6 @@ def run_closed_loop(start: Start, planner: ClosedLoopPlanner, mode: str = "react
     referee = Referee(scen.road, route, float(logged_s[-1] - logged_s[0]))
     ego = EgoState(float(h.x[0, 0]), float(h.y[0, 0]), float(h.yaw[0, 0]), float(h.speed[0, 0]),
                    float(np.nan_to_num(h.accel[0, 0])), float(np.nan_to_num(h.yaw_rate[0, 0])))
-    from .pdm import StateRecord
-
     planner.reset(scen.name)
     world.record, world.lights = StateRecord(), []
     light_tokens = [lt.token for lt in scen.road.lights]
