@@ -29,6 +29,7 @@ either is refused with that reason.
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -68,14 +69,15 @@ class Observation:
     world: World | None = None  # privileged planners only
 
 
-class ClosedLoopPlanner:
+class ClosedLoopPlanner(abc.ABC):
     """A planner the loop calls: `plan(obs)` -> (8, 3) float poses (x, y, heading), ego frame at obs.t, 0.5 s apart."""
 
     name = "planner"
     requires_world = False
 
+    @abc.abstractmethod
     def plan(self, obs: Observation) -> np.ndarray:
-        raise NotImplementedError
+        """The plan at obs.t."""
 
     def reset(self, scene: str) -> None:
         """Called before each rollout (planners with memory start afresh)."""

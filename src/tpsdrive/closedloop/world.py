@@ -26,6 +26,7 @@ the route, 40 steps run without new arrivals) or the logged ego's next 4 s (log 
 
 from __future__ import annotations
 
+import abc
 import copy
 from dataclasses import dataclass
 
@@ -83,7 +84,7 @@ def plan_from_global(ego: EgoState, poses: np.ndarray) -> np.ndarray:
     return np.concatenate([xy, wrap_angle(poses[:, 2:3] - ego.yaw)], axis=1)
 
 
-class World:
+class World(abc.ABC):
     """What the loop needs of a world (module docstring)."""
 
     scenario: Scenario  # the logged scene (road, routes, the expert's log)
@@ -94,17 +95,25 @@ class World:
     def ego_agent(self) -> Agent:
         return self.scenario.agents[0]
 
+    @abc.abstractmethod
     def set_ego(self, state: EgoState) -> None:
-        raise NotImplementedError
+        """The ego's state now (the world reacts to it from the next step)."""
 
+    @abc.abstractmethod
     def step(self) -> None:
-        raise NotImplementedError
+        """Advance everyone but the ego 0.1 s."""
 
+    @abc.abstractmethod
     def boxes(self) -> AgentBoxes:
-        raise NotImplementedError
+        """Every other object present now."""
 
+    @abc.abstractmethod
+    def light_state(self, token: str) -> str:
+        """A light's state now."""
+
+    @abc.abstractmethod
     def expert_plan(self, ego: EgoState) -> np.ndarray:
-        raise NotImplementedError
+        """(8, 3) the expert's next 4 s from `ego`, in its frame."""
 
     def route_s(self, ego: EgoState) -> float:
         """Arc length of the ego's rear axle projected on its route (m)."""
