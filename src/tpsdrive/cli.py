@@ -520,7 +520,9 @@ def build_parser() -> argparse.ArgumentParser:
                                               "or log replay): driving score, route completion, infractions")
     cl.add_argument("--planner", required=True,
                     help="expert | stop | route | cv | cv_yaw | ego_mlp | pdm_closed | tps_drive (closedloop/evaluate.py)")
-    cl.add_argument("--scenarios", default="standard", help="standard | named | all")
+    cl.add_argument("--scenarios", default="standard",
+                    help="standard | named | all | CASE[,CASE...] (named cases: red_light, yellow_light, "
+                         "stopped_vehicle, jaywalker, unprotected_left, cut_in)")
     cl.add_argument("--n-standard", type=_positive_int, default=12, help="scenes in the standard set")
     cl.add_argument("--duration", type=float, default=None, help="seconds of each standard scene (5-60; default 20)")
     cl.add_argument("--mode", default="reactive", help="reactive | log_replay")

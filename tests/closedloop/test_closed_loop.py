@@ -13,7 +13,7 @@ from tpsdrive.cli import main
 from tpsdrive.closedloop.loop import AgentPlanner, run_closed_loop
 from tpsdrive.closedloop.metrics import PENALTIES, Referee, driving_score
 from tpsdrive.closedloop.planners import ExpertPlanner, RoutePlanner, StopPlanner
-from tpsdrive.closedloop.scenarios import ScenarioSpec, standard_scenarios
+from tpsdrive.closedloop.scenarios import ScenarioSpec, initial_state, standard_scenarios
 from tpsdrive.closedloop.world import AgentBoxes, EgoState
 from tpsdrive.constants import EGO_ORIGIN_TO_BOX_CENTRE_M
 from tpsdrive.eval.baselines import ConstantVelocityAgent
@@ -21,6 +21,17 @@ from tpsdrive.eval.baselines import ConstantVelocityAgent
 # named cases at scene indices known to suit them (closedloop/scenarios.py `named_scenarios` finds these)
 RED = ScenarioSpec("cl-red_light", (2000, 0), "left", case="red_light")
 STOPPED = ScenarioSpec("cl-stopped_vehicle", (2000, 10), "straight", case="stopped_vehicle")
+UNPROTECTED = ScenarioSpec("cl-unprotected_left", (2000, 24), "left", case="unprotected_left")
+CUT_IN = ScenarioSpec("cl-cut_in", (2000, 25), "straight", case="cut_in")
+
+
+def added_by_the_case(start) -> list[int]:
+    """Ids of the agents the case put into the scene (appended after the generator's own, before any spawn)."""
+    spec = start.spec
+    plain = initial_state(spec.name, np.random.default_rng([*spec.seeds, start.scenario.attempt]), spec.layout,
+                          spec.scenario, spec.turn)
+    fresh = ScenarioSpec(spec.name, spec.seeds, spec.turn, spec.layout, spec.scenario, spec.case)
+    return list(range(len(plain.sim.agents), len(fresh.build().sim.agents)))
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +65,7 @@ def test_the_expert_drives_the_reactive_world_without_infraction(standard):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("case", [RED, STOPPED])
+@pytest.mark.parametrize("case", [RED, STOPPED, UNPROTECTED, CUT_IN])
 def test_the_expert_handles_the_named_cases_in_the_reactive_world(case):
     m = run_closed_loop(case.build(), ExpertPlanner(), "reactive").metrics
     assert sum(m.collisions.values()) == 0 and m.red_lights == 0 and m.off_road_s == 0
@@ -90,6 +101,49 @@ def test_a_planner_that_ignores_a_stopped_car_ahead_collides_with_it():
     assert blind.driving_score <= blind.route_completion * PENALTIES["collision_vehicle"] + 1e-9
     expert = run_closed_loop(STOPPED.build(), ExpertPlanner(), "log_replay").metrics
     assert sum(expert.collisions.values()) == 0
+
+
+def test_a_car_cuts_in_a_blind_planner_hits_it_and_the_expert_gives_way():
+    start = CUT_IN.build()
+    (car,) = added_by_the_case(start)
+    ego_route, cut_in = start.sim.agents[0].route, start.sim.agents[car]
+    # it starts a lane beside the ego's route and ends on it, 24 m on (4 m run-in, 20 m merge)
+    for s, want in ((0.0, start.scenario.road.lane_width), (24.0, 0.0), (40.0, 0.0)):
+        xy = np.array(cut_in.route.pose(s)[:2])
+        assert abs(np.linalg.norm(ego_route.xy - xy, axis=1).min() - want) < 0.3, (s, want)
+    for mode in ("log_replay", "reactive"):
+        blind = run_closed_loop(CUT_IN.build(), RoutePlanner(8.0), mode).metrics
+        hits = [e for e in blind.events if e["type"] == "collision_vehicle" and e["agent"] == car]
+        assert hits and hits[0]["at_fault"], mode
+    expert = run_closed_loop(CUT_IN.build(), ExpertPlanner(), "log_replay")
+    assert sum(expert.metrics.collisions.values()) == 0 and expert.metrics.route_completion > 0.98
+    v = expert.ego[:40, 3]
+    assert v.max() - v[v.argmax():].min() > 1.0  # it brakes for the car as it merges
+
+
+def test_the_unprotected_left_turn_waits_for_oncoming_traffic_and_a_blind_turn_is_hit():
+    start = UNPROTECTED.build()
+    added = set(added_by_the_case(start))
+    h, ego = start.scenario.history, start.scenario.agents[0]
+    line = ego.route.stops[0]
+    k_cross = int(np.flatnonzero(h.front_s[:, 0] >= line.s)[0])
+    green = h.light_states[line.light] == "green"
+    assert (green[:k_cross] & (h.speed[:k_cross, 0] < 1.0)).any()  # the expert stood at its line on green
+    passed = [a for a in added if (h.front_s[:k_cross, a] >= start.scenario.agents[a].route.stops[0].s).any()]
+    assert passed  # ... while an oncoming car went through first
+    blind = run_closed_loop(UNPROTECTED.build(), RoutePlanner(8.0), "log_replay").metrics
+    hits = [e for e in blind.events if e["type"] == "collision_vehicle" and e["agent"] in added]
+    assert hits and hits[0]["at_fault"]
+    expert = run_closed_loop(UNPROTECTED.build(), ExpertPlanner(), "log_replay").metrics
+    assert sum(expert.collisions.values()) == 0 and expert.red_lights == 0
+
+
+def test_named_cases_are_chosen_by_name_and_a_wrong_name_is_refused():
+    from tpsdrive.closedloop.evaluate import scenario_set
+
+    assert scenario_set("cut_in") == [CUT_IN]
+    with pytest.raises(ValueError, match="'cut_inn'.*named cases"):
+        scenario_set("cut_inn")
 
 
 def test_the_same_scene_and_planner_give_the_same_rollout(standard):

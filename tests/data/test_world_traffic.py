@@ -87,3 +87,23 @@ def test_route_crosswalk_intervals_and_pose_interpolation():
     i = route.index(route.length / 2)
     assert np.hypot(x - route.xy[i, 0], y - route.xy[i, 1]) < 0.2
     assert route.stops[0].turn == "left"
+
+
+def test_a_route_through_points_has_the_curve_s_curvature_and_keeps_its_stops():
+    """Route.from_points (the closed loop's lane changes): a quarter circle of radius 20 m sampled every 0.5 m
+    reads curvature 1/20 away from its ends (smoothed finite differences), a straight line 0, and the stops
+    given in its arc length are kept."""
+    from tpsdrive.data.world.traffic import Stop
+
+    a = np.linspace(0.0, np.pi / 2, 64)
+    arc = np.stack([20.0 * np.sin(a), 20.0 - 20.0 * np.cos(a)], axis=1)
+    line = np.stack([np.linspace(0.0, 30.0, 61), np.zeros(61)], axis=1)
+    stop = Stop(12.0, "conn", 14.0, 20.0, "light", "straight")
+    curve = Route.from_points(arc, [stop], ["lane"])
+    assert 0.0 <= 20.0 * np.pi / 2 - curve.length < 0.25  # resampled every 0.25 m: the last part step is cut
+    inner = (curve.s > 3.0) & (curve.s < curve.length - 3.0)
+    np.testing.assert_allclose(curve.curvature[inner], 1 / 20.0, rtol=0.03)
+    np.testing.assert_allclose(curve.yaw[[0, -1]], [0.0, np.pi / 2], atol=0.02)
+    assert curve.stops == [stop] and curve.lanes == ["lane"] and curve.crosswalks == {}
+    straight = Route.from_points(line)
+    assert np.abs(straight.curvature).max() < 1e-9 and abs(straight.pose(10.0)[0] - 10.0) < 1e-9

@@ -36,7 +36,7 @@ from ..fileio import atomic_text
 from .loop import MODES, AgentPlanner, ClosedLoopPlanner, Rollout, run_closed_loop
 from .metrics import PENALTIES
 from .planners import ExpertPlanner, RoutePlanner, StopPlanner
-from .scenarios import ScenarioSpec, named_scenarios, standard_scenarios
+from .scenarios import CASES, ScenarioSpec, named_scenarios, standard_scenarios
 
 __all__ = ["PLANNERS", "SCENARIO_SETS", "evaluate_planner", "make_planner", "scenario_set"]
 
@@ -45,9 +45,14 @@ SCENARIO_SETS = ("standard", "named", "all")
 
 
 def scenario_set(name: str, n_standard: int = 12, duration_s: float | None = None) -> list[ScenarioSpec]:
-    """The scenes of a set; duration_s shortens (or lengthens) the standard scenes (the named ones keep 20 s)."""
+    """The scenes of a set, or of named cases given as 'case[,case...]' (scenarios.py CASES); duration_s shortens
+    (or lengthens) the standard scenes (the named ones keep 20 s)."""
     if name not in SCENARIO_SETS:
-        raise ValueError(f"closed loop: --scenarios {name!r}, expected one of {SCENARIO_SETS}")
+        cases = [c.strip() for c in name.split(",") if c.strip()]
+        if not cases or not set(cases) <= set(CASES):
+            raise ValueError(f"closed loop: --scenarios {name!r}, expected one of {SCENARIO_SETS} or named cases "
+                             f"'case[,case...]' of {list(CASES)}")
+        return named_scenarios(cases=cases)
     out = []
     if name in ("standard", "all"):
         out += standard_scenarios(n_standard, duration_s=duration_s)

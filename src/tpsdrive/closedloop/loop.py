@@ -22,9 +22,10 @@ point the ego would reach in 3 s at its current speed (the dataset's rule, data/
 (`requires_world = True`: the expert) also get the world.
 
 Planners of the open-loop evaluation plug in through `AgentPlanner`: an `eval.agent.Agent` gets a
-`Sample` built from the observation (kinematics, command, ego pose). The cameras are not rendered
-in the loop and the BEV is not yet rendered from the simulator's state, so an agent that reads
-either is refused with that reason.
+`Sample` built from the observation (kinematics, command, ego pose), without a BEV or images, so an
+agent that reads either is refused with that reason. TPS-Drive reads the BEV and goes through
+closedloop/sensing.py `TPSDrivePlanner`, which renders it from the simulator's state; the cameras are
+not rendered in the loop.
 """
 
 from __future__ import annotations
@@ -88,8 +89,8 @@ class AgentPlanner(ClosedLoopPlanner):
 
     def __init__(self, agent) -> None:
         if getattr(agent, "reads_bev", False):
-            raise ValueError(f"closed loop: agent {agent.name!r} reads the BEV, which the loop does not yet render "
-                             "from the simulator's state; planners on kinematics and the command only for now")
+            raise ValueError(f"closed loop: agent {agent.name!r} reads the BEV, which AgentPlanner does not give; "
+                             "a BEV planner needs a sensing wrapper (closedloop/sensing.py TPSDrivePlanner)")
         if getattr(agent, "requires_targets", False):
             raise ValueError(f"closed loop: agent {agent.name!r} reads the logged targets; use the 'expert' planner")
         self.agent = agent

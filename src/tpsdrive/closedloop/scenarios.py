@@ -26,9 +26,17 @@ then simulated from the changed state and must pass the generator's rule checks 
 - `stopped_vehicle`: a car stands still in the ego's lane 45 m ahead (before any stop line).
 - `jaywalker`: a pedestrian steps out from behind a car parked at the kerb 40 m ahead and walks
   across the ego's lane away from any crosswalk (no gap acceptance: it does not wait for the ego).
-
-Not built yet: an unprotected left turn across timed oncoming traffic and a cut-in (the world's
-drivers follow their lanes and never change lanes, so a cut-in needs a merging route).
+- `unprotected_left`: the ego turns left on a green that starts 1 s before it arrives, while three
+  cars per oncoming lane go straight through the junction at 11 m/s, timed to reach their stop line
+  0.5 s before and 2 / 4.5 s after the ego reaches its own (no protected arrow: the ego must wait for them;
+  the world's drivers give way to straight traffic due within 5 s; the oncoming lanes carry only these
+  cars at the start, and nobody crosses the routes on foot).
+  The expert's log must show it
+  (`CASE_CHECKS`): it turns within the scene, after an oncoming car has gone through.
+- `cut_in`: a car in the lane beside the ego, 6 m ahead of its front bumper and 1 m/s faster,
+  changes into the ego's lane over 20 m and keeps that speed, below the ego's desired speed (the
+  world's drivers never change lanes, so its route is a smooth blend from its lane's centre line into
+  the ego's route, which it then follows through the ego's stop lines and lights).
 """
 
 from __future__ import annotations
@@ -42,7 +50,7 @@ from ..data.world.layout import LayoutConfig
 from ..constants import SIM_HZ
 from ..data.world.agents import CLASS_SPECS
 from ..data.world.scenario import Scenario, ScenarioConfig, _attribute, build_scenario, initial_state
-from ..data.world.traffic import Agent, Route, TrafficSimulator
+from ..data.world.traffic import Agent, Route, Stop, TrafficSimulator, connector_conflicts
 from ..data.world.validate import validate
 
 __all__ = ["CASES", "STANDARD_SEED", "ScenarioSpec", "Start", "named_scenarios", "standard_scenarios"]
@@ -102,11 +110,15 @@ def _logged(spec: ScenarioSpec) -> Scenario:
         history = start.sim.run(int(round(spec.scenario.duration_s * SIM_HZ)), rng, _attribute)
         logged = Scenario(spec.name, start.road, start.sim.agents, history, start.lighting, start.weather,
                           start.ego_turn, logged.attempt, tuple(spec.seeds))
-        problems = validate(logged)
+        problems = validate(logged) + [p for p in [CASE_CHECKS.get(spec.case, _no_check)(logged)] if p]
         if problems:
             raise ValueError(f"closed-loop case {spec.case!r} on seeds {spec.seeds}: the expert's log breaks a "
                              f"rule: {problems[0]}")
     return logged
+
+
+def _no_check(logged: Scenario) -> str | None:
+    return None
 
 
 def standard_scenarios(n: int = 12, seed: int = STANDARD_SEED, duration_s: float | None = None) -> list[ScenarioSpec]:
@@ -197,22 +209,143 @@ def _case_jaywalker(start) -> None:
          v_des=float(np.mean(spec.desired_speed)))
 
 
+def _lane_walk(road, token: str) -> list[str]:
+    """A lane and its first successors to the road's end (deterministic: no rng is drawn)."""
+    tokens = [token]
+    while road.lanes[tokens[-1]].successors:
+        tokens.append(road.lanes[tokens[-1]].successors[0])
+    return tokens
+
+
+def _case_unprotected_left(start) -> None:
+    ego, stop = _ego_and_stop(start)
+    road, sim = start.road, start.sim
+    if stop is None or stop.turn != "left":
+        raise ValueError("unprotected_left needs a signalised left turn")
+    sig, group = road.signal, _light_group(start, stop)
+    t_arrive = _arrival_s(ego, stop)
+    sig.offset_s = float((_group_start(sig, group) - (t_arrive - 1.0)) % sig.cycle_s)  # green from 1 s before
+    conflicting = sim.conflicts.get(stop.connector, set())
+    own_arm = road.lanes[ego.route.lanes[0]].arm
+    routes, oncoming = [], set()
+    for lane in road.entry_lanes():
+        light = road.light_of_arm(lane.arm)
+        if lane.arm == own_arm or light is None or light.group != group:
+            continue
+        for conn in lane.successors:
+            if road.lanes[conn].turn == "straight" and conn in conflicting:
+                routes.append(Route.from_lanes(road, [lane.token, *_lane_walk(road, conn)]))
+                oncoming.add(lane.token)
+    if not routes:
+        raise ValueError("unprotected_left needs oncoming straight traffic on the ego's green")
+    speed, length = 11.0, 4.5
+    cars = []
+    for route in routes:
+        for offset_s in (-0.5, 2.0, 4.5):  # front bumper at the stop line then
+            s = route.stops[0].s - speed * (t_arrive + offset_s) - length / 2
+            if s > length:
+                cars.append((route, s))
+    if not cars:
+        raise ValueError("unprotected_left: the oncoming arms are too short for the timing")
+    for ag in sim.agents[1:]:  # the oncoming lanes' own traffic makes way for the timed cars
+        if ag.kind == "vehicle" and ag.route is not None and ag.route.lanes[:1] and ag.route.lanes[0] in oncoming:
+            ag.active = False
+    # pedestrians who would cross these routes: the world's drivers also stop for one waiting at the kerb,
+    # which can hold the oncoming cars at a green and the ego behind them; the case is about the gap alone
+    crosswalks = {cw for route in [ego.route] + routes for cw in route.crosswalks}
+    for ag in sim.agents:
+        if ag.kind == "pedestrian" and crosswalks & set(ag.crossing):
+            ag.active = False
+    for route, s in cars:
+        _add(start, cls="car", size=(length, 1.9, 1.5), kind="vehicle", route=route, s=float(s), v=speed, v_des=speed)
+
+
+def _crossing_step(history, agent: int, s: float) -> int | None:
+    """The first step at which the agent's front bumper is past route arc length s (None: never)."""
+    past = np.flatnonzero(np.nan_to_num(history.front_s[:, agent], nan=-np.inf) >= s)
+    return int(past[0]) if len(past) else None
+
+
+def _check_unprotected_left(logged: Scenario) -> str | None:
+    """The case is what it says only if the expert turns within the log and gives way first: some oncoming
+    vehicle goes straight through a connector that crosses the ego's turn before the ego passes its line (the
+    world's pedestrians can hold a green approach; such a scene is skipped)."""
+    ego_stop = logged.agents[0].route.stops[0]
+    k_ego = _crossing_step(logged.history, 0, ego_stop.s)
+    if k_ego is None:
+        return "the ego never reaches its left turn"
+    conflicting = connector_conflicts(logged.road).get(ego_stop.connector, set())
+    for ag in logged.agents[1:]:
+        for st in (ag.route.stops if ag.kind == "vehicle" and ag.route is not None else []):
+            k = _crossing_step(logged.history, ag.id, st.s)
+            if st.turn == "straight" and st.connector in conflicting and k is not None and k < k_ego:
+                return None
+    return "the ego turns before any oncoming vehicle has passed"
+
+
+def _case_cut_in(start) -> None:
+    ego, stop = _ego_and_stop(start)
+    road = start.road
+    own = road.lanes[ego.route.lanes[0]]
+    beside = [lane for lane in road.entry_lanes() if lane.arm == own.arm and abs(lane.index - own.index) == 1]
+    if not beside:
+        raise ValueError("cut_in needs a second lane in the ego's direction")
+    length, run_in, merge = 4.5, 4.0, 20.0
+    s0 = ego.s + ego.front_offset + 6.0 + length / 2  # on the ego's route, the cut-in car's centre at t = 0
+    s_join = s0 + run_in + merge
+    if stop is not None and stop.s < s_join + 15.0 or s_join + 30.0 > ego.route.length:
+        raise ValueError("cut_in: no room before the ego's stop line")
+    lane_xy = beside[0].path.polyline(0.25)[:, :2]
+    u = np.arange(0.0, run_in + merge, 0.25)
+    own_xy = np.array([ego.route.pose(s0 + x)[:2] for x in u])
+    nearest = np.linalg.norm(own_xy[:, None, :] - lane_xy[None, :, :], axis=2).argmin(axis=1)
+    w = np.clip((u - run_in) / merge, 0.0, 1.0)
+    w = w * w * (3.0 - 2.0 * w)  # smoothstep: the lateral offset's rate is zero at both ends
+    blend = (1.0 - w)[:, None] * lane_xy[nearest] + w[:, None] * own_xy
+    after = ego.route.index(s_join)
+    xy = np.concatenate([blend, ego.route.xy[after:]])
+    l_join = float(np.linalg.norm(np.diff(xy[:len(blend) + 1], axis=0), axis=1).sum())
+
+    def arc(s_ego: float) -> float:  # ego-route arc length (past the join) -> this route's
+        return l_join + s_ego - float(ego.route.s[after])
+
+    stops = [Stop(arc(st.s), st.connector, arc(st.conn_s0), arc(st.conn_s1), st.light, st.turn)
+             for st in ego.route.stops]
+    route = Route.from_points(xy, stops, list(ego.route.lanes))
+    route.attach_crosswalks(road)
+    _clear(start, np.array(route.pose(0.0)[:2]), 15.0)
+    _clear(start, np.array(route.pose(run_in + merge)[:2]), 20.0)
+    # at a constant speed (v_des = v: the IDM would brake hard toward a v_des far below v, before the merge)
+    _add(start, cls="car", size=(length, 1.9, 1.5), kind="vehicle", route=route, s=0.0, v=ego.v + 1.0, v_des=ego.v + 1.0)
+
+
 CASES = {"red_light": _case_red_light, "yellow_light": _case_yellow_light, "stopped_vehicle": _case_stopped_vehicle,
-         "jaywalker": _case_jaywalker}
-_NEEDS_LIGHT = {"red_light", "yellow_light"}
+         "jaywalker": _case_jaywalker, "unprotected_left": _case_unprotected_left, "cut_in": _case_cut_in}
+_NEEDS_LIGHT = {"red_light", "yellow_light", "unprotected_left"}
+_NEEDS_TURN = {"unprotected_left": "left"}
+CASE_CHECKS = {"unprotected_left": _check_unprotected_left}  # what the expert's log must show besides the rules
 
 
-def named_scenarios(seed: int = NAMED_SEED, tries: int = 40) -> list[ScenarioSpec]:
-    """One scene per case: the first scene index (seed, i) whose layout suits it (a signalised junction for the
-    light cases) and whose changed log passes the rules."""
+def named_scenarios(seed: int = NAMED_SEED, tries: int = 40, cases: list[str] | None = None) -> list[ScenarioSpec]:
+    """One scene per case (all of CASES, or `cases`): the first scene index (seed, i) whose layout suits it (a
+    signalised junction for the light cases, a left turn, two lanes) and whose changed log passes the rules and
+    the case's check. Each case searches from its own start (5 x its place in CASES), so asking for a subset
+    finds the same scenes."""
+    unknown = sorted(set(cases or []) - set(CASES))
+    if unknown:
+        raise ValueError(f"named_scenarios: unknown case(s) {unknown}, expected some of {list(CASES)}")
     specs = []
     for j, case in enumerate(CASES):
+        if cases is not None and case not in cases:
+            continue
         for i in range(5 * j, 5 * j + tries):  # each case starts its search elsewhere: different layouts
             turn = TURNS[i % 3]
             spec = ScenarioSpec(f"cl-{case}", (seed, i), turn, case=case)
             base = initial_state(spec.name, np.random.default_rng([seed, i, 0]), spec.layout, spec.scenario, turn)
             ego = base.sim.agents[0]
             if case in _NEEDS_LIGHT and (base.road.signal is None or not ego.route.stops):
+                continue
+            if _NEEDS_TURN.get(case, turn) != turn or (case == "cut_in" and base.road.n_lanes < 2):
                 continue
             try:
                 spec.build()

@@ -99,6 +99,27 @@ class Route:
         route.stops, route.lanes, route.crosswalks = [], [], {}
         return route
 
+    @staticmethod
+    def from_points(xy: np.ndarray, stops: list[Stop] | None = None, lanes: list[str] | None = None) -> "Route":
+        """A vehicle route through a dense, smooth (N, 2) point sequence (e.g. a lane change; at most ~1 m apart),
+        resampled every ROUTE_STEP_M by arc length; yaw and curvature by finite differences (the curvature
+        smoothed over ~2 m, so the curve-speed limit sees the manoeuvre, not the sampling). `stops` are in this
+        route's arc length."""
+        seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        keep = np.concatenate([[True], seg > 1e-6])
+        xy, s_knots = xy[keep], np.concatenate([[0.0], np.cumsum(seg[seg > 1e-6])])
+        route = Route.__new__(Route)
+        route.s = np.arange(0.0, s_knots[-1] + 1e-9, ROUTE_STEP_M)
+        route.xy = np.stack([np.interp(route.s, s_knots, xy[:, 0]), np.interp(route.s, s_knots, xy[:, 1])], axis=1)
+        d = np.gradient(route.xy, axis=0)
+        route.yaw = np.arctan2(d[:, 1], d[:, 0])
+        kappa = np.gradient(np.unwrap(route.yaw), ROUTE_STEP_M)
+        window = np.ones(9) / 9.0
+        route.curvature = np.convolve(np.pad(kappa, 4, mode="edge"), window, mode="valid")
+        route.length = float(route.s[-1])
+        route.stops, route.lanes, route.crosswalks = list(stops or []), list(lanes or []), {}
+        return route
+
     def attach_crosswalks(self, road: RoadMap) -> None:
         """Record the arc-length interval of every crosswalk this route passes through."""
         line = LineString(self.xy)
