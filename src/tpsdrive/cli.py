@@ -265,7 +265,7 @@ def _cmd_eval_closed_loop(args) -> int:
     if args.checkpoint is not None and args.planner != "tps_drive":
         raise ConfigError(f"--checkpoint is for --planner tps_drive, not {args.planner!r}")
     doc = evaluate_planner(args.planner, scenario_set(args.scenarios, args.n_standard, args.duration), args.out, mode=args.mode,
-                           workers=args.workers, dataroot=args.dataroot, pictures=not args.no_pictures,
+                           workers=args.workers, dataroot=args.dataroot, pictures=not args.no_pictures, gifs=args.gif,
                            checkpoint=args.checkpoint, pdm=not args.no_pdm)
     a = doc["aggregate"]
     print(Path(args.out, "table.md").read_text())
@@ -531,6 +531,7 @@ def build_parser() -> argparse.ArgumentParser:
     cl.add_argument("--dataroot", default=None, help="ego_mlp: the dataset whose training split it is fitted on")
     cl.add_argument("--checkpoint", default=None, help="tps_drive: the Stage-2/3 run dir")
     cl.add_argument("--no-pictures", action="store_true")
+    cl.add_argument("--gif", action="store_true", help="also an animated GIF per scene (a frame every 0.5 s)")
     cl.add_argument("--no-pdm", action="store_true", help="skip the PDMS / EPDMS of every plan along the rollout")
     cl.set_defaults(func=_cmd_eval_closed_loop)
 

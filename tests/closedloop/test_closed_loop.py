@@ -238,7 +238,7 @@ def test_progress_counts_only_on_the_road_and_a_red_crossing_is_an_infraction():
 def test_eval_closed_loop_writes_the_json_the_table_and_a_picture(tmp_path, capsys):
     out = tmp_path / "cl"
     assert main(["eval", "closed-loop", "--planner", "cv_yaw", "--scenarios", "standard", "--n-standard", "1",
-                 "--duration", "8", "--mode", "log_replay", "--out", str(out)]) == 0
+                 "--duration", "8", "--mode", "log_replay", "--out", str(out), "--gif"]) == 0
     doc = json.loads((out / "results.json").read_text())
     assert doc["planner_key"] == "cv_yaw" and doc["mode"] == "log_replay" and len(doc["rollouts"]) == 1
     row = doc["rollouts"][0]
@@ -248,6 +248,10 @@ def test_eval_closed_loop_writes_the_json_the_table_and_a_picture(tmp_path, caps
     assert doc["aggregate"]["driving_score"] == pytest.approx(row["driving_score"])
     assert "| cl-1000-000 |" in (out / "table.md").read_text()
     assert (out / f"{row['scene']}.png").stat().st_size > 10_000
+    from PIL import Image
+
+    with Image.open(out / f"{row['scene']}.gif") as gif:  # a frame every 0.5 s of the 8-s scene, and the last step
+        assert gif.n_frames == 17 and gif.size[0] > 300
     for bad, match in ((["--planner", "tps_drive"], "--checkpoint"), (["--planner", "bicycle"], "expected one of"),
                        (["--planner", "ego_mlp"], "pass --dataroot"), (["--planner", "cv", "--mode", "open"], "mode"),
                        (["--planner", "cv", "--scenarios", "hard"], "--scenarios")):

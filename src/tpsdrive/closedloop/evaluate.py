@@ -8,7 +8,10 @@ Writes into `out_dir`:
                     "runtime_s"}; written once, atomically, after every scene has run
     table.md       one row per scene and the mean (the README's closed-loop table is assembled from these)
     <scene>.png    top-down: drivable area, lanes, the expert's logged path (dashed), the driven path
-                   (coloured by speed), a plan every 2 s, the objects' boxes at the end, infractions
+                   (coloured by speed), a plan every 2 s, infractions, and every object's box (vehicles
+                   blue, pedestrians red, static grey, the ego black) at the first infraction (else at the end)
+    <scene>.gif    with gifs=True (`--gif`): the rollout animated, a frame every 0.5 s (boxes, the path so far,
+                   the plan made then)
 
 Aggregate: mean driving score and route completion over scenes, at-fault collisions by kind, red
 lights, off-road and wrong-way seconds summed, at-fault collisions per km driven, and the mean over
@@ -33,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from ..fileio import atomic_text
+from ..frames import box_corners_2d, ego_footprint
 from .loop import MODES, AgentPlanner, ClosedLoopPlanner, Rollout, run_closed_loop
 from .metrics import PENALTIES
 from .planners import ExpertPlanner, RoutePlanner, StopPlanner
@@ -110,7 +114,10 @@ def _run_one(args) -> tuple[dict, Rollout]:
         row["epdms_along"] = float(np.mean([r["v2_epdms"] for r in steps])) if steps else float("nan")
         row["pdm_steps"] = steps
         row["pdm_seconds"] = time.perf_counter() - t1
-    rollout.record = rollout.lights = rollout.scenario = None  # (large; not needed for the picture)
+    # what the pictures draw: every 0.5 s the others' boxes (the record itself is large and stays here)
+    rollout.frames = {k: boxes for k, (_, boxes) in enumerate(rollout.record.rows) if k % FRAME_EVERY == 0}
+    rollout.frames[len(rollout.record.rows) - 1] = rollout.record.rows[-1][1]
+    rollout.record = rollout.lights = rollout.scenario = None
     return row, rollout
 
 
@@ -158,6 +165,53 @@ def _pdm_cell(r: dict) -> str:
     return "—" if not np.isfinite(p) else f"{100 * p:.1f} / {100 * e:.1f}"
 
 
+FRAME_EVERY = 5  # steps between the GIF's frames (0.5 s, the replanning period)
+KIND_COLOURS = {"vehicle": "tab:blue", "pedestrian": "tab:red", "static": "0.45"}
+
+
+def _draw_boxes(ax, boxes, ego_state: np.ndarray) -> list:
+    """The others' boxes (coloured by kind) and the ego's (black) at one step; -> the artists."""
+    from matplotlib.patches import Polygon as Patch
+
+    artists = []
+    corners = box_corners_2d(boxes.xy[:, 0], boxes.xy[:, 1], boxes.length, boxes.width, boxes.yaw)
+    for c, kind in zip(corners, boxes.kind):
+        artists.append(ax.add_patch(Patch(c, closed=True, fc=KIND_COLOURS.get(str(kind), "0.45"), ec="none",
+                                          alpha=0.75, zorder=3)))
+    ego = ego_footprint(ego_state[0], ego_state[1], ego_state[2])
+    artists.append(ax.add_patch(Patch(ego, closed=True, fc="k", ec="none", zorder=6)))
+    return artists
+
+
+def _background(ax, rollout: Rollout) -> None:
+    road = rollout.road
+    for g in getattr(road.drivable, "geoms", [road.drivable]):
+        ax.fill(*g.exterior.xy, color="0.88", zorder=0)
+    for lane in road.lanes.values():
+        xy = lane.path.polyline(1.0)
+        ax.plot(xy[:, 0], xy[:, 1], color="0.7", lw=0.5, zorder=1)
+    ax.plot(rollout.expert[:, 0], rollout.expert[:, 1], "k--", lw=1.2, label="expert (logged)", zorder=3)
+
+
+def _frame_step(rollout: Rollout) -> int:
+    """The step the still picture shows the objects at: the recorded frame nearest the first infraction, else the
+    last step."""
+    frames = sorted(rollout.frames)
+    events = rollout.metrics.events
+    if events:
+        k = int(round(events[0]["t"] * 10))
+        return min(frames, key=lambda f: abs(f - k))
+    return frames[-1]
+
+
+def _limits(ax, rollout: Rollout, pad: float = 25.0) -> None:
+    lo = np.minimum(rollout.ego[:, :2].min(0), rollout.expert[:, :2].min(0)) - pad
+    hi = np.maximum(rollout.ego[:, :2].max(0), rollout.expert[:, :2].max(0)) + pad
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+
+
 def picture(rollout: Rollout, path: Path) -> None:
     """The top-down picture of one rollout (module docstring)."""
     import matplotlib
@@ -166,14 +220,11 @@ def picture(rollout: Rollout, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 7))
-    road = rollout.road
-    geoms = getattr(road.drivable, "geoms", [road.drivable])
-    for g in geoms:
-        ax.fill(*g.exterior.xy, color="0.88", zorder=0)
-    for lane in road.lanes.values():
-        xy = lane.path.polyline(1.0)
-        ax.plot(xy[:, 0], xy[:, 1], color="0.7", lw=0.5, zorder=1)
-    ax.plot(rollout.expert[:, 0], rollout.expert[:, 1], "k--", lw=1.2, label="expert (logged)", zorder=3)
+    _background(ax, rollout)
+    if rollout.frames:
+        k = _frame_step(rollout)
+        _draw_boxes(ax, rollout.frames[k], rollout.ego[k])
+        ax.text(0.99, 0.01, f"objects at t = {k / 10:.1f} s", transform=ax.transAxes, ha="right", fontsize=7)
     sc = ax.scatter(rollout.ego[:, 0], rollout.ego[:, 1], c=rollout.ego[:, 3], s=4, cmap="viridis", zorder=4,
                     label="driven")
     for k, plan in rollout.plans[::4]:
@@ -182,12 +233,7 @@ def picture(rollout: Rollout, path: Path) -> None:
         k = min(int(round(e["t"] * 10)), len(rollout.ego) - 1)
         ax.plot(rollout.ego[k, 0], rollout.ego[k, 1], "rx", ms=9, mew=2, zorder=5)
         ax.annotate(e["type"], rollout.ego[k, :2], color="r", fontsize=7)
-    pad = 25.0
-    lo, hi = np.minimum(rollout.ego[:, :2].min(0), rollout.expert[:, :2].min(0)) - pad, \
-        np.maximum(rollout.ego[:, :2].max(0), rollout.expert[:, :2].max(0)) + pad
-    ax.set_xlim(lo[0], hi[0])
-    ax.set_ylim(lo[1], hi[1])
-    ax.set_aspect("equal")
+    _limits(ax, rollout)
     m = rollout.metrics
     ax.set_title(f"{rollout.scene} ({rollout.mode}): {rollout.planner}\nDS {m.driving_score:.2f}, RC "
                  f"{m.route_completion:.2f}", fontsize=9)
@@ -197,9 +243,36 @@ def picture(rollout: Rollout, path: Path) -> None:
     plt.close(fig)
 
 
+def animation(rollout: Rollout, path: Path) -> None:
+    """An animated GIF of one rollout: a frame every 0.5 s with the objects' boxes, the ego (black), the path
+    driven so far (green) and the plan made then (orange), 2 frames a second (matplotlib's Pillow writer)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import PillowWriter
+
+    plans = dict(rollout.plans)
+    fig, ax = plt.subplots(figsize=(6, 6))
+    _background(ax, rollout)
+    _limits(ax, rollout)
+    writer = PillowWriter(fps=2)
+    with writer.saving(fig, str(path), dpi=70):
+        for k in sorted(rollout.frames):
+            artists = _draw_boxes(ax, rollout.frames[k], rollout.ego[k])
+            artists += ax.plot(rollout.ego[: k + 1, 0], rollout.ego[: k + 1, 1], color="tab:green", lw=1.5, zorder=4)
+            if k in plans:
+                artists += ax.plot(plans[k][:, 0], plans[k][:, 1], color="tab:orange", lw=1.5, zorder=5)
+            ax.set_title(f"{rollout.scene}: {rollout.planner}, t = {k / 10:.1f} s", fontsize=9)
+            writer.grab_frame()
+            for a in artists:
+                a.remove()
+    plt.close(fig)
+
+
 def evaluate_planner(name: str, specs: list[ScenarioSpec], out_dir: str | Path, mode: str = "reactive",
                      workers: int = 1, dataroot: str | None = None, pictures: bool = True,
-                     checkpoint: str | None = None, pdm: bool = True) -> dict:
+                     checkpoint: str | None = None, pdm: bool = True, gifs: bool = False) -> dict:
     """Run `name` on every scene (in parallel over `workers` processes) and write the outputs (module docstring)."""
     if mode not in MODES:
         raise ValueError(f"closed loop: --mode {mode!r}, expected one of {MODES}")
@@ -215,9 +288,11 @@ def evaluate_planner(name: str, specs: list[ScenarioSpec], out_dir: str | Path, 
         done = [_run_one(job) for job in jobs]
     rows = [row for row, _ in done]
     agg = aggregate(rows)
-    if pictures:
-        for _, rollout in done:
+    for _, rollout in done:
+        if pictures:
             picture(rollout, out / f"{rollout.scene}.png")
+        if gifs:
+            animation(rollout, out / f"{rollout.scene}.gif")
     doc = {"format": "tpsdrive.closed_loop/1", "planner": planner.name, "planner_key": name, "mode": mode,
            "scenarios": [s.name for s in specs], "rollouts": rows, "aggregate": agg,
            "runtime_s": time.perf_counter() - t0}

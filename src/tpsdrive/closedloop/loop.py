@@ -131,6 +131,7 @@ class Rollout:
     record: object = None  # closedloop.pdm.StateRecord: every object's 10 Hz state
     lights: list = field(default_factory=list)  # per step {light token: state}
     scenario: object = None  # the logged scene
+    frames: dict = field(default_factory=dict)  # step -> AgentBoxes, for pictures (closedloop/evaluate.py)
 
     def to_dict(self) -> dict:
         return {"scene": self.scene, "planner": self.planner, "mode": self.mode, **self.metrics.to_dict(),
