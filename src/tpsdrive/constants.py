@@ -54,6 +54,9 @@ CAMERA_CHANNELS = (
     "CAM_BACK_LEFT",
     "CAM_FRONT_LEFT",
 )
+# NAVSIM / OpenScene's eight cameras (navsim common/dataclasses.py `Cameras`; the paper's planner reads F0, L0, R0)
+NAVSIM_CAMERA_CHANNELS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
+CAMERA_RIGS = {"nuscenes": CAMERA_CHANNELS, "navsim": NAVSIM_CAMERA_CHANNELS}  # a Sample's cameras: one rig, in order
 LIDAR_CHANNEL = "LIDAR_TOP"
 
 # nuScenes visibility bins (the `visibility` table): token -> (level, fraction range)

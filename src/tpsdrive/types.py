@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .constants import CAMERA_CHANNELS, COMMANDS, DETECTION_CLASSES
+from .constants import CAMERA_RIGS, COMMANDS, DETECTION_CLASSES
 from .frames import Pose
 
 
@@ -248,7 +248,8 @@ class Sample:
       simulated perception noise); box velocities in it are backward differences, so it holds
       nothing after t.
 
-    cameras: channel -> CameraImage (all six nuScenes cameras, in CAMERA_CHANNELS order).
+    cameras: channel -> CameraImage: one rig of CAMERA_RIGS, all its cameras in its order (nuScenes' six, or
+        NAVSIM's eight).
     bev: (C, H, W) float32 BEV features, or None when no BEV source was attached.
     command: navigation command id, index into COMMANDS.
     kinematics: ego motion at t from the CAN bus or past ego poses (no data after t).
@@ -266,8 +267,8 @@ class Sample:
     ego_pose: Pose
 
     def __post_init__(self) -> None:
-        if tuple(self.cameras) != CAMERA_CHANNELS:
-            raise ValueError(f"Sample.cameras has channels {tuple(self.cameras)}, expected {CAMERA_CHANNELS}")
+        if tuple(self.cameras) not in CAMERA_RIGS.values():
+            raise ValueError(f"Sample.cameras has channels {tuple(self.cameras)}, expected one rig of {CAMERA_RIGS}")
         if self.bev is not None:
             _check("Sample.bev", self.bev, (None, None, None), "f")
         if not 0 <= self.command < len(COMMANDS):

@@ -1,0 +1,194 @@
+"""The NAVSIM / OpenScene reader: navsim's scenes as the project's `(Sample, Targets)`, at each scene's current frame.
+
+    reader = NavsimReader("/data/openscene", "test", scene_filter=load_scene_filter("navtest.yaml"))
+    sample, targets = reader[0]          # reader.sample_tokens[0] is the scene token (its current frame's token)
+
+Layout (the NAVSIM user's `$OPENSCENE_DATA_ROOT`; data/navsim_logs.py has the pickles' keys):
+
+    navsim_logs/<split>/<log_name>.pkl                       one per log: its frames at 2 Hz
+    sensor_blobs/<split>/<log_name>/CAM_F0/<hash>.jpg ...    the eight cameras (a frame's cams[ch].data_path)
+    sensor_blobs/<split>/<log_name>/MergedPointCloud/<hash>.pcd
+
+A scene is navsim's window of 4 history + 10 future frames (`SceneFilter`); the keyframe the reader returns is
+its current frame, index num_history_frames - 1 = 3. What each field is, against navsim's own dataclasses:
+
+- frames: the ego frame is nuPlan's, origin the rear axle, x forward, y left (the nuScenes ego frame's convention,
+  whose origin is also the rear axle); `Sample.ego_pose` = ego2global (w, x, y, z quaternion), in the map's UTM frame.
+- `Sample.cameras`: the NAVSIM rig (constants.NAVSIM_CAMERA_CHANNELS, the eight in navsim's order), images read
+  from sensor_blobs (`images=False`: empty images, for readers of annotations only); sensor_to_ego = lidar2ego
+  (identity when the frame has none) after the cams' sensor2lidar extrinsics.
+- `Sample.command`: the log's driving_command (left / straight / right from the route 20 m ahead, not from the
+  future trajectory as for nuScenes); its fourth value, unknown, reads as straight (the model has three commands).
+- `Sample.kinematics`: ego_dynamic_state's (vx, vy) and (ax, ay), already in the ego frame; the yaw rate from the
+  CAN bus (can_bus[15]) when the frame has it, else the heading change from the previous frame (data up to t).
+- `Targets.boxes`: anns at the current frame in its ego frame; navsim's classes map to the nuScenes detection
+  classes as vehicle -> car, pedestrian, bicycle, traffic_cone, barrier; czone_sign and generic_object have no
+  detection class and are dropped (`CLASS_MAP`); yaw wrapped to [-pi, pi); visibility and lidar counts 0
+  (unknown); instance tokens are the track tokens (persistent across frames).
+- `Targets.future_boxes` / future_token / future_ego_pose: the frame delta_keyframes later, in its own ego frame.
+- `Targets.trajectory`: the next 8 frames' ego poses relative to the current one (navsim `get_future_trajectory`
+  with 8 poses at 0.5 s; the current pose excluded).
+- `Targets.vector_map`: empty here: the map comes from nuPlan's GeoPackage maps (issue 16, part 2); the traffic
+  lights are keyed by lane connector and need that map to be placed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..constants import COMMANDS, DETECTION_CLASSES, KEYFRAME_DT_S, NAVSIM_CAMERA_CHANNELS, NAVSIM_FUTURE_STEPS
+from ..errors import DatasetError
+from ..frames import Pose, wrap_angle
+from ..types import Boxes, CameraImage, EgoKinematics, Sample, Targets, Trajectory, VectorMap
+from .navsim_logs import SceneFilter, load_log, scene_windows
+
+__all__ = ["CLASS_MAP", "NAVSIM_COMMANDS", "NavsimReader"]
+
+CLASS_MAP = {"vehicle": "car", "pedestrian": "pedestrian", "bicycle": "bicycle", "traffic_cone": "traffic_cone",
+             "barrier": "barrier"}  # navsim's czone_sign, generic_object (and ego) have no detection class
+NAVSIM_COMMANDS = ("left", "straight", "right", "unknown")  # the one-hot driving_command's order
+_COMMAND_ID = {"left": COMMANDS.index("left"), "straight": COMMANDS.index("straight"),
+               "right": COMMANDS.index("right"), "unknown": COMMANDS.index("straight")}
+
+
+def _pose(translation, rotation) -> Pose:
+    return Pose.from_record({"translation": np.asarray(translation, dtype=np.float64).reshape(-1)[:3],
+                             "rotation": np.asarray(rotation, dtype=np.float64).reshape(-1)[:4]})
+
+
+def ego_pose(frame: dict) -> Pose:
+    """ego -> global of one frame (its rear axle)."""
+    return _pose(frame["ego2global_translation"], frame["ego2global_rotation"])
+
+
+class NavsimReader:
+    """navsim's scenes of one split as `(Sample, Targets)` (module docstring).
+
+    root: the OpenScene data root (navsim_logs/ and sensor_blobs/ beneath it). split: the folder name under both
+    (mini, trainval, test, ...). scene_filter: navsim's selection (default: its `all_scenes`). images: read the
+    camera images. delta_keyframes: Δt of the world model in frames (0.5 s each).
+    """
+
+    def __init__(self, root: str | Path, split: str, scene_filter: SceneFilter | None = None, images: bool = True,
+                 delta_keyframes: int = 1) -> None:
+        self.dataroot, self.split, self.version = str(root), split, "navsim"
+        self.scene_filter = scene_filter or SceneFilter()
+        if not 1 <= delta_keyframes <= self.scene_filter.num_future_frames:
+            raise ValueError(f"NavsimReader: delta_keyframes={delta_keyframes}, expected 1.."
+                             f"{self.scene_filter.num_future_frames} (the scene's future frames)")
+        self.images, self.delta_keyframes = bool(images), int(delta_keyframes)
+        logs_dir = Path(root) / "navsim_logs" / split
+        if not logs_dir.is_dir():
+            raise DatasetError(f"{logs_dir}: no such directory (expected <root>/navsim_logs/<split>/*.pkl)")
+        paths = sorted(logs_dir.glob("*.pkl"))
+        if not paths:
+            raise DatasetError(f"{logs_dir}: no NAVSIM log pickles (*.pkl)")
+        self.sensor_root = Path(root) / "sensor_blobs" / split
+        self.scenes = scene_windows({p.stem: load_log(p) for p in paths}, self.scene_filter)
+        self.sample_tokens = list(self.scenes)
+        self._index = {t: i for i, t in enumerate(self.sample_tokens)}
+
+    def __len__(self) -> int:
+        return len(self.sample_tokens)
+
+    def index_of(self, token: str) -> int:
+        try:
+            return self._index[token]
+        except KeyError:
+            raise KeyError(f"scene token {token!r} is not in this reader (split {self.split!r})") from None
+
+    def __getitem__(self, i: int) -> tuple[Sample, Targets]:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"index {i} out of range for {len(self)} scenes")
+        token = self.sample_tokens[i]
+        window = self.scenes[token]
+        h = self.scene_filter.num_history_frames
+        cur = window[h - 1]
+        pose = ego_pose(cur)
+        sample = Sample(token=token, scene_token=cur["scene_token"], timestamp_us=int(cur["timestamp"]),
+                        cameras={ch: self._camera(cur, ch) for ch in NAVSIM_CAMERA_CHANNELS}, bev=None,
+                        command=_command(cur), kinematics=_kinematics(window[h - 2] if h > 1 else None, cur),
+                        ego_pose=pose)
+        later = window[h - 1 + self.delta_keyframes]
+        future = window[h:h + NAVSIM_FUTURE_STEPS]
+        rel = [pose.inverse().compose(ego_pose(fr)) for fr in future]
+        poses = np.array([[p.translation[0], p.translation[1], p.yaw] for p in rel], dtype=np.float64)
+        valid = np.ones(len(poses), bool)
+        if len(poses) < NAVSIM_FUTURE_STEPS:  # a filter with fewer future frames: the rest repeats the last pose
+            pad = NAVSIM_FUTURE_STEPS - len(poses)
+            poses = np.concatenate([poses, np.repeat(poses[-1:] if len(poses) else np.zeros((1, 3)), pad, 0)])
+            valid = np.concatenate([valid, np.zeros(pad, bool)])
+        targets = Targets(boxes=_boxes(cur, self._where(cur)), future_boxes=_boxes(later, self._where(later)),
+                          future_token=str(later["token"]), future_ego_pose=ego_pose(later),
+                          trajectory=Trajectory(poses, valid, KEYFRAME_DT_S),
+                          scene_labels={"location": str(cur["map_location"]), "log_name": str(cur["log_name"])},
+                          vector_map=VectorMap())
+        return sample, targets
+
+    def _where(self, frame: dict) -> str:
+        return f"{self.dataroot}: log {frame['log_name']}, frame {frame['token']}"
+
+    def _camera(self, frame: dict, channel: str) -> CameraImage:
+        cam = frame["cams"].get(channel)
+        if cam is None:
+            raise DatasetError(f"{self._where(frame)}: no camera {channel} (cams has {sorted(frame['cams'])})")
+        lidar_to_ego = (_pose(frame["lidar2ego_translation"], frame["lidar2ego_rotation"])
+                        if "lidar2ego_translation" in frame and "lidar2ego_rotation" in frame
+                        else Pose(np.eye(3), np.zeros(3)))
+        sensor_to_lidar = Pose(np.asarray(cam["sensor2lidar_rotation"], dtype=np.float64).reshape(3, 3),
+                               np.asarray(cam["sensor2lidar_translation"], dtype=np.float64).reshape(3))
+        image = self._image(frame, cam["data_path"]) if self.images else np.zeros((0, 0, 3), np.uint8)
+        return CameraImage(channel, image, np.asarray(cam["cam_intrinsic"], dtype=np.float64).reshape(3, 3),
+                           lidar_to_ego.compose(sensor_to_lidar))
+
+    def _image(self, frame: dict, data_path: str) -> np.ndarray:
+        from PIL import Image, UnidentifiedImageError
+
+        path = self.sensor_root / data_path
+        try:
+            with Image.open(path) as im:
+                return np.asarray(im.convert("RGB"), dtype=np.uint8)
+        except FileNotFoundError:
+            raise DatasetError(f"{path}: missing camera image of frame {frame['token']} (log {frame['log_name']})") \
+                from None
+        except (UnidentifiedImageError, OSError) as e:
+            raise DatasetError(f"{path}: unreadable camera image ({e})") from None
+
+
+def _command(frame: dict) -> int:
+    one_hot = np.asarray(frame["driving_command"], dtype=np.float64).reshape(-1)[:4]
+    return _COMMAND_ID[NAVSIM_COMMANDS[int(np.argmax(one_hot))]]
+
+
+def _kinematics(previous: dict | None, frame: dict) -> EgoKinematics:
+    state = np.asarray(frame["ego_dynamic_state"], dtype=np.float64).reshape(-1)
+    can = np.asarray(frame.get("can_bus", []), dtype=np.float64).reshape(-1)
+    if len(can) > 15 and np.isfinite(can[15]):
+        yaw_rate = float(can[15])
+    elif previous is not None:
+        dt = (int(frame["timestamp"]) - int(previous["timestamp"])) * 1e-6
+        yaw_rate = float(wrap_angle(ego_pose(frame).yaw - ego_pose(previous).yaw)) / dt if dt > 0 else 0.0
+    else:
+        yaw_rate = 0.0
+    return EgoKinematics(state[:2].copy(), state[2:4].copy(), yaw_rate, "can_bus")
+
+
+def _boxes(frame: dict, where: str) -> Boxes:
+    anns = frame["anns"]
+    names = [str(n) for n in anns["gt_names"]]
+    keep = [i for i, n in enumerate(names) if n in CLASS_MAP]
+    if not keep:
+        return Boxes.empty()
+    raw = np.asarray(anns["gt_boxes"], dtype=np.float64).reshape(-1, 7)[keep]
+    vel = np.asarray(anns["gt_velocity_3d"], dtype=np.float64).reshape(-1, 3)[keep]
+    if not np.all(np.isfinite(vel)):
+        raise DatasetError(f"{where}: anns.gt_velocity_3d has NaN / inf values")
+    tracks = [str(anns["track_tokens"][i]) for i in keep]
+    n = len(keep)
+    return Boxes(center=raw[:, :3].copy(), size=raw[:, 3:6].copy(), yaw=np.asarray(wrap_angle(raw[:, 6]), np.float64),
+                 velocity=vel[:, :2].copy(),
+                 class_index=np.array([DETECTION_CLASSES.index(CLASS_MAP[names[i]]) for i in keep], dtype=np.int64),
+                 visibility=np.zeros(n, np.int64), num_lidar_pts=np.zeros(n, np.int64), instance_tokens=tracks,
+                 attributes=[""] * n)
