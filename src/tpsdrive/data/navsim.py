@@ -28,8 +28,9 @@ its current frame, index num_history_frames - 1 = 3. What each field is, against
 - `Targets.future_boxes` / future_token / future_ego_pose: the frame delta_keyframes later, in its own ego frame.
 - `Targets.trajectory`: the next 8 frames' ego poses relative to the current one (navsim `get_future_trajectory`
   with 8 poses at 0.5 s; the current pose excluded).
-- `Targets.vector_map`: empty here: the map comes from nuPlan's GeoPackage maps (issue 16, part 2); the traffic
-  lights are keyed by lane connector and need that map to be placed.
+- `Targets.vector_map`: with `maps_root` (nuPlan's maps, data/nuplan_map.py) the crop of the frame's map_location
+  around the ego (map_radius_m), its traffic lights placed on their lane connectors with the frame's red / not-red
+  states; without it empty.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ from ..errors import DatasetError
 from ..frames import Pose, wrap_angle
 from ..types import Boxes, CameraImage, EgoKinematics, Sample, Targets, Trajectory, VectorMap
 from .navsim_logs import SceneFilter, load_log, scene_windows
+from .nuplan_map import NuPlanMap
 
 __all__ = ["CLASS_MAP", "NAVSIM_COMMANDS", "NavsimReader"]
 
@@ -68,17 +70,20 @@ class NavsimReader:
 
     root: the OpenScene data root (navsim_logs/ and sensor_blobs/ beneath it). split: the folder name under both
     (mini, trainval, test, ...). scene_filter: navsim's selection (default: its `all_scenes`). images: read the
-    camera images. delta_keyframes: Δt of the world model in frames (0.5 s each).
+    camera images. delta_keyframes: Δt of the world model in frames (0.5 s each). maps_root: nuPlan's maps directory
+    (`<maps_root>/nuplan-maps-v1.0.json`), or None for empty vector maps. map_radius_m: half-side of the crop.
     """
 
     def __init__(self, root: str | Path, split: str, scene_filter: SceneFilter | None = None, images: bool = True,
-                 delta_keyframes: int = 1) -> None:
+                 delta_keyframes: int = 1, maps_root: str | Path | None = None, map_radius_m: float = 75.0) -> None:
         self.dataroot, self.split, self.version = str(root), split, "navsim"
         self.scene_filter = scene_filter or SceneFilter()
         if not 1 <= delta_keyframes <= self.scene_filter.num_future_frames:
             raise ValueError(f"NavsimReader: delta_keyframes={delta_keyframes}, expected 1.."
                              f"{self.scene_filter.num_future_frames} (the scene's future frames)")
         self.images, self.delta_keyframes = bool(images), int(delta_keyframes)
+        self.maps_root, self.map_radius_m = maps_root, float(map_radius_m)
+        self._maps: dict[str, NuPlanMap] = {}
         logs_dir = Path(root) / "navsim_logs" / split
         if not logs_dir.is_dir():
             raise DatasetError(f"{logs_dir}: no such directory (expected <root>/navsim_logs/<split>/*.pkl)")
@@ -124,8 +129,16 @@ class NavsimReader:
                           future_token=str(later["token"]), future_ego_pose=ego_pose(later),
                           trajectory=Trajectory(poses, valid, KEYFRAME_DT_S),
                           scene_labels={"location": str(cur["map_location"]), "log_name": str(cur["log_name"])},
-                          vector_map=VectorMap())
+                          vector_map=self._vector_map(cur, pose))
         return sample, targets
+
+    def _vector_map(self, frame: dict, pose: Pose) -> VectorMap:
+        if self.maps_root is None:
+            return VectorMap()
+        location = str(frame["map_location"])
+        if location not in self._maps:
+            self._maps[location] = NuPlanMap(self.maps_root, location)
+        return self._maps[location].crop(pose, self.map_radius_m, frame["traffic_lights"])
 
     def _where(self, frame: dict) -> str:
         return f"{self.dataroot}: log {frame['log_name']}, frame {frame['token']}"
