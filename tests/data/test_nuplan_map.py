@@ -99,3 +99,29 @@ def test_missing_maps_and_layers_are_one_line(tmp_path, maps):
     with pytest.raises(DatasetError, match="junk.gpkg: not a GeoPackage"):
         GeoPackage(junk)
     assert sqlite3.sqlite_version  # (the reader needs nothing but the standard library's sqlite3)
+
+
+def test_a_navsim_scene_gets_the_temporal_raster_bev_and_backward_velocities(tmp_path, maps):
+    """The demo preset's BEV source on a NAVSIM scene: the raster from the nuPlan map and the boxes, with the history
+    frames of the window; the parked car (still in the map frame) has zero backward-difference velocity, where a
+    difference taken in the moving ego frame would read minus the ego's 5 m/s."""
+    from tpsdrive.config import load_config
+    from tpsdrive.data.bev import xy_to_cell
+    from tpsdrive.data.datasets import make_bev_source
+    from tpsdrive.data.navsim import _boxes
+
+    cfg = load_config("configs/demo.yaml", ["bev.noise.enabled=false"])
+    source = make_bev_source(cfg.bev)
+    nl.write_navsim_root(tmp_path, n_logs=1, images=False)
+    reader = NavsimReader(tmp_path, "mini", SceneFilter(frame_interval=1), images=False, maps_root=maps,
+                          bev_source=source)
+    sample, targets = reader[0]
+    names = list(source.channel_names)
+    assert sample.bev.shape[0] == len(names) and sample.bev.dtype == np.float32
+    row, col = (int(np.floor(v[0] + 0.5)) for v in xy_to_cell(targets.boxes.center[:1, :2], cfg.bev.grid))
+    assert sample.bev[names.index("occ_car"), row, col] > 0.5
+    assert sample.bev[names.index("drivable_area")].sum() > 0  # the nuPlan road under the ego
+    assert sample.bev[names.index("hist1_occ_car")].sum() > 0  # frame 2 of the window, warped to t
+    window = reader.scenes[reader.sample_tokens[0]]
+    perceived = _boxes(window[3], "here", previous=window[2])
+    np.testing.assert_allclose(perceived.velocity, 0.0, atol=1e-6)

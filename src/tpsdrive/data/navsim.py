@@ -28,6 +28,12 @@ its current frame, index num_history_frames - 1 = 3. What each field is, against
 - `Targets.future_boxes` / future_token / future_ego_pose: the frame delta_keyframes later, in its own ego frame.
 - `Targets.trajectory`: the next 8 frames' ego poses relative to the current one (navsim `get_future_trajectory`
   with 8 poses at 0.5 s; the current pose excluded).
+- `Sample.bev` (`bev_source`, as NuScenesReader takes it): the raster of each frame from its map crop and its
+  boxes with backward-difference velocities (the same track in the log's previous frame; the log's first frame
+  keeps the annotated velocity), the perception noise seeded per frame token; a `TemporalBEVSource` stacks the
+  window's history frames (t - 0.5 s and t - 1 s are frames 2 and 1 of the 4); a precomputed source is read by
+  the scene token. The camera encoder (`SensorBEVSource`) is trained on the nuScenes rig and is refused. The
+  ego-footprint history channels draw the nuScenes car's box (constants.py), not the Pacifica's.
 - `Targets.vector_map`: with `maps_root` (nuPlan's maps, data/nuplan_map.py) the crop of the frame's map_location
   around the ego (map_radius_m), its traffic lights placed on their lane connectors with the frame's red / not-red
   states; without it empty.
@@ -35,6 +41,7 @@ its current frame, index num_history_frames - 1 = 3. What each field is, against
 
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +50,7 @@ from ..constants import COMMANDS, DETECTION_CLASSES, KEYFRAME_DT_S, NAVSIM_CAMER
 from ..errors import DatasetError
 from ..frames import Pose, wrap_angle
 from ..types import Boxes, CameraImage, EgoKinematics, Sample, Targets, Trajectory, VectorMap
+from .bev import KeyedBEVSource, SensorBEVSource, TemporalBEVSource
 from .navsim_logs import SceneFilter, load_log, scene_windows
 from .nuplan_map import NuPlanMap
 
@@ -72,10 +80,12 @@ class NavsimReader:
     (mini, trainval, test, ...). scene_filter: navsim's selection (default: its `all_scenes`). images: read the
     camera images. delta_keyframes: Δt of the world model in frames (0.5 s each). maps_root: nuPlan's maps directory
     (`<maps_root>/nuplan-maps-v1.0.json`), or None for empty vector maps. map_radius_m: half-side of the crop.
+    bev_source / seed: the BEV (module docstring) and the base seed of its per-frame rng.
     """
 
     def __init__(self, root: str | Path, split: str, scene_filter: SceneFilter | None = None, images: bool = True,
-                 delta_keyframes: int = 1, maps_root: str | Path | None = None, map_radius_m: float = 75.0) -> None:
+                 delta_keyframes: int = 1, maps_root: str | Path | None = None, map_radius_m: float = 75.0,
+                 bev_source=None, seed: int = 0) -> None:
         self.dataroot, self.split, self.version = str(root), split, "navsim"
         self.scene_filter = scene_filter or SceneFilter()
         if not 1 <= delta_keyframes <= self.scene_filter.num_future_frames:
@@ -83,6 +93,10 @@ class NavsimReader:
                              f"{self.scene_filter.num_future_frames} (the scene's future frames)")
         self.images, self.delta_keyframes = bool(images), int(delta_keyframes)
         self.maps_root, self.map_radius_m = maps_root, float(map_radius_m)
+        if isinstance(bev_source, SensorBEVSource):
+            raise ValueError("NavsimReader: the camera BEV encoder is trained on the nuScenes rig's six cameras; "
+                             "use the raster or a precomputed source")
+        self.bev_source, self.seed = bev_source, int(seed)
         self._maps: dict[str, NuPlanMap] = {}
         logs_dir = Path(root) / "navsim_logs" / split
         if not logs_dir.is_dir():
@@ -91,7 +105,9 @@ class NavsimReader:
         if not paths:
             raise DatasetError(f"{logs_dir}: no NAVSIM log pickles (*.pkl)")
         self.sensor_root = Path(root) / "sensor_blobs" / split
-        self.scenes = scene_windows({p.stem: load_log(p) for p in paths}, self.scene_filter)
+        logs = {p.stem: load_log(p) for p in paths}
+        self._previous = {fr["token"]: frames[i - 1] for frames in logs.values() for i, fr in enumerate(frames) if i}
+        self.scenes = scene_windows(logs, self.scene_filter)
         self.sample_tokens = list(self.scenes)
         self._index = {t: i for i, t in enumerate(self.sample_tokens)}
 
@@ -112,8 +128,10 @@ class NavsimReader:
         h = self.scene_filter.num_history_frames
         cur = window[h - 1]
         pose = ego_pose(cur)
+        vmap = self._vector_map(cur, pose)
         sample = Sample(token=token, scene_token=cur["scene_token"], timestamp_us=int(cur["timestamp"]),
-                        cameras={ch: self._camera(cur, ch) for ch in NAVSIM_CAMERA_CHANNELS}, bev=None,
+                        cameras={ch: self._camera(cur, ch) for ch in NAVSIM_CAMERA_CHANNELS},
+                        bev=self._bev(token, window, h - 1, vmap),
                         command=_command(cur), kinematics=_kinematics(window[h - 2] if h > 1 else None, cur),
                         ego_pose=pose)
         later = window[h - 1 + self.delta_keyframes]
@@ -129,8 +147,29 @@ class NavsimReader:
                           future_token=str(later["token"]), future_ego_pose=ego_pose(later),
                           trajectory=Trajectory(poses, valid, KEYFRAME_DT_S),
                           scene_labels={"location": str(cur["map_location"]), "log_name": str(cur["log_name"])},
-                          vector_map=self._vector_map(cur, pose))
+                          vector_map=vmap)
         return sample, targets
+
+    def _bev(self, token: str, window: list[dict], j: int, vmap: VectorMap) -> np.ndarray | None:
+        source = self.bev_source
+        if source is None:
+            return None
+        if isinstance(source, KeyedBEVSource):
+            return source.load(token)
+        if isinstance(source, TemporalBEVSource):
+            pose = ego_pose(window[j])
+            past = [(self._render(source.base, window[j - o]), pose.inverse().compose(ego_pose(window[j - o])))
+                    if j - o >= 0 else None for o in source.offsets_keyframes]  # frames of the window up to t only
+            return source.stack(self._render(source.base, window[j], vmap), past)
+        return self._render(source, window[j], vmap)
+
+    def _render(self, source, frame: dict, vmap: VectorMap | None = None) -> np.ndarray:
+        """(C, H, W) float32 render of one frame in its own ego frame (module docstring)."""
+        if vmap is None:
+            vmap = self._vector_map(frame, ego_pose(frame))
+        rng = np.random.default_rng([self.seed, zlib.crc32(str(frame["token"]).encode("utf-8"))])
+        perceived = _boxes(frame, self._where(frame), previous=self._previous.get(frame["token"]))
+        return np.asarray(source.render(vmap, perceived, rng), dtype=np.float32)
 
     def _vector_map(self, frame: dict, pose: Pose) -> VectorMap:
         if self.maps_root is None:
@@ -188,7 +227,10 @@ def _kinematics(previous: dict | None, frame: dict) -> EgoKinematics:
     return EgoKinematics(state[:2].copy(), state[2:4].copy(), yaw_rate, "can_bus")
 
 
-def _boxes(frame: dict, where: str) -> Boxes:
+def _boxes(frame: dict, where: str, previous: dict | None = None) -> Boxes:
+    """The frame's boxes in its ego frame; with `previous` (the log's frame before) each velocity is the backward
+    difference of the same track's global position (a perception stack's estimate: nothing after the frame), the
+    annotated one where the track is new."""
     anns = frame["anns"]
     names = [str(n) for n in anns["gt_names"]]
     keep = [i for i, n in enumerate(names) if n in CLASS_MAP]
@@ -200,6 +242,17 @@ def _boxes(frame: dict, where: str) -> Boxes:
         raise DatasetError(f"{where}: anns.gt_velocity_3d has NaN / inf values")
     tracks = [str(anns["track_tokens"][i]) for i in keep]
     n = len(keep)
+    if previous is not None:
+        vel = vel.copy()
+        pose, before = ego_pose(frame), ego_pose(previous)
+        dt = (int(frame["timestamp"]) - int(previous["timestamp"])) * 1e-6
+        prev_tracks = [str(t) for t in previous["anns"]["track_tokens"]]
+        prev_xyz = np.asarray(previous["anns"]["gt_boxes"], dtype=np.float64).reshape(-1, 7)[:, :3]
+        now_global = pose.apply(raw[:, :3])
+        for r, t in enumerate(tracks):
+            if t in prev_tracks and dt > 0:
+                moved = now_global[r] - before.apply(prev_xyz[prev_tracks.index(t)][None])[0]
+                vel[r] = pose.rotation.T @ (moved / dt)
     return Boxes(center=raw[:, :3].copy(), size=raw[:, 3:6].copy(), yaw=np.asarray(wrap_angle(raw[:, 6]), np.float64),
                  velocity=vel[:, :2].copy(),
                  class_index=np.array([DETECTION_CLASSES.index(CLASS_MAP[names[i]]) for i in keep], dtype=np.int64),
