@@ -12,8 +12,9 @@ import time
 import numpy as np
 import pytest
 
+from tpsdrive.vehicle import NUSCENES_CAR
+
 from tpsdrive.eval.pdm.reference import (
-    EGO_FRONT_M,
     PDMClosedConfig,
     ego_lane_speed_limit,
     interp_rows,
@@ -66,7 +67,7 @@ def rows_with(roll, fraction=None, offset=None) -> np.ndarray:
 
 def front_x(roll) -> np.ndarray:
     """(P, T + 1) x of the ego's front bumper (straight road, heading ~ 0)."""
-    return roll.poses[..., 0] + EGO_FRONT_M * np.cos(roll.poses[..., 2])
+    return roll.poses[..., 0] + NUSCENES_CAR.front * np.cos(roll.poses[..., 2])
 
 
 # --- config ---

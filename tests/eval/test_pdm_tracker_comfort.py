@@ -194,7 +194,7 @@ def test_initial_state_from_the_ego():
 
 
 def test_model_step_lags_the_commands_like_navsim():
-    cfg = TrackerConfig()
+    cfg = TrackerConfig(wheelbase=EGO_WHEELBASE_M)  # (the inner step takes a resolved config)
     state = np.zeros((STATE_DIM, 2))
     state[S.VX], state[S.AX], state[S.STEER] = [10.0, 5.0], [1.0, -2.0], [0.1, -0.2]
     state[S.YAW_RATE] = state[S.VX] * np.tan(state[S.STEER]) / EGO_WHEELBASE_M
@@ -240,7 +240,7 @@ def test_track_rejects_bad_reference():
 
 def test_lateral_lqr_closed_form_equals_the_product_of_step_matrices():
     rng = np.random.default_rng(3)
-    cfg, n, batch = TrackerConfig(), TrackerConfig().tracking_horizon, 9
+    cfg, n, batch = TrackerConfig(wheelbase=EGO_WHEELBASE_M), TrackerConfig().tracking_horizon, 9
     state = np.zeros((STATE_DIM, batch))
     state[S.X], state[S.Y], state[S.YAW] = rng.normal(0, 1, (3, batch))
     state[S.VX], state[S.STEER] = rng.uniform(0.5, 20, batch), rng.uniform(-0.5, 0.5, batch)
@@ -274,7 +274,7 @@ def test_lateral_lqr_closed_form_equals_the_product_of_step_matrices():
 def test_reference_profiles_equal_nuplans_least_squares():
     plans = _random_plans(3, seed=4)
     ref = interpolate_plan(plans)
-    cfg = TrackerConfig()
+    cfg = TrackerConfig(wheelbase=EGO_WHEELBASE_M)
     speed, curvature = T.reference_profiles(ref, DT, cfg)
     m = ref.shape[1] - 1
     integ = np.tril(np.full((m, m), DT))

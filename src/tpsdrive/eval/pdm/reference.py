@@ -99,12 +99,9 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
-from ...constants import EGO_LENGTH_M, EGO_ORIGIN_TO_BOX_CENTRE_M, EGO_WIDTH_M
-from ...frames import box_corners_2d, ego_footprint, wrap_angle
+from ...frames import box_corners_2d, wrap_angle
 from .scene import PDM_DT_S, PDM_STEPS, PDMScene
 
-EGO_FRONT_M = EGO_ORIGIN_TO_BOX_CENTRE_M + EGO_LENGTH_M / 2  # rear axle -> front bumper
-EGO_HALF_WIDTH_M = EGO_WIDTH_M / 2
 _MAX_BLEND_HEADING_RAD = math.pi / 3  # heading error the start of the blend follows at most
 _LIGHT_MAX_HEADING_RAD = math.pi / 4  # a lit lane the route enters runs along the route
 _MIN_FRENET_STRETCH = 0.1  # 1 - kappa l kept above this (an offset beyond a bend's centre)
@@ -377,9 +374,10 @@ def _object_obstacles(scene: PDMScene, paths: _Paths, corridor_m: float, cfg: PD
     st = np.array([a.states[0] for a in present]).reshape(-1, 5)  # (K, 5) at k = 0
     size = np.array([[a.length, a.width] for a in present]).reshape(-1, 2)  # (K, 2)
     static = np.array([a.category == "static" for a in present], dtype=bool)
-    near = np.hypot(st[:, 0] - EGO_ORIGIN_TO_BOX_CENTRE_M, st[:, 1]) <= cfg.map_radius_m
+    vehicle = scene.ego.vehicle  # the ego's box: its clearances below
+    near = np.hypot(st[:, 0] - vehicle.rear_axle_to_centre, st[:, 1]) <= cfg.map_radius_m
     boxes = shapely.polygons(box_corners_2d(st[:, 0], st[:, 1], size[:, 0], size[:, 1], st[:, 2]))
-    keep = near & ~shapely.intersects(shapely.Polygon(ego_footprint(0.0, 0.0, 0.0)), boxes)
+    keep = near & ~shapely.intersects(shapely.Polygon(vehicle.footprint(0.0, 0.0, 0.0)), boxes)
     st, size, static = st[keep], size[keep], static[keep]
     if not len(st):
         none = np.zeros((L, T + 1, 0))
@@ -389,7 +387,7 @@ def _object_obstacles(scene: PDMScene, paths: _Paths, corridor_m: float, cfg: PD
     centres = st[None, :, :2] + t * vel[None]  # (T + 1, K, 2)
     # Only centres inside the path's bounding box, grown by the widest possible lateral reach, can
     # block; the others keep u = -1 (behind the ego: never a leader) and are not projected.
-    reach = np.abs(paths.lateral).max() + EGO_HALF_WIDTH_M + np.hypot(*size.max(0)) / 2
+    reach = np.abs(paths.lateral).max() + vehicle.width / 2 + np.hypot(*size.max(0)) / 2
     near_path = ((centres >= paths.centre_xy.min(0) - reach) & (centres <= paths.centre_xy.max(0) + reach)).all(-1)
     u, e = np.full((T + 1, len(st)), -1.0), np.zeros((T + 1, len(st)))
     window = max(1, round(_PROJECTION_WINDOW_M / cfg.path_spacing_m))
@@ -401,7 +399,7 @@ def _object_obstacles(scene: PDMScene, paths: _Paths, corridor_m: float, cfg: PD
     half_along = np.abs(half_l * np.cos(phi)) + np.abs(half_w * np.sin(phi))
     speed = vel[None, :, 0] * np.cos(th) + vel[None, :, 1] * np.sin(th)
     lateral_gap = np.abs(e[None] - paths.at_u(paths.lateral, u))  # (L, T + 1, K)
-    valid = (lateral_gap <= EGO_HALF_WIDTH_M + half_across) & ((u >= 0) & (u <= corridor_m))[None]
+    valid = (lateral_gap <= vehicle.width / 2 + half_across) & ((u >= 0) & (u <= corridor_m))[None]
     centre = paths.at_u(paths.length, u, extend_progress=True)
     return centre, centre - half_along[None], valid, speed
 
@@ -428,7 +426,7 @@ def _light_obstacles(scene: PDMScene, route: _Route, s0: float, paths: _Paths, c
     at = paths.at_u(paths.length, u, extend_progress=True)  # (L, J)
     # The lead test "ahead of the rear axle" is made against `centre`; a stop line only counts
     # ahead of the front bumper, so its reference point is shifted back by the front overhang.
-    centre = np.broadcast_to((at - EGO_FRONT_M)[:, None, :], (L, T + 1, len(u)))
+    centre = np.broadcast_to((at - scene.ego.vehicle.front)[:, None, :], (L, T + 1, len(u)))
     edge = np.broadcast_to(at[:, None, :], (L, T + 1, len(u)))
     valid = (red & ((u >= 0) & (u <= corridor_m)))[None].repeat(L, axis=0)
     return centre, edge, valid, np.zeros((T + 1, len(u)))
@@ -472,7 +470,7 @@ def rollout_pdm_closed(scene: PDMScene, cfg: PDMClosedConfig = PDMClosedConfig()
     for k in range(1, cfg.steps + 1):
         x_prev, v_prev = x[:, k - 1], v[:, k - 1]
         ahead = valid[:, k] & (centre[:, k] > x_prev[:, None])  # (P, Q)
-        gaps = np.where(ahead, edge[:, k] - (x_prev + EGO_FRONT_M)[:, None], np.inf)
+        gaps = np.where(ahead, edge[:, k] - (x_prev + scene.ego.vehicle.front)[:, None], np.inf)
         lead = np.argmin(gaps, axis=1)
         gap = gaps[rows, lead]
         v_lead = np.where(np.isfinite(gap), obs.speed[k, lead], 0.0)

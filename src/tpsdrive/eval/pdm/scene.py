@@ -10,6 +10,7 @@ JSON scene file (``tpsdrive.pdm_scenes/1``), one object::
      "scenes": [
        {"token": "<sample token>",
         "ego": {"velocity": [vx, vy], "acceleration": [ax, ay], "yaw_rate": w,
+                "vehicle": "pacifica",   # optional: a name of tpsdrive.vehicle.VEHICLES (default the nuScenes car)
                 "past": [[t_s, x, y, yaw, vx, vy, ax, ay], ...]},   # t_s < 0, ascending (see PDMEgo)
         "map": {"drivable_area": [{"exterior": [[x, y], ...], "holes": [[[x, y], ...], ...]}, ...],
                 "lanes": [{"token": str, "centerline": [[x, y, heading], ...],
@@ -47,6 +48,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ...fileio import FileFormatError, atomic_json, read_json
+from ...vehicle import NUSCENES_CAR, VEHICLES, Vehicle
 
 PDM_SCENES_FORMAT = "tpsdrive.pdm_scenes/1"
 PDM_TRAJECTORIES_FORMAT = "tpsdrive.pdm_trajectories/1"
@@ -99,12 +101,14 @@ class PDMEgo:
     past (P, 8): t_s (< 0, ascending, 0.1 s apart), x, y, yaw (the pose, in the ego frame at t),
     vx, vy, ax, ay (velocity and acceleration in the ego's OWN frame at t_s: longitudinal,
     lateral), for HC and for re-simulating the plan made 0.5 s earlier (EC).
+    vehicle: its box and wheelbase (the scorer's ego box, the tracker's bicycle, PDM-Closed's clearances).
     """
 
     velocity: np.ndarray
     acceleration: np.ndarray
     yaw_rate: float
     past: np.ndarray = field(default_factory=lambda: np.zeros((0, 8)))
+    vehicle: Vehicle = NUSCENES_CAR
 
 
 @dataclass
@@ -131,7 +135,8 @@ class PDMScene:
         return {
             "token": self.token,
             "ego": {"velocity": arr(self.ego.velocity), "acceleration": arr(self.ego.acceleration),
-                    "yaw_rate": float(self.ego.yaw_rate), "past": arr(self.ego.past)},
+                    "yaw_rate": float(self.ego.yaw_rate), "past": arr(self.ego.past),
+                    **({} if self.ego.vehicle == NUSCENES_CAR else {"vehicle": self.ego.vehicle.name})},
             "map": {"drivable_area": [{"exterior": arr(ext), "holes": [arr(h) for h in holes]}
                                       for ext, holes in self.drivable_area],
                     "lanes": [{"token": ln.token, "centerline": arr(ln.centerline), "polygon": arr(ln.polygon),
@@ -191,7 +196,7 @@ class PDMScene:
         return PDMScene(
             token=token,
             ego=PDMEgo(velocity=p.array(ego, "velocity", (2,), "ego"), acceleration=p.array(ego, "acceleration", (2,), "ego"),
-                       yaw_rate=p.number(ego, "yaw_rate", "ego"), past=past),
+                       yaw_rate=p.number(ego, "yaw_rate", "ego"), past=past, vehicle=p.vehicle(ego)),
             drivable_area=[(p.array(poly, "exterior", (None, 2), f"map.drivable_area[{i}]", min_rows=3),
                             [np.asarray(h, dtype=np.float64).reshape(-1, 2) for h in poly.get("holes", [])])
                            for i, poly in enumerate(p.list_(mp, "drivable_area"))],
@@ -232,6 +237,12 @@ class _Parser:
         if not isinstance(v, str):
             self.fail(f"{where}.{key} must be a string, got {v!r}")
         return v
+
+    def vehicle(self, ego: dict) -> Vehicle:
+        name = ego.get("vehicle", NUSCENES_CAR.name)
+        if name not in VEHICLES:
+            self.fail(f"ego.vehicle={name!r}, expected one of {sorted(VEHICLES)}")
+        return VEHICLES[name]
 
     def number(self, d: dict, key: str, where: str) -> float:
         v = d.get(key)

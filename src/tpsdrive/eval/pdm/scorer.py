@@ -5,8 +5,8 @@ pose, speed, accelerations; ego frame at t; 0.1 s steps). Output: per proposal, 
 NC, DAC, DDC, TLC, TTC, LK and the raw progress along the route (EP is normalised later, against
 the PDM-Closed reference, in ``pdm.score``). Comfort (C, HC, EC) lives in ``comfort.py``.
 
-Geometry. The ego box is EGO_LENGTH_M x EGO_WIDTH_M, its centre EGO_ORIGIN_TO_BOX_CENTRE_M ahead
-of the rear axle along the heading; corners in the order front-left, front-right, rear-right,
+Geometry. The ego box is the scene's vehicle's (PDMEgo.vehicle: the nuScenes car by default), its centre
+rear_axle_to_centre ahead of the rear axle along the heading; corners in the order front-left, front-right, rear-right,
 rear-left. Agents are their (41, 5) box states; an absent step has no polygon. Everything
 GT-only (drivable area, lanes, agent polygons, spatial indices) is built once per scene in
 ``SceneGeometry``; per proposal, all B x 41 ego polygons are tested in one STRtree query.
@@ -50,7 +50,7 @@ import numpy as np
 import shapely
 from shapely.strtree import STRtree
 
-from ...constants import EGO_LENGTH_M, EGO_ORIGIN_TO_BOX_CENTRE_M, EGO_WIDTH_M
+from ...vehicle import NUSCENES_CAR, Vehicle
 from .scene import PDM_DT_S, PDM_STEPS, PDMScene
 from .tracker import StateIndex
 
@@ -86,11 +86,11 @@ class PDMScorerConfig:
                              f"{self.lk_max_deviation_m=} > 0")
 
 
-def ego_corners(states: np.ndarray) -> np.ndarray:
+def ego_corners(states: np.ndarray, vehicle: Vehicle = NUSCENES_CAR) -> np.ndarray:
     """(..., STATE_DIM) rear-axle states -> (..., 4, 2) box corners FL, FR, RR, RL."""
     x, y, yaw = states[..., StateIndex.X], states[..., StateIndex.Y], states[..., StateIndex.YAW]
-    return box_corners(x + EGO_ORIGIN_TO_BOX_CENTRE_M * np.cos(yaw), y + EGO_ORIGIN_TO_BOX_CENTRE_M * np.sin(yaw),
-                       yaw, EGO_LENGTH_M, EGO_WIDTH_M)
+    return box_corners(x + vehicle.rear_axle_to_centre * np.cos(yaw), y + vehicle.rear_axle_to_centre * np.sin(yaw),
+                       yaw, vehicle.length, vehicle.width)
 
 
 def box_corners(cx, cy, yaw, length, width) -> np.ndarray:
@@ -111,6 +111,7 @@ class SceneGeometry:
 
     def __init__(self, scene: PDMScene) -> None:
         self.scene = scene
+        self.vehicle = scene.ego.vehicle
         polys = [shapely.Polygon(ext, holes) for ext, holes in scene.drivable_area]
         self.drivable = shapely.unary_union([p.buffer(0) if not p.is_valid else p for p in polys]) if polys else shapely.Polygon()
         shapely.prepare(self.drivable)
@@ -176,7 +177,7 @@ class EgoAreas:
 def ego_areas(geom: SceneGeometry, states: np.ndarray) -> EgoAreas:
     """Where the ego box lies at every step of every proposal (see the module docstring)."""
     B, T = states.shape[:2]
-    corners = ego_corners(states)  # (B, T, 4, 2)
+    corners = ego_corners(states, geom.vehicle)  # (B, T, 4, 2)
     centre = corners.mean(axis=2)  # (B, T, 2)
     off_road = ~shapely.intersects_xy(geom.drivable, corners[..., 0], corners[..., 1]).all(axis=-1)
     n_lanes = len(geom.lane_polys)

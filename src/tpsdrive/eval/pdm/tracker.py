@@ -98,8 +98,8 @@ Deliberate differences from navsim, all named:
 - The two regularised least-squares fits are solved as described in step 2 (navsim: ``pinv`` of
   the normal matrices in its unknowns). Both problems are strictly convex, so the minimiser is
   the same; the test suite checks it against nuPlan's formulation.
-- Wheelbase ``constants.EGO_WHEELBASE_M`` (2.588 m, this project's ego) instead of nuPlan's
-  Pacifica (3.089 m).
+- Wheelbase: the ego's vehicle's (``PDMEgo.vehicle``, tpsdrive/vehicle.py): the nuScenes car's
+  2.588 m for this project's scenes, nuPlan's Pacifica's 3.089 m for NAVSIM's.
 
 References: Dauner et al., "NAVSIM: Data-Driven Non-Reactive Autonomous Vehicle Simulation and
 Benchmarking", NeurIPS 2024 Datasets & Benchmarks (github.com/autonomousvision/navsim,
@@ -111,13 +111,13 @@ Facts were read there; the code here is written from the equations above.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 
-from tpsdrive.constants import EGO_WHEELBASE_M
 from tpsdrive.eval.pdm.scene import PDM_DT_S, PDM_STEPS, PLAN_DT_S, PLAN_POSES, PDMEgo
 
 
@@ -165,7 +165,7 @@ class TrackerConfig:
     min_acceleration: float = -math.inf  # [m/s^2] navsim: none
     max_acceleration: float = math.inf  # [m/s^2] navsim: none
     steer_init_min_speed: float = 0.2  # [m/s] below this the initial steering angle is 0
-    wheelbase: float = EGO_WHEELBASE_M  # [m]
+    wheelbase: float | None = None  # [m]; None: the ego's vehicle's (PDMEgo.vehicle)
     lateral_accel: str = "centripetal"  # AY = v * yaw_rate; "navsim": AY = 0 after row 0
 
     def __post_init__(self) -> None:
@@ -177,7 +177,7 @@ class TrackerConfig:
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 bad(name, "a finite number >= 0")
         for name in ("r_longitudinal", "r_lateral", "jerk_penalty", "curvature_rate_penalty",
-                     "initial_curvature_penalty", "stopping_gain", "wheelbase"):
+                     "initial_curvature_penalty", "stopping_gain") + (("wheelbase",) if self.wheelbase is not None else ()):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 bad(name, "a finite number > 0")
         if len(self.q_lateral) != 3 or not all(math.isfinite(q) and q >= 0 for q in self.q_lateral):
@@ -231,7 +231,7 @@ def track(reference: np.ndarray, ego: PDMEgo, dt: float = PDM_DT_S,
     T is 41 for a NAVSIM plan (any T >= 4 works); row 0 of the reference is the current pose, and
     row 0 of the output is the initial state built from ``ego`` (module docstring).
     """
-    cfg = config if config is not None else TrackerConfig()
+    cfg = _for_vehicle(config if config is not None else TrackerConfig(), ego)
     ref = np.asarray(reference, dtype=np.float64)
     if ref.ndim != 3 or ref.shape[2] != 3 or ref.shape[1] < 4:
         raise ValueError(f"reference has shape {ref.shape}, expected (B, T >= 4, 3) poses x, y, heading")
@@ -258,9 +258,14 @@ def track(reference: np.ndarray, ego: PDMEgo, dt: float = PDM_DT_S,
     return np.ascontiguousarray(sim.transpose(2, 0, 1))  # (B, T, STATE_DIM)
 
 
+def _for_vehicle(cfg: TrackerConfig, ego: PDMEgo) -> TrackerConfig:
+    """The config with its wheelbase: the one it names, else the ego's vehicle's."""
+    return cfg if cfg.wheelbase is not None else dataclasses.replace(cfg, wheelbase=ego.vehicle.wheelbase)
+
+
 def initial_state(ego: PDMEgo, config: TrackerConfig | None = None) -> np.ndarray:
     """(STATE_DIM,) row 0 of every simulation: pose 0, the ego's speed / acceleration, steering from yaw rate."""
-    cfg = config if config is not None else TrackerConfig()
+    cfg = _for_vehicle(config if config is not None else TrackerConfig(), ego)
     speed = float(ego.velocity[0])
     accel = min(max(float(ego.acceleration[0]), cfg.min_acceleration), cfg.max_acceleration)
     if abs(speed) >= cfg.steer_init_min_speed and speed != 0.0:
