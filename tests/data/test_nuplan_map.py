@@ -41,8 +41,8 @@ def test_layers_come_back_in_utm_to_the_millimetre(maps):
     gpkg = GeoPackage(maps / ml.LOCATION / ml.VERSION / "map.gpkg")
     assert gpkg.target_crs == ml.CRS
     lanes = gpkg.layer("baseline_paths", ("lane_fid", "lane_connector_fid"))
-    assert lanes.fids == ["1", "2"] and lanes.columns["lane_fid"] == [1, None]
-    assert lanes.columns["lane_connector_fid"] == [None, ml.CONNECTOR]
+    assert lanes.fids == ["1", "2", "3"] and lanes.columns["lane_fid"] == [1, None, 2]
+    assert lanes.columns["lane_connector_fid"] == [None, ml.CONNECTOR, None]
     want = ml.LAYERS["baseline_paths"][0][0]
     np.testing.assert_allclose(np.asarray(lanes.geometries[0].coords), np.asarray(want.coords), atol=1e-3)
 
@@ -77,7 +77,7 @@ def test_the_navsim_reader_gives_each_scene_its_map_and_lights(tmp_path, maps):
                           map_radius_m=60.0)
     sample, targets = reader[0]
     assert targets.vector_map.lanes and targets.vector_map.drivable_area
-    # the fixture's frames report connectors 101 (red) and 102, neither on this map: no light placed
+    # the frames report connectors 7 (on this map, ~90 m away: outside the 60-m crop) and 102 (not on it)
     assert targets.vector_map.light_states == []
     lane = next(e for e in targets.vector_map.lanes if e.token == "baseline_paths/1")
     back = sample.ego_pose.apply(lane.points[:, :2])

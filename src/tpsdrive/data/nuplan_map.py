@@ -45,7 +45,7 @@ from ..errors import DatasetError
 from ..frames import Pose
 from ..types import MapElement, VectorMap
 
-__all__ = ["DRIVABLE_LAYERS", "MAP_VERSION", "GeoPackage", "NuPlanMap", "gpkg_geometry"]
+__all__ = ["DRIVABLE_LAYERS", "MAP_VERSION", "GeoPackage", "MapLane", "NuPlanMap", "gpkg_geometry"]
 
 MAP_VERSION = "nuplan-maps-v1.0"
 DRIVABLE_LAYERS = ("road_segments", "intersections", "generic_drivable_areas", "carpark_areas")
@@ -67,6 +67,24 @@ def gpkg_geometry(blob: bytes):
     if (flags >> 4) & 1:
         return None
     return shapely.from_wkb(blob[8 + _ENVELOPE_BYTES[envelope]:])
+
+
+@dataclass
+class MapLane:
+    """A lane or lane connector with its topology (global frame): for the PDM scene of a NAVSIM frame.
+
+    token: 'lane/<fid>' or 'lane_connector/<fid>'; centerline (N, 3) x, y, heading (its baseline path);
+    polygon (M, 2) exterior; speed_limit m/s or None; roadblock: the lane group (lanes) or lane-group connector
+    (connectors) it belongs to, the ids NAVSIM's route lists; successors: tokens of the lanes traffic enters next.
+    """
+
+    token: str
+    centerline: np.ndarray
+    polygon: np.ndarray
+    speed_limit: float | None
+    is_connector: bool
+    roadblock: str | None
+    successors: list[str]
 
 
 @dataclass
@@ -158,6 +176,62 @@ class NuPlanMap:
         self.location = location
         self.gpkg = GeoPackage(root / location / str(meta[location]["version"]) / "map.gpkg")
         self._trees: dict[str, shapely.STRtree] = {}
+        self._lanes: list[MapLane] | None = None
+
+    def lanes(self) -> list[MapLane]:
+        """Every lane and lane connector that has a baseline path and a polygon (read once; the devkit's links:
+        baseline_paths.lane_fid -> lanes_polygons, .lane_connector_fid -> lane_connectors and its polygon in
+        gen_lane_connectors_scaled_width_polygons; traffic flows exit_lane -> connector -> entry_lane)."""
+        if self._lanes is not None:
+            return self._lanes
+        paths = self.gpkg.layer("baseline_paths", ("lane_fid", "lane_connector_fid"))
+        lanes = self.gpkg.layer("lanes_polygons", ("lane_group_fid", "speed_limit_mps"))
+        conns = self.gpkg.layer("lane_connectors", ("exit_lane_fid", "entry_lane_fid", "lane_group_connector_fid",
+                                                    "speed_limit_mps"))
+        conn_polys = self.gpkg.layer("gen_lane_connectors_scaled_width_polygons", ("lane_connector_fid",))
+        lane_row = {f: i for i, f in enumerate(lanes.fids)}
+        conn_row = {f: i for i, f in enumerate(conns.fids)}
+        conn_poly = {_fid(c): i for i, c in enumerate(conn_polys.columns["lane_connector_fid"]) if _fid(c)}
+        after_lane: dict[str, list[str]] = {}
+        for i, f in enumerate(conns.fids):
+            after_lane.setdefault(_fid(conns.columns["exit_lane_fid"][i]) or "", []).append(f"lane_connector/{f}")
+        out = []
+        for i, geom in enumerate(paths.geometries):
+            xy = np.asarray(geom.coords)[:, :2]
+            if len(xy) < 2:
+                continue
+            line = np.column_stack([xy, _headings(xy)])
+            lane, conn = _fid(paths.columns["lane_fid"][i]), _fid(paths.columns["lane_connector_fid"][i])
+            if lane is not None and lane in lane_row:
+                r = lane_row[lane]
+                out.append(MapLane(f"lane/{lane}", line, _exterior(lanes.geometries[r]),
+                                   _speed(lanes.columns["speed_limit_mps"][r]), False,
+                                   _fid(lanes.columns["lane_group_fid"][r]), after_lane.get(lane, [])))
+            elif conn is not None and conn in conn_row and conn in conn_poly:
+                r = conn_row[conn]
+                entry = _fid(conns.columns["entry_lane_fid"][r])
+                out.append(MapLane(f"lane_connector/{conn}", line, _exterior(conn_polys.geometries[conn_poly[conn]]),
+                                   _speed(conns.columns["speed_limit_mps"][r]), True,
+                                   _fid(conns.columns["lane_group_connector_fid"][r]),
+                                   [f"lane/{entry}"] if entry is not None else []))
+        self._lanes = out
+        self._lane_tree = shapely.STRtree([shapely.Polygon(ln.polygon) for ln in out])
+        return out
+
+    def lanes_near(self, xy: np.ndarray, radius_m: float) -> list[MapLane]:
+        """The lanes whose polygon meets the disc of radius_m around the global point xy."""
+        lanes = self.lanes()
+        idx = self._lane_tree.query(shapely.Point(*xy).buffer(radius_m, quad_segs=8), predicate="intersects")
+        return [lanes[i] for i in np.sort(idx)]
+
+    def polygons_near(self, names: tuple[str, ...], xy: np.ndarray, radius_m: float) -> list:
+        """Shapely polygons of the layers that meet the disc around xy (global frame)."""
+        disc = shapely.Point(*xy).buffer(radius_m, quad_segs=8)
+        out = []
+        for name in names:
+            layer, idx = self._query(name, disc)
+            out += [part for i in idx for part in shapely.get_parts(layer.geometries[i])]
+        return out
 
     def _query(self, name: str, box, columns: tuple[str, ...] = ()) -> tuple[Layer, np.ndarray]:
         layer = self.gpkg.layer(name, columns)
@@ -219,6 +293,22 @@ class NuPlanMap:
             out.append([xy[0, 0], xy[0, 1], float(np.arctan2(np.sin(heading + np.pi), np.cos(heading + np.pi)))])
             states.append("red" if is_red else "green")
         return (np.array(out, dtype=np.float64) if out else np.zeros((0, 3))), states
+
+
+def _fid(value) -> str | None:
+    """An id column's value as the string of its integer (None for NULL / NaN / empty)."""
+    if value is None or (isinstance(value, float) and not np.isfinite(value)) or value == "":
+        return None
+    return str(int(float(value)))
+
+
+def _speed(value) -> float | None:
+    return float(value) if value is not None and np.isfinite(float(value)) and float(value) > 0 else None
+
+
+def _exterior(geom) -> np.ndarray:
+    part = max(shapely.get_parts(geom), key=lambda g: g.area)
+    return np.asarray(part.exterior.coords)[:-1, :2]
 
 
 def _headings(xy: np.ndarray) -> np.ndarray:

@@ -1,0 +1,94 @@
+"""PDM scenes of NAVSIM scenes (eval/pdm/navsim_export.py) on the NAVSIM and nuPlan-map fixtures in the documented
+layouts: the Pacifica's state and past, tracks interpolated from 2 Hz, the route from the roadblock ids, the lights
+of the frames, and the project's scorer run on the result."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fixtures import navsim_layout as nl
+from fixtures import nuplan_map_layout as ml
+from pdm_scenes import score
+from tpsdrive.data.navsim import NavsimReader
+from tpsdrive.data.navsim_logs import SceneFilter
+from tpsdrive.errors import DatasetError
+from tpsdrive.eval.pdm.navsim_export import NuPlanMaps, export_navsim_scenes, navsim_pdm_scene
+from tpsdrive.eval.pdm.scene import PDMScene
+from tpsdrive.vehicle import PACIFICA
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("navsim")
+    nl.write_navsim_root(root / "data", n_logs=1, images=False)
+    ml.write_nuplan_maps(root / "maps")
+    reader = NavsimReader(root / "data", "mini", SceneFilter(frame_interval=1), images=False)
+    return reader, NuPlanMaps(root / "maps")
+
+
+def test_the_ego_is_the_pacifica_with_its_past_every_tenth_of_a_second(setup):
+    reader, maps = setup
+    scene = navsim_pdm_scene(reader, 0, maps)
+    k = int(reader.sample_tokens[0][2:], 16)
+    assert scene.ego.vehicle == PACIFICA
+    np.testing.assert_allclose(scene.ego.velocity, [nl.SPEED, 0.0])
+    assert scene.ego.yaw_rate == pytest.approx(nl.SPEED / nl.RADIUS)
+    past = scene.ego.past
+    np.testing.assert_allclose(past[:, 0], np.arange(-15, 0) * 0.1, atol=1e-12)
+    for row in (past[0], past[-1]):  # on the circle, in the frame at t (chords: within the 1.6-cm sagitta)
+        d = nl.SPEED / nl.RADIUS * row[0]
+        np.testing.assert_allclose(row[1:4], [nl.RADIUS * np.sin(d), nl.RADIUS * (1 - np.cos(d)), d], atol=0.02)
+        np.testing.assert_allclose(row[4:8], [nl.SPEED, 0.0, 0.0, nl.SPEED ** 2 / nl.RADIUS])
+    np.testing.assert_allclose(scene.previous_pose, past[-5, 1:4], atol=1e-9)
+    assert scene.previous_token == f"00{k - 1:014x}"
+
+
+def test_tracks_routes_and_lights(setup):
+    reader, maps = setup
+    scene = navsim_pdm_scene(reader, 0, maps)
+    k = int(reader.sample_tokens[0][2:], 16)
+    car = next(a for a in scene.agents if a.token == "track-car")
+    sign = next(a for a in scene.agents if a.token == "track-sign")
+    assert car.category == "vehicle" and sign.category == "static" and car.length == pytest.approx(4.5)
+    want = nl.to_ego(k, *nl.CAR_GLOBAL)
+    assert np.isfinite(car.states).all()  # in every frame of the 4 s: every 0.1-s row
+    np.testing.assert_allclose(car.states[:, :3] - [want[0], want[1], want[2]], 0.0, atol=1e-6)  # it stands still
+    np.testing.assert_allclose(car.states[:, 3:5], 0.0, atol=1e-6)
+    lanes = {ln.token: ln for ln in scene.lanes}
+    assert lanes["lane/1"].on_route and lanes[f"lane_connector/{ml.CONNECTOR}"].on_route
+    assert not lanes["lane/2"].on_route and lanes["lane/1"].speed_limit == 15.0
+    # the light on connector 7: at step i the state of frame k + i // 5 (red when its index % 4 < 2)
+    light = lanes[f"lane_connector/{ml.CONNECTOR}"].light
+    want = ["red" if (k + i // 5) % 4 < 2 else "green" for i in range(41)]
+    assert scene.lights[light] == want
+    # the route: lane 1 from its start, then the connector, in the frame at t
+    start = reader[0][0].ego_pose.inverse().apply(np.array([ml.ORIGIN + [-20.0, -1.75]]))[0]
+    np.testing.assert_allclose(scene.route_centerline[0, :2], start, atol=2e-3)
+    assert len(scene.route_centerline) == 3 + 2  # lane 1's three vertices, the connector's other two
+    np.testing.assert_allclose(scene.human, reader[0][1].trajectory.poses)
+
+
+def test_the_scorer_scores_it_and_the_file_round_trips(setup):
+    reader, maps = setup
+    scenes = export_navsim_scenes(reader, maps)
+    assert len(scenes) == len(reader)
+    scene = PDMScene.from_json(scenes[0].to_json())
+    assert scene.ego.vehicle == PACIFICA
+    row = score(scene, scene.human)
+    assert 0.0 <= row["pdms"] <= 1.0 and row["nc"] == 1.0  # the human passes the parked car
+
+
+def test_a_route_that_is_not_on_the_map_is_one_line(setup, tmp_path):
+    reader, maps = setup
+    names = nl.write_navsim_root(tmp_path, n_logs=1, images=False)
+    import pickle
+
+    path = tmp_path / "navsim_logs" / "mini" / f"{names[0]}.pkl"
+    frames = pickle.loads(path.read_bytes())
+    for fr in frames:
+        fr["roadblock_ids"] = ["999"] if fr["roadblock_ids"] else []
+    path.write_bytes(pickle.dumps(frames))
+    other = NavsimReader(tmp_path, "mini", images=False)
+    with pytest.raises(DatasetError, match=r"none of its roadblocks \['999'\] has a lane"):
+        navsim_pdm_scene(other, 0, maps)
