@@ -239,11 +239,29 @@ def _cmd_eval_pdm(args) -> int:
 
 
 def _cmd_eval_pdm_export(args) -> int:
+    if args.navsim_root is not None:
+        return _navsim_pdm_export(args)
     from .eval.pdm.export import export_scenes_file
 
     cfg = load_config(args.config, args.set)
     n = export_scenes_file(args.dataroot or cfg.data.dataroot, args.split, args.out)
     print(f"wrote {n} PDM scenes to {args.out}")
+    return 0
+
+
+def _navsim_pdm_export(args) -> int:
+    from .data.navsim import NavsimReader
+    from .data.navsim_logs import SceneFilter, load_scene_filter
+    from .eval.pdm.navsim_export import NuPlanMaps, export_navsim_scenes
+    from .eval.pdm.scene import save_scenes
+
+    if args.maps_root is None:
+        raise ConfigError("--navsim-root needs --maps-root (nuPlan's maps: <maps_root>/nuplan-maps-v1.0.json)")
+    scene_filter = load_scene_filter(args.scene_filter) if args.scene_filter else SceneFilter()
+    reader = NavsimReader(args.navsim_root, args.split, scene_filter, images=False)
+    scenes = export_navsim_scenes(reader, NuPlanMaps(args.maps_root))
+    save_scenes(scenes, args.out)
+    print(f"wrote {len(scenes)} PDM scenes of NAVSIM split {args.split} to {args.out}")
     return 0
 
 
@@ -485,8 +503,13 @@ def build_parser() -> argparse.ArgumentParser:
     pd.add_argument("--no-cache", action="store_true", help="recompute the PDM-Closed reference (else <scenes>.pdm_cache.json)")
     pd.set_defaults(func=_cmd_eval_pdm)
 
-    px = evsub.add_parser("pdm-export", help="export synthetic-world keyframes as PDM scenes")
+    px = evsub.add_parser("pdm-export", help="export keyframes as PDM scenes: a nuScenes-format dataroot (the "
+                          "synthetic world, real nuScenes) or NAVSIM logs (--navsim-root)")
     px.add_argument("--dataroot", default=None, help="default: data.dataroot of the config")
+    px.add_argument("--navsim-root", default=None, help="OpenScene data root (navsim_logs/<split>/, sensor_blobs/)")
+    px.add_argument("--maps-root", default=None, help="nuPlan's maps (with --navsim-root)")
+    px.add_argument("--scene-filter", default=None,
+                    help="navsim scene-filter yaml, e.g. navtest.yaml (with --navsim-root; default: all_scenes)")
     px.add_argument("--split", required=True)
     px.add_argument("--out", required=True)
     common(px)

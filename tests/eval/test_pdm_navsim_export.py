@@ -92,3 +92,28 @@ def test_a_route_that_is_not_on_the_map_is_one_line(setup, tmp_path):
     other = NavsimReader(tmp_path, "mini", images=False)
     with pytest.raises(DatasetError, match=r"none of its roadblocks \['999'\] has a lane"):
         navsim_pdm_scene(other, 0, maps)
+
+
+def test_eval_pdm_export_and_eval_pdm_on_navsim_data(setup, tmp_path, capsys):
+    """`tpsdrive eval pdm-export --navsim-root` writes the scenes, `tpsdrive eval pdm` scores plans on them."""
+    import json
+
+    from tpsdrive.cli import main
+
+    reader, maps = setup
+    filt = tmp_path / "two.yaml"
+    filt.write_text("frame_interval: 1\nmax_scenes: 2\n")
+    out = tmp_path / "scenes.json"
+    assert main(["eval", "pdm-export", "--navsim-root", reader.dataroot, "--maps-root", str(maps.root), "--split",
+                 "mini", "--scene-filter", str(filt), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert [s["token"] for s in doc["scenes"]] == reader.sample_tokens[:2]
+    assert doc["scenes"][0]["ego"]["vehicle"] == "pacifica"
+    plans = tmp_path / "plans.json"
+    plans.write_text(json.dumps({"format": "tpsdrive.pdm_trajectories/1",
+                                 "trajectories": {s["token"]: s["human"] for s in doc["scenes"]}}))
+    assert main(["eval", "pdm", "--scenes", str(out), "--trajectories", str(plans), "--version", "v2",
+                 "--out", str(tmp_path / "res.json")]) == 0
+    assert main(["eval", "pdm-export", "--navsim-root", reader.dataroot, "--split", "mini", "--out",
+                 str(tmp_path / "x.json")]) == 2
+    assert "--maps-root" in capsys.readouterr().err
