@@ -66,13 +66,19 @@ def test_the_current_frames_pose_trajectory_and_kinematics_by_hand(every_frame):
 def test_boxes_in_the_ego_frame_classes_mapped_and_the_future_frame(every_frame):
     sample, targets = every_frame[1]
     k = int(every_frame.sample_tokens[1][2:], 16)
-    boxes = targets.boxes
-    assert len(boxes) == 1 and boxes.class_names == ["car"]  # the construction sign has no detection class
+    assert targets.boxes.class_names == ["car", "car"]  # the construction sign has no detection class
+    assert targets.boxes.instance_tokens == ["track-car", "track-mover"]
+    mover = targets.boxes.select(np.array([False, True]))
+    c, s = np.cos(nl.ego_state(k)[2]), np.sin(nl.ego_state(k)[2])
+    np.testing.assert_allclose(mover.velocity[0], [nl.MOVER_SPEED * c, -nl.MOVER_SPEED * s])  # annotated, ego frame
+    boxes = targets.boxes.select(np.array([True, False]))
     cx, cy, cyaw = nl.to_ego(k, *nl.CAR_GLOBAL)
     np.testing.assert_allclose(boxes.center[0], [cx, cy, 0.8], atol=1e-9)
     np.testing.assert_allclose(boxes.size[0], [4.5, 1.9, 1.6])
     assert boxes.yaw[0] == pytest.approx(cyaw) and -np.pi <= boxes.yaw[0] < np.pi  # the +2 pi is wrapped away
     assert boxes.instance_tokens == ["track-car"]
+    # the pose is planar (navsim's SE2): the 60-m height and the 1-degree pitch of the fixture's ego do not move it
+    np.testing.assert_allclose(sample.ego_pose.apply(boxes.center[:1])[0, :2], nl.CAR_GLOBAL[:2], atol=1e-9)
     # the same parked car seen from the frame 0.5 s later, in that frame's ego frame
     fx, fy, _ = nl.to_ego(k + 1, *nl.CAR_GLOBAL)
     np.testing.assert_allclose(targets.future_boxes.center[0, :2], [fx, fy], atol=1e-9)
@@ -84,13 +90,13 @@ def test_boxes_in_the_ego_frame_classes_mapped_and_the_future_frame(every_frame)
 
 
 def test_the_eight_cameras_and_their_extrinsics(every_frame):
-    sample, _ = every_frame[0]  # log 0: lidar 1.8 m above the rear axle
+    sample, _ = every_frame[0]  # log 0 names a lidar 1.8 m above the rear axle: navsim does not read it, nor do we
     assert tuple(sample.cameras) == NAVSIM_CAMERA_CHANNELS
     front = sample.cameras["CAM_F0"]
     assert front.image.shape == (16, 32, 3) and front.image.dtype == np.uint8
-    # 10 m along the camera's optical axis (+z) is 10 m ahead of the camera, 1.5 m ahead / 1.6 + 1.8 m up
-    np.testing.assert_allclose(front.sensor_to_ego.apply(np.array([[0.0, 0.0, 10.0]]))[0], [11.5, 0.0, 3.4])
-    s1, _ = every_frame[len(every_frame) - 1]  # log 1: no lidar2ego -> the extrinsics are taken as ego-frame ones
+    # 10 m along the camera's optical axis (+z) is 10 m ahead of the camera, mounted 1.5 m ahead and 1.6 m up
+    np.testing.assert_allclose(front.sensor_to_ego.apply(np.array([[0.0, 0.0, 10.0]]))[0], [11.5, 0.0, 1.6])
+    s1, _ = every_frame[len(every_frame) - 1]  # log 1 names no lidar2ego: the same extrinsics
     np.testing.assert_allclose(s1.cameras["CAM_F0"].sensor_to_ego.translation, [1.5, 0.0, 1.6])
 
 

@@ -41,8 +41,8 @@ def test_layers_come_back_in_utm_to_the_millimetre(maps):
     gpkg = GeoPackage(maps / ml.LOCATION / ml.VERSION / "map.gpkg")
     assert gpkg.target_crs == ml.CRS
     lanes = gpkg.layer("baseline_paths", ("lane_fid", "lane_connector_fid"))
-    assert lanes.fids == ["1", "2", "3"] and lanes.columns["lane_fid"] == [1, None, 2]
-    assert lanes.columns["lane_connector_fid"] == [None, ml.CONNECTOR, None]
+    assert lanes.fids == ["1", "2", "3", "4"] and lanes.columns["lane_fid"] == [1, None, 2, None]
+    assert lanes.columns["lane_connector_fid"] == [None, ml.CONNECTOR, None, ml.OFF_ROUTE]
     want = ml.LAYERS["baseline_paths"][0][0]
     np.testing.assert_allclose(np.asarray(lanes.geometries[0].coords), np.asarray(want.coords), atol=1e-3)
 
@@ -56,7 +56,8 @@ def test_the_crop_in_the_ego_frame(maps):
     np.testing.assert_allclose(lane.points[-1, :2], [-1.75, -100.0], atol=2e-3)
     # kept whole when they touch the 220-m square; the intersection 2 km away is not
     assert {e.token.split("/")[0] for e in vmap.drivable_area} == {"road_segments", "generic_drivable_areas",
-                                                                   "carpark_areas"}
+                                                                   "carpark_areas", "intersections"}
+    assert "intersections/1" not in {e.token for e in vmap.drivable_area}  # the one 2 km away
     assert len(vmap.ped_crossing) == 1 and len(vmap.walkway) == 1 and len(vmap.stop_line) == 1
     assert len(vmap.lane_divider) == 2 and vmap.road_divider == []
     # the light of connector 7 at the connector's first vertex (100 m along map +x), facing back along it;
@@ -77,8 +78,11 @@ def test_the_navsim_reader_gives_each_scene_its_map_and_lights(tmp_path, maps):
                           map_radius_m=60.0)
     sample, targets = reader[0]
     assert targets.vector_map.lanes and targets.vector_map.drivable_area
-    # the frames report connectors 7 (on this map, ~90 m away: outside the 60-m crop) and 102 (not on it)
-    assert targets.vector_map.light_states == []
+    # the frames report connectors 7 (on this map, ~90 m away: outside the 60-m crop), 8 (red, in it) and 102 (on no
+    # map): the vector map has every light of the crop, on the route or not
+    assert targets.vector_map.light_states == ["red"]
+    np.testing.assert_allclose(sample.ego_pose.apply(targets.vector_map.traffic_lights[:, :2])[0],
+                               ml.ORIGIN + [60.0, 1.75], atol=2e-3)
     lane = next(e for e in targets.vector_map.lanes if e.token == "baseline_paths/1")
     back = sample.ego_pose.apply(lane.points[:, :2])
     np.testing.assert_allclose(back[0], ml.ORIGIN + [-20.0, -1.75], atol=2e-3)
@@ -124,4 +128,5 @@ def test_a_navsim_scene_gets_the_temporal_raster_bev_and_backward_velocities(tmp
     assert sample.bev[names.index("hist1_occ_car")].sum() > 0  # frame 2 of the window, warped to t
     window = reader.scenes[reader.sample_tokens[0]]
     perceived = _boxes(window[3], "here", previous=window[2])
-    np.testing.assert_allclose(perceived.velocity, 0.0, atol=1e-6)
+    np.testing.assert_allclose(perceived.velocity[0], 0.0, atol=1e-6)  # the parked car
+    np.testing.assert_allclose(perceived.velocity[1], targets.boxes.velocity[1], atol=1e-6)  # the mover: its 3 m/s

@@ -55,8 +55,17 @@ def test_tracks_routes_and_lights(setup):
     assert np.isfinite(car.states).all()  # in every frame of the 4 s: every 0.1-s row
     np.testing.assert_allclose(car.states[:, :3] - [want[0], want[1], want[2]], 0.0, atol=1e-6)  # it stands still
     np.testing.assert_allclose(car.states[:, 3:5], 0.0, atol=1e-6)
+    # the mover: positions interpolated, its annotated velocity rotated into the frame at t
+    mover = next(a for a in scene.agents if a.token == "track-mover")
+    for i in (0, 7, 40):
+        x, y, _ = nl.to_ego(k, *nl.mover_global(k + i / 5))
+        np.testing.assert_allclose(mover.states[i, :2], [x, y], atol=1e-6)
+        c, s = np.cos(nl.ego_state(k)[2]), np.sin(nl.ego_state(k)[2])
+        np.testing.assert_allclose(mover.states[i, 3:5], [nl.MOVER_SPEED * c, -nl.MOVER_SPEED * s], atol=1e-6)
     lanes = {ln.token: ln for ln in scene.lanes}
     assert lanes["lane/1"].on_route and lanes[f"lane_connector/{ml.CONNECTOR}"].on_route
+    # connector 8 is red in every frame but not on the route: navsim makes no red-light obstacle of it
+    assert not lanes[f"lane_connector/{ml.OFF_ROUTE}"].on_route and lanes[f"lane_connector/{ml.OFF_ROUTE}"].light is None
     assert not lanes["lane/2"].on_route and lanes["lane/1"].speed_limit == 15.0
     # the light on connector 7: at step i the state of frame k + i // 5 (red when its index % 4 < 2)
     light = lanes[f"lane_connector/{ml.CONNECTOR}"].light
@@ -77,6 +86,8 @@ def test_the_scorer_scores_it_and_the_file_round_trips(setup):
     assert scene.ego.vehicle == PACIFICA
     row = score(scene, scene.human)
     assert 0.0 <= row["pdms"] <= 1.0 and row["nc"] == 1.0  # the human passes the parked car
+    # the drivable area is navsim's: lane groups, intersections, car parks (not the road segment under the crop)
+    assert len(scene.drivable_area) >= 1
 
 
 def test_a_route_that_is_not_on_the_map_is_one_line(setup, tmp_path):

@@ -13,10 +13,12 @@ A scene is navsim's window of 4 history + 10 future frames (`SceneFilter`); the 
 its current frame, index num_history_frames - 1 = 3. What each field is, against navsim's own dataclasses:
 
 - frames: the ego frame is nuPlan's, origin the rear axle, x forward, y left (the nuScenes ego frame's convention,
-  whose origin is also the rear axle); `Sample.ego_pose` = ego2global (w, x, y, z quaternion), in the map's UTM frame.
+  whose origin is also the rear axle); `Sample.ego_pose` = ego2global in the map's UTM frame, planar as navsim's
+  SE2 poses: (x, y, the w, x, y, z quaternion's yaw), z kept, pitch and roll dropped (`ego_pose`).
 - `Sample.cameras`: the NAVSIM rig (constants.NAVSIM_CAMERA_CHANNELS, the eight in navsim's order), images read
-  from sensor_blobs (`images=False`: empty images, for readers of annotations only); sensor_to_ego = lidar2ego
-  (identity when the frame has none) after the cams' sensor2lidar extrinsics.
+  from sensor_blobs (`images=False`: empty images, for readers of annotations only); sensor_to_ego = the cams'
+  sensor2lidar extrinsics as they are: nuPlan's camera -> vehicle extrinsics under another name, which navsim
+  itself uses against the ego-frame merged point cloud (lidar2ego is not read, as navsim does not).
 - `Sample.command`: the log's driving_command (left / straight / right from the route 20 m ahead, not from the
   future trajectory as for nuScenes); its fourth value, unknown, reads as straight (the model has three commands).
 - `Sample.kinematics`: ego_dynamic_state's (vx, vy) and (ax, ay), already in the ego frame; the yaw rate from the
@@ -69,8 +71,12 @@ def _pose(translation, rotation) -> Pose:
 
 
 def ego_pose(frame: dict) -> Pose:
-    """ego -> global of one frame (its rear axle)."""
-    return _pose(frame["ego2global_translation"], frame["ego2global_rotation"])
+    """ego -> global of one frame (its rear axle), planar as navsim takes it: (x, y, heading) with the heading the
+    yaw of the w, x, y, z quaternion (navsim's SE2 poses; z kept, pitch and roll dropped, so that a 2D point moved
+    between frames never picks up z x pitch)."""
+    full = _pose(frame["ego2global_translation"], frame["ego2global_rotation"])
+    x, y, z = full.translation
+    return Pose.from_xy_yaw(float(x), float(y), full.yaw, float(z))
 
 
 class NavsimReader:
@@ -186,14 +192,11 @@ class NavsimReader:
         cam = frame["cams"].get(channel)
         if cam is None:
             raise DatasetError(f"{self._where(frame)}: no camera {channel} (cams has {sorted(frame['cams'])})")
-        lidar_to_ego = (_pose(frame["lidar2ego_translation"], frame["lidar2ego_rotation"])
-                        if "lidar2ego_translation" in frame and "lidar2ego_rotation" in frame
-                        else Pose(np.eye(3), np.zeros(3)))
-        sensor_to_lidar = Pose(np.asarray(cam["sensor2lidar_rotation"], dtype=np.float64).reshape(3, 3),
+        sensor_to_ego = Pose(np.asarray(cam["sensor2lidar_rotation"], dtype=np.float64).reshape(3, 3),
                                np.asarray(cam["sensor2lidar_translation"], dtype=np.float64).reshape(3))
         image = self._image(frame, cam["data_path"]) if self.images else np.zeros((0, 0, 3), np.uint8)
         return CameraImage(channel, image, np.asarray(cam["cam_intrinsic"], dtype=np.float64).reshape(3, 3),
-                           lidar_to_ego.compose(sensor_to_lidar))
+                           sensor_to_ego)
 
     def _image(self, frame: dict, data_path: str) -> np.ndarray:
         from PIL import Image, UnidentifiedImageError

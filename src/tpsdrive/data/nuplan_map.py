@@ -109,7 +109,7 @@ class GeoPackage:
         except sqlite3.DatabaseError as e:
             raise DatasetError(f"{self.path}: not a GeoPackage ({e})") from None
         self._geometry_columns = {t: (c, s) for t, c, s in rows}
-        self._cache: dict[str, Layer] = {}
+        self._cache: dict[tuple, Layer] = {}
         self.target_crs = self._meta().get("projectedCoordSystem")
 
     def _meta(self) -> dict[str, str]:
@@ -128,8 +128,9 @@ class GeoPackage:
 
     def layer(self, name: str, columns: tuple[str, ...] = ()) -> Layer:
         """A feature table with the named attribute columns (missing columns read as None)."""
-        if name in self._cache:
-            return self._cache[name]
+        key = (name, tuple(columns))
+        if key in self._cache:
+            return self._cache[key]
         if name not in self._geometry_columns:
             raise DatasetError(f"{self.path}: no feature layer {name!r} (has {sorted(self._geometry_columns)})")
         geom_col, srs_id = self._geometry_columns[name]
@@ -137,21 +138,31 @@ class GeoPackage:
         wanted = [c for c in columns if c in present]
         sql = ", ".join([f'"{c}"' for c in ["fid", geom_col, *wanted]])
         rows = self._db.execute(f'SELECT {sql} FROM "{name}"').fetchall()
-        geoms = np.array([gpkg_geometry(r[1]) for r in rows], dtype=object)
+        geoms = np.empty(len(rows), dtype=object)
+        for i, r in enumerate(rows):
+            try:
+                geoms[i] = gpkg_geometry(r[1])
+            except (ValueError, IndexError, shapely.errors.GEOSException) as e:
+                raise DatasetError(f"{self.path}: layer {name!r}, fid {r[0]}: unreadable geometry ({e})") from None
         keep = np.array([g is not None for g in geoms], dtype=bool)
         rows = [r for r, k in zip(rows, keep) if k]
         geoms = self._to_target(geoms[keep], srs_id)
         cols = {c: [r[2 + wanted.index(c)] if c in wanted else None for r in rows] for c in columns}
         layer = Layer([str(r[0]) for r in rows], geoms, cols)
-        self._cache[name] = layer
+        self._cache[key] = layer
         return layer
 
     def _to_target(self, geoms: np.ndarray, srs_id: int) -> np.ndarray:
-        if self.target_crs is None or srs_id is None or srs_id <= 0 or not len(geoms):
+        if srs_id is None or srs_id <= 0 or not len(geoms):
             return geoms
         import pyproj
 
         source = pyproj.CRS.from_user_input(self._crs_of(srs_id))
+        if self.target_crs is None:
+            if source.is_geographic:
+                raise DatasetError(f"{self.path}: layers in {source.name} (degrees) and no meta.projectedCoordSystem "
+                                   "to bring them into metres")
+            return geoms
         target = pyproj.CRS.from_user_input(self.target_crs)
         if source == target:
             return geoms
@@ -279,11 +290,11 @@ class NuPlanMap:
         paths = self.gpkg.layer("baseline_paths", ("lane_fid", "lane_connector_fid"))
         by_connector = {}
         for i, c in enumerate(paths.columns["lane_connector_fid"]):
-            if c is not None and not (isinstance(c, float) and np.isnan(c)):
-                by_connector[str(int(c))] = i
+            if _fid(c) is not None:
+                by_connector[_fid(c)] = i
         out, states = [], []
         for connector, is_red in traffic_lights:
-            i = by_connector.get(str(int(connector)))
+            i = by_connector.get(_fid(connector))
             if i is None:
                 continue
             xy = to_ego.apply(np.asarray(paths.geometries[i].coords)[:2, :2])

@@ -87,7 +87,8 @@ def previous_states(scene: PDMScene, plan: np.ndarray | None) -> np.ndarray | No
     t_all, yaw_all = np.append(past[:, 0], 0.0), np.append(past[:, 3], 0.0)  # the pose at t is the origin
     lo, hi = max(r - 1, 0), r + 1  # central difference of the heading (one-sided at the first row)
     yaw_rate = float(wrap_angle(yaw_all[hi] - yaw_all[lo]) / (t_all[hi] - t_all[lo]))
-    ego = PDMEgo(velocity=past[r, 4:6].copy(), acceleration=past[r, 6:8].copy(), yaw_rate=yaw_rate)
+    ego = PDMEgo(velocity=past[r, 4:6].copy(), acceleration=past[r, 6:8].copy(), yaw_rate=yaw_rate,
+                 vehicle=scene.ego.vehicle)
     states = simulate(plan[None], ego)
     x0, y0, yaw0 = scene.previous_pose
     c, s = np.cos(yaw0), np.sin(yaw0)

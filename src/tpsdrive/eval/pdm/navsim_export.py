@@ -13,15 +13,16 @@ is interpolated (the same approximation the real-nuScenes export makes of its 2 
   shorter arc), velocity / acceleration interpolated from the frames' ego_dynamic_state (each in its own frame).
 - ``agents``: every annotated track of the current and the 8 future frames within radius_m, positions and
   headings interpolated between consecutive frames where the track is in both (absent otherwise), the velocity
-  the displacement over that 0.5 s; category vehicle / pedestrian / bicycle as named, traffic_cone, barrier,
+  the annotated gt_velocity_3d interpolated the same way (navsim's tracks carry it, rotated by the ego heading); category vehicle / pedestrian / bicycle as named, traffic_cone, barrier,
   czone_sign and generic_object 'static' (navsim's classes). Token: the track token.
-- ``map`` (nuPlan's GeoPackage, data/nuplan_map.py): the drivable area (road segments, intersections, generic
-  drivable areas, car parks) within the disc, the lanes and lane connectors whose polygon meets it (centre line =
+- ``map`` (nuPlan's GeoPackage, data/nuplan_map.py): the drivable area as navsim's scorer has it (roadblocks =
+  lane groups, intersections, car parks: `PDM_DRIVABLE_LAYERS`) within the disc, the lanes and lane connectors whose polygon meets it (centre line =
   the baseline path, speed limit = the lane's, else ``speed_limit_mps``), the intersections.
 - route: ``on_route`` = lanes whose lane group, and connectors whose lane-group connector, is one of the frame's
   roadblock_ids (NAVSIM's route is its roadblocks); ``route_centerline`` = from the on-route lane under the ego
   (else the nearest), on along on-route successors, the centre lines joined.
-- ``lights``: each lane connector of the frames' traffic_lights gets the light 'lane_connector/<id>': at step k
+- ``lights``: each ON-ROUTE lane connector of the frames' traffic_lights (navsim makes red-light obstacles of those
+  only) gets the light 'lane_connector/<id>': at step k
   the state of the frame k // 5 steps on ('red' if is_red else 'green': NAVSIM's scenario keeps red / not red).
 - ``human``: the reader's trajectory (8 poses at 0.5 s). ``previous``: the frame 0.5 s earlier (its token and
   pose in the frame at t).
@@ -33,7 +34,7 @@ import numpy as np
 import shapely
 
 from ...data.navsim import NavsimReader, ego_pose
-from ...data.nuplan_map import DRIVABLE_LAYERS, MapLane, NuPlanMap
+from ...data.nuplan_map import MapLane, NuPlanMap
 from ...errors import DatasetError
 from ...frames import Pose, wrap_angle
 from ...vehicle import PACIFICA
@@ -45,6 +46,9 @@ __all__ = ["CATEGORY_OF_NAME", "NuPlanMaps", "export_navsim_scenes", "navsim_pdm
 CATEGORY_OF_NAME = {"vehicle": "vehicle", "pedestrian": "pedestrian", "bicycle": "bicycle", "traffic_cone": "static",
                     "barrier": "static", "czone_sign": "static", "generic_object": "static"}
 STEPS_PER_FRAME = 5  # 0.5 s frames at the scorer's 0.1 s
+# what navsim's PDMDrivableMap counts as drivable: roadblocks (lane groups), intersections, car parks (not the
+# devkit's road_segments / generic_drivable_areas union, which the vector map and BEV use)
+PDM_DRIVABLE_LAYERS = ("lane_groups_polygons", "intersections", "carpark_areas")
 
 
 class NuPlanMaps:
@@ -65,53 +69,47 @@ def _in_frame(pose: Pose, xy: np.ndarray, yaw) -> tuple[np.ndarray, np.ndarray]:
     return inv.apply(np.asarray(xy, dtype=np.float64).reshape(-1, 2)), np.asarray(inv.apply_yaw(np.asarray(yaw)))
 
 
-def _tracks(frame: dict) -> dict[str, tuple[np.ndarray, float, str, float, float]]:
-    """track token -> (global xy, global yaw, category, length, width) of one frame's annotations."""
+def _tracks(frame: dict) -> dict[str, tuple[np.ndarray, float, np.ndarray, str, float, float]]:
+    """track token -> (global xy, global yaw, global velocity (2,), category, length, width) of one frame."""
     pose = ego_pose(frame)
     anns = frame["anns"]
     boxes = np.asarray(anns["gt_boxes"], dtype=np.float64).reshape(-1, 7)
+    vel = np.asarray(anns["gt_velocity_3d"], dtype=np.float64).reshape(-1, 3)[:, :2] @ pose.rotation[:2, :2].T
     out = {}
-    for b, name, tok in zip(boxes, anns["gt_names"], anns["track_tokens"]):
+    for b, v, name, tok in zip(boxes, vel, anns["gt_names"], anns["track_tokens"]):
         cat = CATEGORY_OF_NAME.get(str(name))
         if cat is None:
             continue
-        out[str(tok)] = (pose.apply(b[None, :2])[0], float(pose.apply_yaw(b[6])), cat, float(b[3]), float(b[4]))
+        out[str(tok)] = (pose.apply(b[None, :2])[0], float(pose.apply_yaw(b[6])), v, cat, float(b[3]), float(b[4]))
     return out
 
 
 def _agents(frames: list[dict], pose: Pose, radius_m: float) -> list[PDMAgent]:
     """Tracks of frames[0] (now) .. frames[8] (+4 s) interpolated to the 41 steps, in the frame at t."""
     per_frame = [_tracks(fr) for fr in frames]
-    interval = STEPS_PER_FRAME * PDM_DT_S
     centre = pose.translation[:2]
     out = []
     for tok in dict.fromkeys(t for tracks in per_frame for t in tracks):
-        at = [tr.get(tok) for tr in per_frame]  # (xy, yaw, category, length, width) or None per frame
-
-        def velocity(j: int) -> np.ndarray:  # over the interval after frame j, else the one before, else 0
-            for a, b in ((j, j + 1), (j - 1, j)):
-                if 0 <= a and b < len(at) and at[a] is not None and at[b] is not None:
-                    return (at[b][0] - at[a][0]) / interval
-            return np.zeros(2)
-
+        at = [tr.get(tok) for tr in per_frame]  # (xy, yaw, velocity, category, length, width) or None per frame
         states = np.full((PDM_STEPS + 1, 5), np.nan)
         for k in range(PDM_STEPS + 1):
             j, f = divmod(k, STEPS_PER_FRAME)
             if at[j] is None:
                 continue
             if f == 0:
-                states[k] = [*at[j][0], at[j][1], *velocity(j)]
+                states[k] = [*at[j][0], at[j][1], *at[j][2]]
             elif at[j + 1] is not None:
                 w = f / STEPS_PER_FRAME
                 a, b = at[j], at[j + 1]
-                states[k] = [*(a[0] + w * (b[0] - a[0])), a[1] + w * float(wrap_angle(b[1] - a[1])), *velocity(j)]
+                states[k] = [*(a[0] + w * (b[0] - a[0])), a[1] + w * float(wrap_angle(b[1] - a[1])),
+                             *(a[2] + w * (b[2] - a[2]))]
         present = np.isfinite(states[:, 0])
         if not present.any() or np.hypot(*(states[present, :2] - centre).T).min() > radius_m:
             continue
         xy, yaw = _in_frame(pose, states[present, :2], states[present, 2])
         states[present] = np.column_stack([xy, yaw, states[present, 3:5] @ pose.rotation[:2, :2]])  # rotation only
         first = next(a for a in at if a is not None)
-        out.append(PDMAgent(tok, first[2], first[3], first[4], states))
+        out.append(PDMAgent(tok, first[3], first[4], first[5], states))
     return out
 
 
@@ -171,7 +169,7 @@ def navsim_pdm_scene(reader: NavsimReader, index: int, maps: NuPlanMaps, radius_
     nmap = maps[str(cur["map_location"])]
     centre = pose.translation[:2]
     disc = shapely.Point(*centre).buffer(radius_m, quad_segs=16)
-    drivable = shapely.intersection(shapely.union_all(nmap.polygons_near(DRIVABLE_LAYERS, centre, radius_m)), disc)
+    drivable = shapely.intersection(shapely.union_all(nmap.polygons_near(PDM_DRIVABLE_LAYERS, centre, radius_m)), disc)
     areas = []
     for p in shapely.get_parts(drivable):
         if isinstance(p, shapely.Polygon) and p.area > 0:
@@ -189,7 +187,8 @@ def navsim_pdm_scene(reader: NavsimReader, index: int, maps: NuPlanMaps, radius_
     lanes, lights = [], {}
     for ln in near:
         xy, heading = _in_frame(pose, ln.centerline[:, :2], ln.centerline[:, 2])
-        light = ln.token if ln.is_connector and ln.token in light_of else None
+        # navsim's red-light obstacles are those of on-route connectors only (its PDMObservation)
+        light = ln.token if ln.is_connector and ln.token in on_route and ln.token in light_of else None
         if light is not None:
             lights[light] = light_of[light]
         lanes.append(PDMLane(ln.token, np.column_stack([xy, heading]), _in_frame(pose, ln.polygon, 0.0)[0],
