@@ -321,12 +321,22 @@ def _cmd_eval_model(args) -> int:
     if args.max_samples is not None and args.max_samples < 1:
         raise ConfigError(f"--max-samples {args.max_samples}: expected a keyframe count >= 1")
     # the dataroot / split are checked before the weights load
-    reader = reader_of_run(run_config_of(args.checkpoint, required=True), args.dataroot, args.split, version=args.version)
+    run_config = run_config_of(args.checkpoint, required=True)
+    if args.navsim_root is not None:
+        from .data.navsim_logs import SceneFilter, load_scene_filter
+        from .vlm.inference import navsim_reader_of_run
+
+        scene_filter = load_scene_filter(args.scene_filter) if args.scene_filter else SceneFilter()
+        reader = navsim_reader_of_run(run_config, args.navsim_root, args.split, scene_filter, args.maps_root)
+    elif args.dataroot is None:
+        raise ConfigError("eval model needs --dataroot (a nuScenes-format dataset) or --navsim-root (NAVSIM logs)")
+    else:
+        reader = reader_of_run(run_config, args.dataroot, args.split, version=args.version)
     planner = TPSDrive.from_pretrained(args.checkpoint, tokenizer_dir=args.tokenizer, detector_dir=args.detector,
                                        head_dir=args.head)
     with tempfile.TemporaryDirectory(prefix="tpsdrive_eval_") as work:  # the devkit's files; OUT.json is the result
         row = score(planner, reader, work, max_samples=args.max_samples, workers=args.workers)
-    doc = {"checkpoint": str(Path(args.checkpoint).resolve()), "dataroot": str(Path(args.dataroot).resolve()),
+    doc = {"checkpoint": str(Path(args.checkpoint).resolve()), "dataroot": str(Path(reader.dataroot).resolve()),
            "version": reader.version, "split": args.split, **row}
     _write_json_atomic(Path(args.out), doc)
 
@@ -527,7 +537,10 @@ def build_parser() -> argparse.ArgumentParser:
     mo = evsub.add_parser("model", help="a trained TPS-Drive model's metrics row on any dataroot and split "
                                         "(L2 / CR, future NDS / mAP, PDMS / EPDMS; what the data lacks is skipped)")
     mo.add_argument("--checkpoint", required=True, help="a Stage-2/3 run dir (model/ + run_config.json) or its model/ dir")
-    mo.add_argument("--dataroot", required=True)
+    mo.add_argument("--dataroot", default=None, help="a nuScenes-format dataset (or --navsim-root)")
+    mo.add_argument("--navsim-root", default=None, help="OpenScene data root: score on NAVSIM logs (no detection)")
+    mo.add_argument("--maps-root", default=None, help="nuPlan's maps (with --navsim-root: the BEV map and PDM scenes)")
+    mo.add_argument("--scene-filter", default=None, help="navsim scene-filter yaml (with --navsim-root)")
     mo.add_argument("--version", default=None,
                     help="dataset version folder (default: the checkpoint's run_config data.version, else v1.0-synthetic)")
     mo.add_argument("--split", required=True, help="split name (devkit split, or one of the dataroot's splits.json)")

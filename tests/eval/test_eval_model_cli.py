@@ -72,6 +72,30 @@ def test_on_real_nuscenes_layout_every_metric_is_given(run_dir, tmp_path, capsys
     assert "wrote" in capsys.readouterr().out
 
 
+def test_on_navsim_logs_planning_and_pdm_are_given_and_detection_is_skipped(run_dir, tmp_path, capsys):
+    """`eval model --navsim-root`: the tiny run plans on NAVSIM-layout logs (tests/fixtures/navsim_layout.py) with its
+    own BEV rendered from the annotations and the nuPlan map (tests/fixtures/nuplan_map_layout.py): L2 / CR over
+    the scenes, PDMS / EPDMS on their PDM scenes with the Pacifica, NDS / mAP skipped with the reason."""
+    from fixtures import navsim_layout, nuplan_map_layout
+
+    navsim_layout.write_navsim_root(tmp_path / "openscene", n_logs=1, images=False)
+    nuplan_map_layout.write_nuplan_maps(tmp_path / "maps")
+    filt = tmp_path / "every.yaml"
+    filt.write_text("frame_interval: 1\nmax_scenes: 3\n")
+    out = tmp_path / "navsim_row.json"
+    assert main(["eval", "model", "--checkpoint", str(run_dir / "stage2"), "--navsim-root", str(tmp_path / "openscene"),
+                 "--maps-root", str(tmp_path / "maps"), "--scene-filter", str(filt), "--split", "mini",
+                 "--out", str(out)]) == 0
+    row = json.loads(out.read_text())
+    assert row["n_keyframes"] == 3 and row["version"] == "navsim" and row["pdm_v2"]["n_scenes"] == 3
+    assert all(math.isfinite(v) for v in row["stp3"]["L2"].values())
+    assert math.isfinite(row["pdms"]) and math.isfinite(row["epdms"])
+    assert set(row["skipped"]) == {"nds", "map"} and "NAVSIM" in row["skipped"]["nds"]
+    assert main(["eval", "model", "--checkpoint", str(run_dir / "stage2"), "--split", "mini", "--out",
+                 str(tmp_path / "x.json")]) == 2
+    assert "--navsim-root" in capsys.readouterr().err
+
+
 def test_without_maps_a_run_that_read_maps_refuses_in_one_line(run_dir, tmp_path, capsys):
     root = real_layout.build_real_layout(str(tmp_path / "real"))
     os.remove(os.path.join(root, "maps", "expansion", f"{real_layout.LOCATION}.json"))

@@ -156,6 +156,15 @@ class NavsimReader:
                           vector_map=vmap)
         return sample, targets
 
+    has_visibility = False  # NAVSIM's annotations carry no visibility level (the planning metrics count every box)
+
+    def future_frames(self, i: int, steps: int) -> list[tuple[Pose, Boxes]]:
+        """(ego pose, boxes in its ego frame) of the `steps` frames after scene i's current one, from its window
+        (the planning metrics' GT boxes at t + k); fewer when the window ends."""
+        window = self.scenes[self.sample_tokens[i]]
+        h = self.scene_filter.num_history_frames
+        return [(ego_pose(fr), _boxes(fr, self._where(fr))) for fr in window[h:h + steps]]
+
     def _bev(self, token: str, window: list[dict], j: int, vmap: VectorMap) -> np.ndarray | None:
         source = self.bev_source
         if source is None:

@@ -426,7 +426,8 @@ def run_eval_planning(npz_path: str, protocol: str, out_path: str | None) -> int
 
 
 def build_planning_npz(reader, out_path: str | Path | None, predictions=None) -> PlanningInputs:
-    """The planning .npz of every keyframe of ``reader`` (a NuScenesReader), in reader order.
+    """The planning .npz of every keyframe of ``reader`` (a NuScenesReader, or a NavsimReader: its scenes' future
+    frames and no visibility levels, so every box counts as visible), in reader order.
 
     gt: ``Targets.trajectory`` xy of the first 6 poses; valid: all 6 of them valid (same scene).
     boxes: for future step k (1..6) the GT boxes of keyframe t+k (``Targets.boxes`` of that
@@ -456,7 +457,27 @@ def build_planning_npz(reader, out_path: str | Path | None, predictions=None) ->
     per_sample, m_max = [], 0
     gt = np.zeros((n, t_steps, 2))
     valid = np.zeros(n, bool)
-    nusc = reader.nusc
+    visibility_known = getattr(reader, "has_visibility", True)
+
+    def future(i: int, traj) -> list[tuple]:
+        """(ego pose, boxes) of keyframes t+1 .. t+6 while the trajectory is valid: the reader's own future frames
+        (NavsimReader: its scene window), else the nuScenes sample chain."""
+        out = []
+        if hasattr(reader, "future_frames"):
+            for k, frame in enumerate(reader.future_frames(i, t_steps)):
+                if not traj.valid[k]:
+                    break
+                out.append(frame)
+            return out
+        tok = tokens[i]
+        for k in range(1, t_steps + 1):
+            tok = reader.nusc.get("sample", tok)["next"] if tok else ""
+            if not tok or not traj.valid[k - 1]:
+                break
+            ego_k, boxes_k, _ = item(reader.index_of(tok))
+            out.append((ego_k, boxes_k))
+        return out
+
     for i in range(n):
         ego, boxes_t, traj = item(i)
         gt[i] = traj.xy[:t_steps]
@@ -465,12 +486,7 @@ def build_planning_npz(reader, out_path: str | Path | None, predictions=None) ->
         slots: dict[str, int] = {}
         rows = []  # (step, slot, x, y, l, w, yaw)
         cls, vis = [], []
-        tok = tokens[i]
-        for k in range(1, t_steps + 1):
-            tok = nusc.get("sample", tok)["next"] if tok else ""
-            if not tok or not traj.valid[k - 1]:
-                break
-            ego_k, boxes_k, _ = item(reader.index_of(tok))
+        for k, (ego_k, boxes_k) in enumerate(future(i, traj), start=1):
             moved = boxes_k.transformed(to_current.compose(ego_k))  # ego at t+k -> global -> ego at t
             for b in range(len(moved)):
                 inst = moved.instance_tokens[b]
@@ -478,7 +494,7 @@ def build_planning_npz(reader, out_path: str | Path | None, predictions=None) ->
                     slots[inst] = len(slots)
                     cls.append(int(moved.class_index[b]))
                     vis.append(False)
-                vis[slots[inst]] |= int(moved.visibility[b]) >= VISIBLE_MIN_LEVEL
+                vis[slots[inst]] |= int(moved.visibility[b]) >= VISIBLE_MIN_LEVEL or not visibility_known
                 rows.append((k - 1, slots[inst], *moved.center[b, :2], *moved.size[b, :2], float(moved.yaw[b])))
         for b in range(len(boxes_t)):  # visibility at t also counts for instances seen later
             inst = boxes_t.instance_tokens[b]

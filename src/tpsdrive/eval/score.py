@@ -99,7 +99,8 @@ def _subset(inputs: PlanningInputs, rows: list[int]) -> PlanningInputs:
 class Scorer:
     """Scores agents on one reader's keyframes (module docstring).
 
-    reader: a NuScenesReader; with a BEV source when an agent reads the BEV (TPSDrive.make_reader).
+    reader: a NuScenesReader, or a NavsimReader (PDM scenes from eval/pdm/navsim_export.py with its maps_root; no
+        detection metrics); with a BEV source when an agent reads the BEV (TPSDrive.make_reader).
     max_samples: score only the first keyframes (tests, quick runs). batch_size: samples per `plan` call.
     workers: processes of the PDM scoring. pdm_config: the PDM scorer's settings.
     """
@@ -129,6 +130,8 @@ class Scorer:
 
     def pdm_scenes(self) -> tuple[list | None, str | None]:
         """(the PDM scenes of the scored keyframes, None) or (None, why there are none)."""
+        if self._scenes is None and _is_navsim(self.reader):
+            self._scenes = self._navsim_scenes()
         if self._scenes is None:
             reader = self.reader
             missing = missing_maps(reader)
@@ -145,6 +148,14 @@ class Scorer:
                 self._scenes = (scenes, None) if scenes else (
                     None, f"none of the {len(self.indices)} keyframes has a full 4 s future (8 poses)")
         return self._scenes
+
+    def _navsim_scenes(self) -> tuple[list | None, str | None]:
+        from .pdm.navsim_export import NuPlanMaps, navsim_pdm_scene
+
+        if self.reader.maps_root is None:
+            return None, "the NAVSIM reader has no maps_root (nuPlan's maps): the PDM scenes need their lanes"
+        maps = NuPlanMaps(self.reader.maps_root)
+        return [navsim_pdm_scene(self.gt, i, maps) for i in self.indices], None
 
     def pdm_references(self) -> list[dict]:
         if self._refs is None:
@@ -244,6 +255,8 @@ class Scorer:
         reason = None
         if decoder is None:
             reason = f"{name} forecasts no world codes"
+        elif _is_navsim(self.reader):
+            reason = "NAVSIM data: the devkit's detection metrics need nuScenes tables"
         elif not any(t.future_token is not None for t in targets):
             reason = f"none of the {len(outputs)} keyframes has a keyframe {self.reader.delta_keyframes} later in its scene"
         elif not codes:
@@ -267,6 +280,12 @@ class Scorer:
             row[f"nds{suffix}"], row[f"map{suffix}"] = res["nds"], res["map"]
         row["n_forecast"] = len(tokens)
         return row
+
+
+def _is_navsim(reader) -> bool:
+    from ..data.navsim import NavsimReader
+
+    return isinstance(reader, NavsimReader)
 
 
 def score(agent: Agent, reader, out_dir: str | Path, max_samples: int | None = None, batch_size: int = 8,

@@ -141,6 +141,26 @@ def reader_of_run(run_config: dict, dataroot: str | Path, split: str | None, ver
     return make_reader(SimpleNamespace(data=data, bev=bev), str(dataroot), split)
 
 
+def navsim_reader_of_run(run_config: dict, root: str | Path, split: str, scene_filter=None,
+                         maps_root: str | Path | None = None):
+    """A NavsimReader (data/navsim.py) with the run's BEV source and Δt: the same input the model was trained on,
+    rendered from NAVSIM's annotations and nuPlan's map (no camera images: the presets' prompts read none)."""
+    from ..configio import build
+    from ..data.configuration import BEVConfig, DataConfig
+    from ..data.datasets import make_bev_source
+    from ..data.navsim import NavsimReader
+    from ..errors import ConfigError
+
+    if "bev" not in run_config:
+        raise ConfigError("the checkpoint's run config has no BEV settings (run_config.json missing or from another "
+                          "stage): pass the `train sft` / `train grpo` output directory")
+    data = build(DataConfig, run_config.get("data", {}))
+    bev = build(BEVConfig, run_config.get("bev", {}))
+    return NavsimReader(root, split, scene_filter, images=False, delta_keyframes=data.delta_keyframes,
+                        maps_root=maps_root, map_radius_m=data.map_radius_m, bev_source=make_bev_source(bev),
+                        seed=data.seed)
+
+
 def _tokenizer_dir(d: Path) -> Path:
     return d / "tokenizer" if (d / "tokenizer" / "config.json").is_file() else d
 
