@@ -312,6 +312,24 @@ def _write_json_atomic(path: Path, doc: dict) -> None:
     atomic_text(path, json.dumps(strict(doc), indent=1, default=float, allow_nan=False) + "\n")
 
 
+def _write_plans(path: Path, plans: dict) -> None:
+    """The model's plans per sample token: the project's trajectory JSON (`eval pdm --trajectories`), or a pickle of
+    token -> (8, 3) float32 (x, y, heading at 0.5 .. 4 s, ego frame at t): the per-token poses navsim's Trajectory
+    holds, for scoring with navsim's own evaluator."""
+    import pickle
+
+    import numpy as np
+
+    from .eval.pdm.scene import save_trajectories
+    from .fileio import atomic_bytes
+
+    if path.suffix == ".json":
+        save_trajectories(plans, str(path))
+    else:
+        atomic_bytes(path, pickle.dumps({t: np.asarray(p, dtype=np.float32) for t, p in plans.items()}))
+    print(f"wrote {len(plans)} plans to {path}")
+
+
 def _cmd_eval_model(args) -> int:
     import tempfile
 
@@ -320,6 +338,9 @@ def _cmd_eval_model(args) -> int:
 
     if args.max_samples is not None and args.max_samples < 1:
         raise ConfigError(f"--max-samples {args.max_samples}: expected a keyframe count >= 1")
+    if args.plans_out is not None and Path(args.plans_out).suffix not in (".json", ".pkl"):
+        raise ConfigError(f"--plans-out {args.plans_out}: expected a .json (tpsdrive.pdm_trajectories/1) or .pkl "
+                          "(token -> (8, 3) float32 array) path")
     # the dataroot / split are checked before the weights load
     run_config = run_config_of(args.checkpoint, required=True)
     if args.navsim_root is not None:
@@ -335,10 +356,13 @@ def _cmd_eval_model(args) -> int:
     planner = TPSDrive.from_pretrained(args.checkpoint, tokenizer_dir=args.tokenizer, detector_dir=args.detector,
                                        head_dir=args.head)
     with tempfile.TemporaryDirectory(prefix="tpsdrive_eval_") as work:  # the devkit's files; OUT.json is the result
-        row = score(planner, reader, work, max_samples=args.max_samples, workers=args.workers)
+        plans: dict = {}
+        row = score(planner, reader, work, max_samples=args.max_samples, workers=args.workers, plans=plans)
     doc = {"checkpoint": str(Path(args.checkpoint).resolve()), "dataroot": str(Path(reader.dataroot).resolve()),
            "version": reader.version, "split": args.split, **row}
     _write_json_atomic(Path(args.out), doc)
+    if args.plans_out is not None:
+        _write_plans(Path(args.plans_out), plans)
 
     def fmt(v, spec=".4f"):
         return "skipped" if v is None else format(v, spec)
@@ -541,6 +565,8 @@ def build_parser() -> argparse.ArgumentParser:
     mo.add_argument("--navsim-root", default=None, help="OpenScene data root: score on NAVSIM logs (no detection)")
     mo.add_argument("--maps-root", default=None, help="nuPlan's maps (with --navsim-root: the BEV map and PDM scenes)")
     mo.add_argument("--scene-filter", default=None, help="navsim scene-filter yaml (with --navsim-root)")
+    mo.add_argument("--plans-out", default=None,
+                    help="also write the plans: .json (tpsdrive.pdm_trajectories/1) or .pkl (token -> 8 x 3 float32)")
     mo.add_argument("--version", default=None,
                     help="dataset version folder (default: the checkpoint's run_config data.version, else v1.0-synthetic)")
     mo.add_argument("--split", required=True, help="split name (devkit split, or one of the dataroot's splits.json)")

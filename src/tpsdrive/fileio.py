@@ -131,13 +131,18 @@ def default_modes(path: str | Path) -> Path:
 
 
 def atomic_text(path: str | Path, text: str) -> Path:
-    """Write ``text`` to ``path`` atomically (a temp file beside it, then a rename): a reader never sees half a
+    """Write ``text`` (UTF-8) to ``path`` atomically: `atomic_bytes`."""
+    return atomic_bytes(path, text.encode("utf-8"))
+
+
+def atomic_bytes(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (a temp file beside it, then a rename): a reader never sees half a
     file, a killed writer leaves the previous version. Parents are created; modes as `default_modes`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
     try:
-        tmp.write_text(text)
+        tmp.write_bytes(data)
         default_modes(tmp)
         os.replace(tmp, path)
     except BaseException:

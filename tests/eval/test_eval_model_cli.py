@@ -56,6 +56,17 @@ def test_eval_model_writes_the_demo_row(run_dir, world, tmp_path, capsys):
     assert not list(out.parent.glob(".*.tmp")) and "wrote" in capsys.readouterr().out
 
 
+def test_the_plans_come_out_as_the_scorer_reads_them(run_dir, world, tmp_path):
+    """--plans-out .json writes the plans in the format `eval pdm --trajectories` reads (validated on load: one
+    8 x 3 plan per scored keyframe); another suffix is refused in one line before the weights load."""
+    out, plans = tmp_path / "row.json", tmp_path / "plans.json"
+    assert _eval(run_dir, world.dataroot, out, "--max-samples", "3", "--plans-out", str(plans)) == 0
+    from tpsdrive.eval.pdm.scene import load_trajectories
+
+    assert len(load_trajectories(str(plans))) == 3
+    assert _eval(run_dir, world.dataroot, out, "--plans-out", str(tmp_path / "plans.csv")) == 2
+
+
 def test_on_real_nuscenes_layout_every_metric_is_given(run_dir, tmp_path, capsys):
     """The real-layout fixture (v1.0-mini tables, no world-state sidecar, no light states): L2 / CR, future NDS / mAP
     and PDMS / EPDMS from the PDM scenes built from its 2 Hz annotations (eval/pdm/export.py)."""
@@ -85,8 +96,14 @@ def test_on_navsim_logs_planning_and_pdm_are_given_and_detection_is_skipped(run_
     out = tmp_path / "navsim_row.json"
     assert main(["eval", "model", "--checkpoint", str(run_dir / "stage2"), "--navsim-root", str(tmp_path / "openscene"),
                  "--maps-root", str(tmp_path / "maps"), "--scene-filter", str(filt), "--split", "mini",
-                 "--out", str(out)]) == 0
+                 "--out", str(out), "--plans-out", str(tmp_path / "plans.pkl")]) == 0
     row = json.loads(out.read_text())
+    import pickle
+
+    import numpy as np
+
+    plans = pickle.loads((tmp_path / "plans.pkl").read_bytes())  # navsim's per-token poses: token -> (8, 3) float32
+    assert len(plans) == 3 and all(p.shape == (8, 3) and p.dtype == np.float32 for p in plans.values())
     assert row["n_keyframes"] == 3 and row["version"] == "navsim" and row["pdm_v2"]["n_scenes"] == 3
     assert all(math.isfinite(v) for v in row["stp3"]["L2"].values())
     assert math.isfinite(row["pdms"]) and math.isfinite(row["epdms"])

@@ -182,8 +182,9 @@ class Scorer:
         return outputs, targets, plan_s
 
     def score(self, agent: Agent, out_dir: str | Path, name: str | None = None,
-              extra: Sequence[RowMetric] = ()) -> dict:
-        """The metrics row of `agent` (module docstring); the devkit's detection files go under `out_dir`."""
+              extra: Sequence[RowMetric] = (), plans: dict | None = None) -> dict:
+        """The metrics row of `agent` (module docstring); the devkit's detection files go under `out_dir`.
+        plans: a dict to receive {sample token: (8, 3) plan} of every scored keyframe (when the agent plans)."""
         t0 = time.perf_counter()
         out_dir = Path(out_dir)
         name = name or agent.name
@@ -196,6 +197,8 @@ class Scorer:
             raise ValueError(f"agent {agent.name!r} planned {sum(has_plan)} of {n} keyframes; expected all or none")
         if all(has_plan):
             row.update(self._planning_rows(outputs, targets, skipped, extra))
+            if plans is not None:
+                plans.update({o.token: np.asarray(o.trajectory, dtype=np.float64) for o in outputs})
         else:
             reason = f"{name} plans no trajectory"
             row.update({k: None for k in ("stp3", "uniad", "pdm_v1", "pdm_v2", "pdms", "epdms")})
@@ -290,6 +293,6 @@ def _is_navsim(reader) -> bool:
 
 def score(agent: Agent, reader, out_dir: str | Path, max_samples: int | None = None, batch_size: int = 8,
           workers: int = 1, pdm_config: PDMEvalConfig | None = None, name: str | None = None,
-          extra: Sequence[RowMetric] = ()) -> dict:
-    """The metrics row of one agent on `reader` (a `Scorer` used once)."""
-    return Scorer(reader, max_samples, batch_size, workers, pdm_config).score(agent, out_dir, name, extra)
+          extra: Sequence[RowMetric] = (), plans: dict | None = None) -> dict:
+    """The metrics row of one agent on `reader` (a `Scorer` used once; `plans` as `Scorer.score` takes it)."""
+    return Scorer(reader, max_samples, batch_size, workers, pdm_config).score(agent, out_dir, name, extra, plans)
