@@ -128,3 +128,34 @@ def test_eval_pdm_export_and_eval_pdm_on_navsim_data(setup, tmp_path, capsys):
     assert main(["eval", "pdm-export", "--navsim-root", reader.dataroot, "--split", "mini", "--out",
                  str(tmp_path / "x.json")]) == 2
     assert "--maps-root" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def lane_scene(tmp_path_factory):
+    """The ego driving the map's lane 1 straight at 5 m/s (`path="lane"`): a clean scene."""
+    root = tmp_path_factory.mktemp("navsim_lane")
+    nl.write_navsim_root(root / "data", n_logs=1, images=False, path="lane")
+    ml.write_nuplan_maps(root / "maps")
+    reader = NavsimReader(root / "data", "mini", images=False)
+    return navsim_pdm_scene(reader, 0, NuPlanMaps(root / "maps"))
+
+
+def _poses(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    heading = np.arctan2(np.diff(np.concatenate([[0.0], y])), np.diff(np.concatenate([[0.0], x])))
+    return np.column_stack([x, y, heading])
+
+
+def test_navsims_documented_cases_on_a_clean_scene(lane_scene):
+    """The human scores 1 on every multiplicative term; a plan into the parked vehicle scores NC 0, one off the
+    drivable area DAC 0, one along the oncoming lane DDC 0 (NAVSIM v2's rules as the project scores them)."""
+    scene = lane_scene
+    human = score(scene, scene.human, "v2")
+    assert (human["nc"], human["dac"], human["ddc"], human["tlc"]) == (1.0, 1.0, 1.0, 1.0)
+    t = np.arange(1, 9) * 0.5
+    car = next(a for a in scene.agents if a.token == "track-car").states[0, :2]
+    into = _poses(np.linspace(car[0] / 8, car[0], 8), np.linspace(car[1] / 8, car[1], 8))
+    assert score(scene, into, "v2")["nc"] == 0.0
+    off = _poses(5.0 * t, -10.0 * t / 4.0)  # to 10 m right of the lane group's edge
+    assert score(scene, off, "v2")["dac"] == 0.0
+    oncoming = _poses(9.0 * t, np.minimum(3.5, 3.5 * t))  # into lane 2 (the other direction), 9 m/s along it
+    assert score(scene, oncoming, "v2")["ddc"] == 0.0
