@@ -252,7 +252,8 @@ def _cmd_eval_pdm_export(args) -> int:
 def _navsim_pdm_export(args) -> int:
     from .data.navsim import NavsimReader
     from .data.navsim_logs import SceneFilter, load_scene_filter
-    from .eval.pdm.navsim_export import NuPlanMaps, export_navsim_scenes
+    from .data.nuplan_map import NuPlanMaps
+    from .eval.pdm.navsim_export import export_navsim_scenes
     from .eval.pdm.scene import save_scenes
 
     if args.maps_root is None:

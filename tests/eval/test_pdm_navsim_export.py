@@ -13,7 +13,8 @@ from pdm_scenes import score
 from tpsdrive.data.navsim import NavsimReader
 from tpsdrive.data.navsim_logs import SceneFilter
 from tpsdrive.errors import DatasetError
-from tpsdrive.eval.pdm.navsim_export import NuPlanMaps, export_navsim_scenes, navsim_pdm_scene
+from tpsdrive.data.nuplan_map import NuPlanMaps
+from tpsdrive.eval.pdm.navsim_export import export_navsim_scenes, navsim_pdm_scene
 from tpsdrive.eval.pdm.scene import PDMScene
 from tpsdrive.vehicle import PACIFICA
 

@@ -54,7 +54,7 @@ from ..frames import Pose, wrap_angle
 from ..types import Boxes, CameraImage, EgoKinematics, Sample, Targets, Trajectory, VectorMap
 from .bev import KeyedBEVSource, SensorBEVSource, TemporalBEVSource
 from .navsim_logs import SceneFilter, load_log, scene_windows
-from .nuplan_map import NuPlanMap
+from .nuplan_map import NuPlanMaps
 
 __all__ = ["CLASS_MAP", "NAVSIM_COMMANDS", "NavsimReader"]
 
@@ -103,7 +103,7 @@ class NavsimReader:
             raise ValueError("NavsimReader: the camera BEV encoder is trained on the nuScenes rig's six cameras; "
                              "use the raster or a precomputed source")
         self.bev_source, self.seed = bev_source, int(seed)
-        self._maps: dict[str, NuPlanMap] = {}
+        self._maps = None if maps_root is None else NuPlanMaps(maps_root)
         logs_dir = Path(root) / "navsim_logs" / split
         if not logs_dir.is_dir():
             raise DatasetError(f"{logs_dir}: no such directory (expected <root>/navsim_logs/<split>/*.pkl)")
@@ -187,12 +187,9 @@ class NavsimReader:
         return np.asarray(source.render(vmap, perceived, rng), dtype=np.float32)
 
     def _vector_map(self, frame: dict, pose: Pose) -> VectorMap:
-        if self.maps_root is None:
+        if self._maps is None:
             return VectorMap()
-        location = str(frame["map_location"])
-        if location not in self._maps:
-            self._maps[location] = NuPlanMap(self.maps_root, location)
-        return self._maps[location].crop(pose, self.map_radius_m, frame["traffic_lights"])
+        return self._maps[str(frame["map_location"])].crop(pose, self.map_radius_m, frame["traffic_lights"])
 
     def _where(self, frame: dict) -> str:
         return f"{self.dataroot}: log {frame['log_name']}, frame {frame['token']}"

@@ -45,7 +45,7 @@ from ..errors import DatasetError
 from ..frames import Pose
 from ..types import MapElement, VectorMap
 
-__all__ = ["DRIVABLE_LAYERS", "MAP_VERSION", "GeoPackage", "MapLane", "NuPlanMap", "gpkg_geometry"]
+__all__ = ["DRIVABLE_LAYERS", "MAP_VERSION", "GeoPackage", "MapLane", "NuPlanMap", "NuPlanMaps", "gpkg_geometry"]
 
 MAP_VERSION = "nuplan-maps-v1.0"
 DRIVABLE_LAYERS = ("road_segments", "intersections", "generic_drivable_areas", "carpark_areas")
@@ -304,6 +304,19 @@ class NuPlanMap:
             out.append([xy[0, 0], xy[0, 1], float(np.arctan2(np.sin(heading + np.pi), np.cos(heading + np.pi)))])
             states.append("red" if is_red else "green")
         return (np.array(out, dtype=np.float64) if out else np.zeros((0, 3))), states
+
+
+class NuPlanMaps:
+    """The NuPlanMap of each location of one maps root, made on first use and kept."""
+
+    def __init__(self, maps_root: str | Path) -> None:
+        self.root = maps_root
+        self._maps: dict[str, NuPlanMap] = {}
+
+    def __getitem__(self, location: str) -> NuPlanMap:
+        if location not in self._maps:
+            self._maps[location] = NuPlanMap(self.root, location)
+        return self._maps[location]
 
 
 def _fid(value) -> str | None:

@@ -150,7 +150,8 @@ class Scorer:
         return self._scenes
 
     def _navsim_scenes(self) -> tuple[list | None, str | None]:
-        from .pdm.navsim_export import NuPlanMaps, navsim_pdm_scene
+        from ..data.nuplan_map import NuPlanMaps
+        from .pdm.navsim_export import navsim_pdm_scene
 
         if self.reader.maps_root is None:
             return None, "the NAVSIM reader has no maps_root (nuPlan's maps): the PDM scenes need their lanes"

@@ -34,14 +34,14 @@ import numpy as np
 import shapely
 
 from ...data.navsim import NavsimReader, ego_pose
-from ...data.nuplan_map import MapLane, NuPlanMap
+from ...data.nuplan_map import MapLane, NuPlanMaps
 from ...errors import DatasetError
 from ...frames import Pose, wrap_angle
 from ...vehicle import PACIFICA
-from .export import DEFAULT_RADIUS_M, DEFAULT_SPEED_LIMIT_MPS
+from .export import DEFAULT_RADIUS_M, DEFAULT_SPEED_LIMIT_MPS, _ring_to_frame, _rotate_to_frame, _to_frame
 from .scene import PDM_DT_S, PDM_STEPS, PDMAgent, PDMEgo, PDMLane, PDMScene
 
-__all__ = ["CATEGORY_OF_NAME", "NuPlanMaps", "export_navsim_scenes", "navsim_pdm_scene"]
+__all__ = ["CATEGORY_OF_NAME", "export_navsim_scenes", "navsim_pdm_scene"]
 
 CATEGORY_OF_NAME = {"vehicle": "vehicle", "pedestrian": "pedestrian", "bicycle": "bicycle", "traffic_cone": "static",
                     "barrier": "static", "czone_sign": "static", "generic_object": "static"}
@@ -49,24 +49,6 @@ STEPS_PER_FRAME = 5  # 0.5 s frames at the scorer's 0.1 s
 # what navsim's PDMDrivableMap counts as drivable: roadblocks (lane groups), intersections, car parks (not the
 # devkit's road_segments / generic_drivable_areas union, which the vector map and BEV use)
 PDM_DRIVABLE_LAYERS = ("lane_groups_polygons", "intersections", "carpark_areas")
-
-
-class NuPlanMaps:
-    """One NuPlanMap per location of a maps root, made on first use."""
-
-    def __init__(self, maps_root) -> None:
-        self.root = maps_root
-        self._maps: dict[str, NuPlanMap] = {}
-
-    def __getitem__(self, location: str) -> NuPlanMap:
-        if location not in self._maps:
-            self._maps[location] = NuPlanMap(self.root, location)
-        return self._maps[location]
-
-
-def _in_frame(pose: Pose, xy: np.ndarray, yaw) -> tuple[np.ndarray, np.ndarray]:
-    inv = pose.inverse()
-    return inv.apply(np.asarray(xy, dtype=np.float64).reshape(-1, 2)), np.asarray(inv.apply_yaw(np.asarray(yaw)))
 
 
 def _tracks(frame: dict) -> dict[str, tuple[np.ndarray, float, np.ndarray, str, float, float]]:
@@ -106,8 +88,8 @@ def _agents(frames: list[dict], pose: Pose, radius_m: float) -> list[PDMAgent]:
         present = np.isfinite(states[:, 0])
         if not present.any() or np.hypot(*(states[present, :2] - centre).T).min() > radius_m:
             continue
-        xy, yaw = _in_frame(pose, states[present, :2], states[present, 2])
-        states[present] = np.column_stack([xy, yaw, states[present, 3:5] @ pose.rotation[:2, :2]])  # rotation only
+        xy, yaw = _to_frame(states[present, :2], states[present, 2], pose)
+        states[present] = np.column_stack([xy, yaw, _rotate_to_frame(states[present, 3:5], pose)])
         first = next(a for a in at if a is not None)
         out.append(PDMAgent(tok, first[3], first[4], first[5], states))
     return out
@@ -126,8 +108,8 @@ def _ego(window: list[dict], h: int, pose: Pose, yaw_rate: float) -> PDMEgo:
         yaw = pa.yaw + t * float(wrap_angle(pb.yaw - pa.yaw))
         da = np.asarray(a["ego_dynamic_state"], dtype=np.float64).reshape(-1)[:4]
         db = np.asarray(b["ego_dynamic_state"], dtype=np.float64).reshape(-1)[:4]
-        p, heading = _in_frame(pose, xy, yaw)
-        rows.append([k * PDM_DT_S, p[0, 0], p[0, 1], float(heading), *(da + t * (db - da))])
+        p, heading = _to_frame(xy, yaw, pose)
+        rows.append([k * PDM_DT_S, p[0], p[1], float(heading), *(da + t * (db - da))])
     past = np.array(rows, dtype=np.float64).reshape(-1, 8)
     return PDMEgo(velocity=state[:2].copy(), acceleration=state[2:4].copy(), yaw_rate=float(yaw_rate), past=past,
                   vehicle=PACIFICA)
@@ -173,8 +155,7 @@ def navsim_pdm_scene(reader: NavsimReader, index: int, maps: NuPlanMaps, radius_
     areas = []
     for p in shapely.get_parts(drivable):
         if isinstance(p, shapely.Polygon) and p.area > 0:
-            areas.append((_in_frame(pose, np.asarray(p.exterior.coords)[:-1, :2], 0.0)[0],
-                          [_in_frame(pose, np.asarray(r.coords)[:-1, :2], 0.0)[0] for r in p.interiors]))
+            areas.append((_ring_to_frame(p.exterior.coords, pose), [_ring_to_frame(r.coords, pose) for r in p.interiors]))
     roadblocks = {str(r) for r in cur["roadblock_ids"]}
     near = nmap.lanes_near(centre, radius_m)
     on_route = {ln.token for ln in near if ln.roadblock in roadblocks}
@@ -186,25 +167,25 @@ def navsim_pdm_scene(reader: NavsimReader, index: int, maps: NuPlanMaps, radius_
                 "red" if is_red else "green"
     lanes, lights = [], {}
     for ln in near:
-        xy, heading = _in_frame(pose, ln.centerline[:, :2], ln.centerline[:, 2])
+        xy, heading = _to_frame(ln.centerline[:, :2], ln.centerline[:, 2], pose)
         # navsim's red-light obstacles are those of on-route connectors only (its PDMObservation)
         light = ln.token if ln.is_connector and ln.token in on_route and ln.token in light_of else None
         if light is not None:
             lights[light] = light_of[light]
-        lanes.append(PDMLane(ln.token, np.column_stack([xy, heading]), _in_frame(pose, ln.polygon, 0.0)[0],
+        lanes.append(PDMLane(ln.token, np.column_stack([xy, heading]), _to_frame(ln.polygon, 0.0, pose)[0],
                              ln.speed_limit or speed_limit_mps, ln.token in on_route, ln.is_connector, light))
     route = _route(near, on_route, centre)
     if len(route) < 2:
         raise DatasetError(f"{reader.dataroot}: scene {token} (log {cur['log_name']}): none of its roadblocks "
                            f"{sorted(roadblocks)} has a lane within {radius_m} m on the {cur['map_location']} map")
-    rxy, rheading = _in_frame(pose, route[:, :2], route[:, 2])
-    crossings = [_in_frame(pose, np.asarray(p.exterior.coords)[:-1, :2], 0.0)[0]
+    rxy, rheading = _to_frame(route[:, :2], route[:, 2], pose)
+    crossings = [_ring_to_frame(p.exterior.coords, pose)
                  for p in nmap.polygons_near(("intersections",), centre, radius_m)]
     prev = window[h - 2] if h > 1 else None
     prev_pose = None
     if prev is not None:
-        pxy, pyaw = _in_frame(pose, ego_pose(prev).translation[:2], ego_pose(prev).yaw)
-        prev_pose = np.array([pxy[0, 0], pxy[0, 1], float(pyaw)])
+        pxy, pyaw = _to_frame(ego_pose(prev).translation[:2], ego_pose(prev).yaw, pose)
+        prev_pose = np.array([pxy[0], pxy[1], float(pyaw)])
     return PDMScene(token=token, ego=_ego(window, h, pose, sample.kinematics.yaw_rate), drivable_area=areas,
                     lanes=lanes, intersections=crossings, route_centerline=np.column_stack([rxy, rheading]),
                     lights=lights, agents=_agents(future, pose, radius_m), human=targets.trajectory.poses.copy(),
