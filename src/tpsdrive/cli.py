@@ -229,12 +229,18 @@ def _cmd_eval_planning(args) -> int:
 
 def _cmd_eval_pdm(args) -> int:
     from .eval.pdm.evaluate import SCORE_NAME, run_eval_pdm
+    from .eval.pdm.rules import check_rules_version, rules_config
 
+    try:
+        check_rules_version(args.rules, args.version)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     res = run_eval_pdm(args.scenes, args.trajectories, args.version, args.out, workers=args.workers,
-                       use_cache=not args.no_cache)
+                       use_cache=not args.no_cache, cfg=rules_config(args.rules), rules=args.rules)
     name = SCORE_NAME[args.version]
     subs = " ".join(f"{k.upper()} {v:.3f}" for k, v in res["subscores"].items())
-    print(f"{name.upper()} {res[name]:.4f} over {res['n_scenes']} scenes ({subs}); {res['runtime_s']:.1f} s")
+    print(f"{name.upper()} {res[name]:.4f} over {res['n_scenes']} scenes, {args.rules} rules ({subs}); "
+          f"{res['runtime_s']:.1f} s")
     return 0
 
 
@@ -358,7 +364,8 @@ def _cmd_eval_model(args) -> int:
                                        head_dir=args.head)
     with tempfile.TemporaryDirectory(prefix="tpsdrive_eval_") as work:  # the devkit's files; OUT.json is the result
         plans: dict = {}
-        row = score(planner, reader, work, max_samples=args.max_samples, workers=args.workers, plans=plans)
+        row = score(planner, reader, work, max_samples=args.max_samples, workers=args.workers, plans=plans,
+                    rules=args.rules)
     doc = {"checkpoint": str(Path(args.checkpoint).resolve()), "dataroot": str(Path(reader.dataroot).resolve()),
            "version": reader.version, "split": args.split, **row}
     _write_json_atomic(Path(args.out), doc)
@@ -520,6 +527,7 @@ def build_parser() -> argparse.ArgumentParser:
     s3.set_defaults(func=_cmd_stage3_seeds)
 
     from .eval.planning import PROTOCOLS as PLANNING_PROTOCOLS
+    from .eval.pdm.rules import RULE_PROFILES
 
     ev = sub.add_parser("eval", help="evaluation metrics")
     evsub = ev.add_subparsers(dest="metric", required=True)
@@ -536,6 +544,8 @@ def build_parser() -> argparse.ArgumentParser:
     pd.add_argument("--out", default=None, help="result JSON path")
     pd.add_argument("--workers", type=_positive_int, default=1, help="processes scoring scenes in parallel")
     pd.add_argument("--no-cache", action="store_true", help="recompute the PDM-Closed reference (else <scenes>.pdm_cache.json)")
+    pd.add_argument("--rules", choices=RULE_PROFILES, default="project",
+                    help="project (docs/metrics.md) | navsim-v1 (navsim v1.1, PDMS) | navsim-v2 (navsim v2.2, EPDMS)")
     pd.set_defaults(func=_cmd_eval_pdm)
 
     px = evsub.add_parser("pdm-export", help="export keyframes as PDM scenes: a nuScenes-format dataroot (the "
@@ -574,6 +584,8 @@ def build_parser() -> argparse.ArgumentParser:
     mo.add_argument("--out", required=True, help="result JSON path (written atomically)")
     mo.add_argument("--max-samples", type=_positive_int, default=None, help="score only the first N keyframes (quick runs)")
     mo.add_argument("--workers", type=_positive_int, default=1, help="processes scoring PDM scenes in parallel")
+    mo.add_argument("--rules", choices=RULE_PROFILES, default="project",
+                    help="PDM rules: project (PDMS and EPDMS) | navsim-v1 (PDMS) | navsim-v2 (EPDMS)")
     mo.add_argument("--tokenizer", default=None, help="default: the tokenizer the checkpoint's run_config names")
     mo.add_argument("--detector", default=None, help="Stage-0 detector dir (default: run_config, else ../stage0)")
     mo.add_argument("--head", default=None, help="head fine-tuned on decoded features (default: run_config's head_dir)")

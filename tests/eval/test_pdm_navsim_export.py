@@ -146,9 +146,20 @@ def _poses(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.column_stack([x, y, heading])
 
 
-def test_navsims_documented_cases_on_a_clean_scene(lane_scene):
+@pytest.mark.parametrize("rules", ["project", "navsim-v2"])
+def test_navsims_documented_cases_on_a_clean_scene(lane_scene, rules):
     """The human scores 1 on every multiplicative term; a plan into the parked vehicle scores NC 0, one off the
-    drivable area DAC 0, one along the oncoming lane DDC 0 (NAVSIM v2's rules as the project scores them)."""
+    drivable area DAC 0, one along the oncoming lane DDC 0 (EPDMS under the project's rules and navsim v2.2's)."""
+    from tpsdrive.eval.pdm.evaluate import scene_reference, score_scene
+    from tpsdrive.eval.pdm.rules import rules_config
+    from tpsdrive.eval.pdm.scorer import SceneGeometry
+
+    cfg = rules_config(rules)
+
+    def score(scene, plan, version):
+        geom = SceneGeometry(scene)
+        return score_scene(scene, plan, None, version, scene_reference(scene, geom, None, cfg), cfg, geom)
+
     scene = lane_scene
     human = score(scene, scene.human, "v2")
     assert (human["nc"], human["dac"], human["ddc"], human["tlc"]) == (1.0, 1.0, 1.0, 1.0)

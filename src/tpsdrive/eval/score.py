@@ -53,6 +53,7 @@ from ..constants import NUSCENES_FUTURE_STEPS
 from .agent import Agent
 from .detection import evaluate_tokens
 from .pdm.evaluate import SCORE_NAME, PDMEvalConfig, references, score_scenes
+from .pdm.rules import NAVSIM_TAG, PROFILE_VERSIONS, rules_config
 from .pdm.export import export_scenes, missing_maps
 from .planning import PlanningInputs, build_planning_npz, evaluate_planning
 
@@ -102,11 +103,13 @@ class Scorer:
     reader: a NuScenesReader, or a NavsimReader (PDM scenes from eval/pdm/navsim_export.py with its maps_root; no
         detection metrics); with a BEV source when an agent reads the BEV (TPSDrive.make_reader).
     max_samples: score only the first keyframes (tests, quick runs). batch_size: samples per `plan` call.
-    workers: processes of the PDM scoring. pdm_config: the PDM scorer's settings.
+    workers: processes of the PDM scoring. pdm_config: the PDM scorer's settings, else those of the rule
+    profile `rules` (eval/pdm/rules.py), which also names the scores given (navsim-v1: PDMS only, navsim-v2:
+    EPDMS only; the other is skipped with the reason).
     """
 
     def __init__(self, reader, max_samples: int | None = None, batch_size: int = 8, workers: int = 1,
-                 pdm_config: PDMEvalConfig | None = None) -> None:
+                 pdm_config: PDMEvalConfig | None = None, rules: str = "project") -> None:
         n = len(reader) if max_samples is None else min(len(reader), int(max_samples))
         if n < 1:
             raise ValueError(f"max_samples={max_samples}: nothing to evaluate")
@@ -115,7 +118,8 @@ class Scorer:
         self.reader, self.gt = reader, gt_reader(reader)
         self.indices = list(range(n))
         self.batch_size, self.workers = batch_size, workers
-        self.pdm_config = pdm_config or PDMEvalConfig()
+        self.pdm_config = pdm_config or rules_config(rules)
+        self.rules, self.pdm_versions = rules, PROFILE_VERSIONS[rules]
         self._planning: PlanningInputs | None = None
         self._scenes: tuple[list | None, str | None] | None = None
         self._refs: list[dict] | None = None
@@ -229,9 +233,15 @@ class Scorer:
         scenes, reason = self.pdm_scenes()
         if reason is None:
             for version, key in (("v1", "pdm_v1"), ("v2", "pdm_v2")):
+                if version not in self.pdm_versions:
+                    row[key] = row[SCORE_NAME[version]] = None
+                    skipped[SCORE_NAME[version]] = (f"the {self.rules} rules (navsim {NAVSIM_TAG[self.rules]}) "
+                                                    f"define no {SCORE_NAME[version].upper()}")
+                    continue
                 res = score_scenes(scenes, plans, version, cfg=self.pdm_config, workers=self.workers,
                                    refs=self.pdm_references())
                 res.pop("per_scene")
+                res["rules"] = self.rules
                 row[key], row[SCORE_NAME[version]] = res, res[SCORE_NAME[version]]
         else:
             row.update({k: None for k in ("pdm_v1", "pdm_v2", "pdms", "epdms")})
@@ -294,6 +304,6 @@ def _is_navsim(reader) -> bool:
 
 def score(agent: Agent, reader, out_dir: str | Path, max_samples: int | None = None, batch_size: int = 8,
           workers: int = 1, pdm_config: PDMEvalConfig | None = None, name: str | None = None,
-          extra: Sequence[RowMetric] = (), plans: dict | None = None) -> dict:
+          extra: Sequence[RowMetric] = (), plans: dict | None = None, rules: str = "project") -> dict:
     """The metrics row of one agent on `reader` (a `Scorer` used once; `plans` as `Scorer.score` takes it)."""
-    return Scorer(reader, max_samples, batch_size, workers, pdm_config).score(agent, out_dir, name, extra, plans)
+    return Scorer(reader, max_samples, batch_size, workers, pdm_config, rules).score(agent, out_dir, name, extra, plans)

@@ -20,14 +20,23 @@ yaw rate               SG'(unwrap(YAW); order 2, window 5)                      
 yaw acceleration       SG''(unwrap(YAW); order 3, window 5)                        (-1.93, 1.93)
 =====================  ==========================================================  ==============
 
-W is the whole sequence (41 rows for a plan), as docs/metrics.md defines it. Two details:
+W is the whole sequence (41 rows for a plan), as docs/metrics.md defines it ("|jerk|" is the
+derivative of the acceleration *magnitude* hypot(AX, AY), a signed quantity checked against
++-8.37, not the norm of a jerk vector). That is ``rules="metrics_md"``, the project's. navsim's
+code differs in its windows and, from v2.0, in the point the accelerations are taken at
+(``rules=``, read in navsim's ``pdm_comfort_metrics.py`` at the tags v1.1 and v2.2):
 
-- navsim's own code pre-smooths the jerk's acceleration with its default window of 8 rows
-  (``_extract_ego_jerk`` calls ``_extract_ego_acceleration`` without a window), not the whole
-  sequence; the project follows metrics.md (whole sequence). With the whole-sequence windows
-  the jerk is the slope of one quadratic fitted to the whole series, i.e. linear in time.
-- "|jerk|" is the derivative of the acceleration *magnitude* hypot(AX, AY), a signed quantity
-  checked against +-8.37, not the norm of a jerk vector.
+=============  =========================  ==============================  =================================
+rules          lon / lat accel            |jerk|, lon jerk                yaw rate, yaw accel
+=============  =========================  ==============================  =================================
+metrics_md     SG(rear axle; W)           SG'(SG(.; W); W)                window 5 (order 2 / order 3)
+navsim_v1      SG(rear axle; T)           SG'(SG(.; 8); T)                window 5
+navsim_v2      SG(centre; 8)              SG'(SG(.; 8); 15)               window 5
+=============  =========================  ==============================  =================================
+
+(T = the sequence's length, even or odd; the jerk's pre-smoothing window 8 is the default that
+``_extract_ego_jerk`` leaves in place; the yaw checks' window 5 likewise.) navsim_v2's centre
+accelerations: ``centre_acceleration``; |jerk| stays on the rear axle's hypot(AX, AY) in both.
 
 HC (``history_comfort_ok``): the same six checks on the past ego states followed by each
 proposal's states (the keyframe row once), with W = the whole length made odd. With W that long
@@ -52,9 +61,8 @@ offset vanishes in the derivatives, so ``prev_states`` may be expressed in eithe
 Lateral acceleration: the tracker writes AY = v * yaw_rate by default. navsim's bicycle model
 writes AY = 0 for every simulated row (row 0 is the measured value), so in navsim the lateral check
 and the lateral part of |jerk| / EC acceleration see only row 0; ``TrackerConfig(lateral_accel=
-"navsim")`` reproduces that. navsim v2 additionally moves AX, AY to the vehicle centre before the C
-checks and uses windows 8 / 15 there (v1, described above and in docs/metrics.md, uses the whole
-sequence); this module implements the v1 C definition for both C and HC.
+"navsim")`` reproduces that. HC under the navsim rules pads with navsim's past rows only
+(``navsim_history_rows``: -1.5 .. -0.7 s).
 
 References: navsim (github.com/autonomousvision/navsim), ``navsim/planning/simulation/planner/
 pdm_planner/scoring/pdm_comfort_metrics.py`` (v1 and v2) and ``scene_aggregator.py`` (v2);
@@ -69,7 +77,7 @@ from functools import lru_cache
 import numpy as np
 from scipy.signal import savgol_filter
 
-from tpsdrive.eval.pdm.scene import PDM_DT_S
+from tpsdrive.eval.pdm.scene import PDM_DT_S, PLAN_DT_S
 from tpsdrive.eval.pdm.tracker import STATE_DIM, StateIndex
 
 # C / HC bounds (strict)
@@ -100,58 +108,112 @@ PRESMOOTH_WINDOW = 8  # EC: acceleration smoothing before its jerk derivative (n
 EC_JERK_WINDOW = 15
 YAW_WINDOW = 5
 MIN_ROWS = YAW_WINDOW  # shortest sequence the filters accept
+NAVSIM_PAST_S = 1.5  # navsim's HC past (metric cache: get_ego_past_trajectory(0, 1.5))
+COMFORT_RULES = ("metrics_md", "navsim_v1", "navsim_v2")
 
 
-def comfort_series(states: np.ndarray, dt: float = PDM_DT_S) -> dict[str, np.ndarray]:
-    """The six series the C checks bound, name (``COMFORT_CHECKS``) -> (B, T), of states (B, T, STATE_DIM)."""
+def comfort_series(states: np.ndarray, dt: float = PDM_DT_S, rules: str = "metrics_md",
+                   rear_axle_to_centre: float = 0.0) -> dict[str, np.ndarray]:
+    """The six series the C checks bound, name (``COMFORT_CHECKS``) -> (B, T), of states (B, T, STATE_DIM).
+
+    rules (``COMFORT_RULES``, the table in the module docstring): "metrics_md" (the project's),
+    "navsim_v1" or "navsim_v2"; rear_axle_to_centre [m] is read by "navsim_v2" only.
+    """
     states = _check_states(states, "states")
+    _check_rules(rules)
     n_time = states.shape[1]
-    whole = n_time if n_time % 2 else n_time - 1  # whole sequence, odd
-    ax, ay = states[..., StateIndex.AX], states[..., StateIndex.AY]  # (B, T)
+    ax, ay = states[..., StateIndex.AX], states[..., StateIndex.AY]  # (B, T), rear axle
     heading = _unwrap(states[..., StateIndex.YAW])  # (B, T)
-    return {
-        "lon_accel": _smooth(ax, whole),
-        "lat_accel": _smooth(ay, whole),
-        "jerk": _derivative(_smooth(np.hypot(ax, ay), whole), dt, whole, order=2, deriv=1),
-        "lon_jerk": _derivative(_smooth(ax, whole), dt, whole, order=2, deriv=1),
-        "yaw_rate": _derivative(heading, dt, YAW_WINDOW, order=2, deriv=1),
-        "yaw_accel": _derivative(heading, dt, YAW_WINDOW, order=3, deriv=2),
-    }
+    yaw = {"yaw_rate": _derivative(heading, dt, YAW_WINDOW, order=2, deriv=1),
+           "yaw_accel": _derivative(heading, dt, YAW_WINDOW, order=3, deriv=2)}
+    if rules == "metrics_md":
+        whole = n_time if n_time % 2 else n_time - 1  # whole sequence, odd
+        return {"lon_accel": _smooth(ax, whole), "lat_accel": _smooth(ay, whole),
+                "jerk": _derivative(_smooth(np.hypot(ax, ay), whole), dt, whole, order=2, deriv=1),
+                "lon_jerk": _derivative(_smooth(ax, whole), dt, whole, order=2, deriv=1), **yaw}
+    if rules == "navsim_v2":
+        ax_c, ay_c = centre_acceleration(states, rear_axle_to_centre, dt)
+        accel_window, jerk_window = PRESMOOTH_WINDOW, EC_JERK_WINDOW
+    else:  # navsim_v1: rear-axle accelerations over the whole sequence
+        ax_c, ay_c = ax, ay
+        accel_window = jerk_window = n_time
+    return {"lon_accel": _smooth(ax_c, accel_window), "lat_accel": _smooth(ay_c, accel_window),
+            "jerk": _derivative(_smooth(np.hypot(ax, ay), PRESMOOTH_WINDOW), dt, jerk_window, order=2, deriv=1),
+            "lon_jerk": _derivative(_smooth(ax_c, PRESMOOTH_WINDOW), dt, jerk_window, order=2, deriv=1), **yaw}
 
 
-def comfort_checks(states: np.ndarray, dt: float = PDM_DT_S) -> np.ndarray:
+def centre_acceleration(states: np.ndarray, rear_axle_to_centre: float, dt: float = PDM_DT_S) -> tuple[np.ndarray, np.ndarray]:
+    """(AX, AY) (B, T) each moved from the rear axle to the box centre as navsim v2 moves them.
+
+    navsim's ``get_acceleration_shifted`` adds d * (yaw_rate^2 + yaw_accel) along the displacement
+    d = (rear_axle_to_centre, 0), so only AX changes: AX + d (w^2 + w'), AY unchanged. w is the
+    YAW_RATE column; w' its backward difference (row 0: 0, as navsim's initial ego state has it).
+    """
+    rate = states[..., StateIndex.YAW_RATE]
+    accel = np.zeros_like(rate)
+    accel[:, 1:] = np.diff(rate, axis=-1) / dt
+    return states[..., StateIndex.AX] + rear_axle_to_centre * (rate ** 2 + accel), states[..., StateIndex.AY]
+
+
+def comfort_checks(states: np.ndarray, dt: float = PDM_DT_S, rules: str = "metrics_md",
+                   rear_axle_to_centre: float = 0.0) -> np.ndarray:
     """(B, 6) bool: each of the ``COMFORT_CHECKS`` (in that order) holds at every row of states (B, T, STATE_DIM)."""
-    series = comfort_series(states, dt)
+    series = comfort_series(states, dt, rules, rear_axle_to_centre)
     return np.stack([((lo < series[name]) & (series[name] < hi)).all(axis=-1)
                      for name, (lo, hi) in COMFORT_BOUNDS.items()], axis=-1)
 
 
-def comfort_ok(states: np.ndarray, dt: float = PDM_DT_S) -> np.ndarray:
+def comfort_ok(states: np.ndarray, dt: float = PDM_DT_S, rules: str = "metrics_md",
+               rear_axle_to_centre: float = 0.0) -> np.ndarray:
     """(B,) bool: C, all six comfort checks hold on states (B, T, STATE_DIM)."""
-    return comfort_checks(states, dt).all(axis=-1)
+    return comfort_checks(states, dt, rules, rear_axle_to_centre).all(axis=-1)
 
 
-def history_comfort_ok(past: np.ndarray, states: np.ndarray, dt: float = PDM_DT_S) -> np.ndarray:
+def history_comfort_ok(past: np.ndarray, states: np.ndarray, dt: float = PDM_DT_S, rules: str = "metrics_md",
+                       rear_axle_to_centre: float = 0.0) -> np.ndarray:
     """(B,) bool: HC, the comfort checks on the past (P, 8) followed by each proposal's states (B, T, STATE_DIM).
 
     past rows are ``PDMEgo.past``: [t_s, x, y, yaw, vx, vy, ax, ay], t_s < 0 ascending at spacing dt
     up to -dt (so that the sequence with states' row 0 at t = 0 is uniformly sampled). P = 0 is C.
+    Under the navsim rules only the rows navsim pads with are used (``navsim_history_rows``), and
+    their yaw rate (which the comfort's centre shift reads) is the heading's central difference.
     """
     states = _check_states(states, "states")
+    _check_rules(rules)
     past = np.asarray(past, dtype=np.float64)
     if past.size == 0:
-        return comfort_ok(states, dt)
+        return comfort_ok(states, dt, rules, rear_axle_to_centre)
     if past.ndim != 2 or past.shape[1] != 8 or not np.isfinite(past).all():
         raise ValueError(f"past has shape {past.shape} or non-finite values, expected (P, 8) rows "
                          "[t_s, x, y, yaw, vx, vy, ax, ay]")
     times = np.append(past[:, 0], 0.0)
     if not np.allclose(np.diff(times), dt, atol=1e-3):
         raise ValueError(f"past times {past[:, 0].round(3).tolist()} are not spaced by dt={dt} s up to -dt")
+    if rules != "metrics_md":
+        past = past[navsim_history_rows(past[:, 0])]
     rows = np.zeros((past.shape[0], STATE_DIM), dtype=np.float64)  # columns comfort does not read stay 0
     rows[:, [StateIndex.X, StateIndex.Y, StateIndex.YAW, StateIndex.VX, StateIndex.VY,
              StateIndex.AX, StateIndex.AY]] = past[:, 1:]
+    if len(past) > 1:
+        rows[:, StateIndex.YAW_RATE] = np.gradient(_unwrap(past[None, :, 3])[0], past[:, 0])
     history = np.broadcast_to(rows, (states.shape[0], *rows.shape))  # (B, P, STATE_DIM)
-    return comfort_ok(np.concatenate([history, states], axis=1), dt)
+    return comfort_ok(np.concatenate([history, states], axis=1), dt, rules, rear_axle_to_centre)
+
+
+def navsim_history_rows(times: np.ndarray, dt: float = PDM_DT_S) -> np.ndarray:
+    """Indices of the past rows (times t_s < 0, spacing dt) navsim's HC pads the proposal with.
+
+    navsim v2 (``PDMScorer._calculate_history_comfort`` on the metric cache's
+    ``get_ego_past_trajectory(0, 1.5)``: the scene's three history frames at -1.5, -1.0, -0.5 s,
+    the current one excluded) samples that trajectory at ``arange(start, end, 0.1 s)`` and drops
+    the last sample: -1.5 .. -0.7 s. The rows are then treated as if they were followed 0.1 s
+    later by the simulated row 0 (navsim's time axis is ``arange(n) * 0.1``), so the 0.7-s gap is
+    part of navsim's rule, reproduced here. A past shorter than 1.5 s starts where it starts.
+    """
+    start = max(float(times[0]), -NAVSIM_PAST_S)
+    end = -PLAN_DT_S  # the last history frame
+    grid = np.arange(start, end - 1e-9, dt)[:-1]
+    return np.flatnonzero(np.isin(np.round(times / dt), np.round(grid / dt)))
 
 
 def extended_comfort_rms(states: np.ndarray, prev_states: np.ndarray, shift_steps: int = 5,
@@ -221,6 +283,11 @@ def _unwrap(heading: np.ndarray) -> np.ndarray:
     turns = np.zeros_like(heading)
     turns[:, 1:] = np.cumsum(np.round(np.diff(heading, axis=-1) / (2.0 * math.pi)), axis=-1)
     return heading - 2.0 * math.pi * turns
+
+
+def _check_rules(rules: str) -> None:
+    if rules not in COMFORT_RULES:
+        raise ValueError(f"comfort rules {rules!r}, expected one of {COMFORT_RULES}")
 
 
 def _check_states(states: np.ndarray, name: str) -> np.ndarray:

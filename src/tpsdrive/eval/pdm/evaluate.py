@@ -41,11 +41,11 @@ import numpy as np
 
 from ...fileio import atomic_json
 from ...frames import wrap_angle
-from .comfort import comfort_ok, extended_comfort_ok, history_comfort_ok
+from .comfort import COMFORT_RULES, comfort_ok, extended_comfort_ok, history_comfort_ok
 from .reference import PDMClosedConfig, pdm_closed_proposals
 from .scene import PDM_DT_S, PLAN_DT_S, PDMEgo, PDMScene, SceneFormatError, load_scenes, load_trajectories
 from .scorer import PDMScorerConfig, SceneGeometry, SubScores, score_proposals
-from .tracker import StateIndex, interpolate_plan, track
+from .tracker import StateIndex, TrackerConfig, interpolate_plan, track
 
 VERSIONS = ("v1", "v2")
 CACHE_VERSION = "pdm-cache/1"
@@ -53,12 +53,37 @@ MULTIPLICATIVE = {"v1": ("nc", "dac"), "v2": ("nc", "dac", "ddc", "tlc")}
 WEIGHTED = {"v1": {"ep": 5.0, "ttc": 5.0, "c": 2.0}, "v2": {"ep": 5.0, "ttc": 5.0, "lk": 2.0, "hc": 2.0, "ec": 2.0}}
 SCORE_NAME = {"v1": "pdms", "v2": "epdms"}
 SUBSCORES = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "c", "lk", "hc", "ec")
+EP_RULES = ("project", "navsim_v1", "navsim_v2")
+HUMAN_FILTERS = ("project", "navsim")
 
 
 @dataclass(frozen=True)
 class PDMEvalConfig:
+    """Everything a score depends on besides the scene and the plan. The defaults are the project's rules
+    (docs/metrics.md); ``rules.rules_config`` gives navsim's. Rule fields:
+
+    comfort: ``comfort.COMFORT_RULES`` (C / HC windows and the point accelerations are taken at).
+    ep: "project" (module docstring), "navsim_v1" (navsim v1.1 / v2.0: progress clipped at 0, times
+        the multipliers, over the best; 0 where the multipliers fail also when the best is within the
+        threshold) or "navsim_v2" (v2.1+: the unmasked progress over the best, clipped to [0, 1]; 1 for
+        every plan when the best is within the threshold).
+    human_filter: "project" (the human scored with the ego's past and its own plan 0.5 s earlier,
+        every sub-score it fails forgiven) or "navsim" (navsim v2's ``pdm_score``: the human scored
+        alone, without past or earlier plan, so HC and EC are never forgiven, and its EP is
+        normalised by its own progress).
+    """
+
     scorer: PDMScorerConfig = PDMScorerConfig()
     pdm_closed: PDMClosedConfig = PDMClosedConfig()
+    tracker: TrackerConfig = TrackerConfig()
+    comfort: str = "metrics_md"
+    ep: str = "project"
+    human_filter: str = "project"
+
+    def __post_init__(self) -> None:
+        for name, allowed in (("comfort", COMFORT_RULES), ("ep", EP_RULES), ("human_filter", HUMAN_FILTERS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"PDMEvalConfig.{name}={getattr(self, name)!r}, expected one of {allowed}")
 
 
 def _check_version(version: str) -> None:
@@ -67,12 +92,12 @@ def _check_version(version: str) -> None:
 
 
 # --- simulation -------------------------------------------------------------------------------
-def simulate(plans: np.ndarray, ego: PDMEgo) -> np.ndarray:
+def simulate(plans: np.ndarray, ego: PDMEgo, tracker: TrackerConfig | None = None) -> np.ndarray:
     """(B, 8, 3) plans -> (B, 41, STATE_DIM) simulated states."""
-    return track(interpolate_plan(np.asarray(plans, dtype=np.float64)), ego)
+    return track(interpolate_plan(np.asarray(plans, dtype=np.float64)), ego, config=tracker)
 
 
-def previous_states(scene: PDMScene, plan: np.ndarray | None) -> np.ndarray | None:
+def previous_states(scene: PDMScene, plan: np.ndarray | None, tracker: TrackerConfig | None = None) -> np.ndarray | None:
     """The plan made 0.5 s earlier (its own frame), simulated from the ego state then, in the frame at t.
 
     (1, 41, STATE_DIM) or None when there is no such plan or the ego's past lacks the state at -0.5 s.
@@ -89,7 +114,7 @@ def previous_states(scene: PDMScene, plan: np.ndarray | None) -> np.ndarray | No
     yaw_rate = float(wrap_angle(yaw_all[hi] - yaw_all[lo]) / (t_all[hi] - t_all[lo]))
     ego = PDMEgo(velocity=past[r, 4:6].copy(), acceleration=past[r, 6:8].copy(), yaw_rate=yaw_rate,
                  vehicle=scene.ego.vehicle)
-    states = simulate(plan[None], ego)
+    states = simulate(plan[None], ego, tracker)
     x0, y0, yaw0 = scene.previous_pose
     c, s = np.cos(yaw0), np.sin(yaw0)
     x, y = states[..., StateIndex.X].copy(), states[..., StateIndex.Y].copy()
@@ -107,12 +132,25 @@ def _multiplicative(sub: dict[str, np.ndarray], version: str) -> np.ndarray:
     return out
 
 
-def normalised_progress(raw: np.ndarray, best: float, version: str, threshold: float) -> np.ndarray:
-    """EP from raw progress (already times the multiplicative sub-scores) and the best raw progress."""
+def masked_progress(sub: dict[str, np.ndarray], version: str, rule: str = "project") -> np.ndarray:
+    """(B,) progress times the version's multiplicative sub-scores (navsim clips the progress at 0 first)."""
+    progress = sub["progress"] if rule == "project" else np.maximum(sub["progress"], 0.0)
+    return progress * _multiplicative(sub, version)
+
+
+def normalised_progress(sub: dict[str, np.ndarray], best: float, version: str, threshold: float,
+                        rule: str = "project") -> np.ndarray:
+    """EP (B,) of the proposals' sub-scores ('progress' and the multiplicative ones) given the best masked
+    progress (``masked_progress``) among the plans EP is normalised over; rule: ``EP_RULES`` (PDMEvalConfig)."""
+    masked = masked_progress(sub, version, rule)
+    if rule == "navsim_v2":
+        if best <= threshold:
+            return np.ones_like(masked)
+        return np.clip(np.maximum(sub["progress"], 0.0) / best, 0.0, 1.0)
     if best <= threshold:
-        return np.ones_like(raw)
-    ep = raw / best
-    return np.clip(ep, 0.0, 1.0) if version == "v2" else ep
+        return np.ones_like(masked) if rule == "project" else (_multiplicative(sub, version) > 0).astype(float)
+    ep = masked / best
+    return np.clip(ep, 0.0, 1.0) if version == "v2" and rule == "project" else ep
 
 
 def combine(sub: dict[str, np.ndarray], version: str) -> np.ndarray:
@@ -123,12 +161,13 @@ def combine(sub: dict[str, np.ndarray], version: str) -> np.ndarray:
 
 
 def _subscores(geom: SceneGeometry, states: np.ndarray, scene: PDMScene, prev: np.ndarray | None,
-               cfg: PDMScorerConfig) -> dict[str, np.ndarray]:
-    """All sub-scores but EP (raw progress under 'progress') of (B, 41, D) states."""
-    s: SubScores = score_proposals(geom, states, cfg)
+               cfg: PDMEvalConfig, past: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """All sub-scores but EP (raw progress under 'progress') of (B, 41, D) states; past: the ego's (default)."""
+    s: SubScores = score_proposals(geom, states, cfg.scorer)
     out = {k: getattr(s, k) for k in ("nc", "dac", "ddc", "tlc", "ttc", "lk", "progress")}
-    out["c"] = comfort_ok(states).astype(float)
-    out["hc"] = history_comfort_ok(scene.ego.past, states).astype(float)
+    comfort = dict(rules=cfg.comfort, rear_axle_to_centre=scene.ego.vehicle.rear_axle_to_centre)
+    out["c"] = comfort_ok(states, **comfort).astype(float)
+    out["hc"] = history_comfort_ok(scene.ego.past if past is None else past, states, **comfort).astype(float)
     out["ec"] = np.ones(len(states)) if prev is None else extended_comfort_ok(states, np.repeat(prev, len(states), 0)).astype(float)
     return out
 
@@ -138,22 +177,26 @@ def scene_reference(scene: PDMScene, geom: SceneGeometry, previous_human: np.nda
                     cfg: PDMEvalConfig) -> dict:
     """{'ref_raw_progress': {v1, v2}, 'human': {v1: sub-scores, v2: sub-scores}} of one scene."""
     proposals = pdm_closed_proposals(scene, cfg.pdm_closed)  # (P, 41, 3)
-    prop_states = track(proposals, scene.ego)
-    sub = _subscores(geom, prop_states, scene, None, cfg.scorer)
-    ref = {}
-    for v in VERSIONS:
-        raw = sub["progress"] * _multiplicative(sub, v)
-        scored = dict(sub, ep=normalised_progress(raw, float(raw.max()), v, cfg.scorer.progress_threshold_m))
-        ref[v] = float(raw[int(np.argmax(combine(scored, v)))])
-    human_states = simulate(scene.human[None], scene.ego)
-    hsub = _subscores(geom, human_states, scene, previous_states(scene, previous_human), cfg.scorer)
+    sub = _subscores(geom, track(proposals, scene.ego, config=cfg.tracker), scene, None, cfg)
+    ref = {v: float(masked_progress(sub, v, cfg.ep)[_best_proposal(sub, v, cfg)]) for v in VERSIONS}
+    human_states = simulate(scene.human[None], scene.ego, cfg.tracker)
+    alone = cfg.human_filter == "navsim"  # navsim: the human alone, no past, no earlier plan
+    prev = None if alone else previous_states(scene, previous_human, cfg.tracker)
+    hsub = _subscores(geom, human_states, scene, prev, cfg, past=np.zeros((0, 8)) if alone else None)
     human = {}
     for v in VERSIONS:
-        raw = hsub["progress"] * _multiplicative(hsub, v)
-        best = max(float(raw[0]), ref[v])
-        hv = dict(hsub, ep=normalised_progress(raw, best, v, cfg.scorer.progress_threshold_m))
+        own = float(masked_progress(hsub, v, cfg.ep)[0])
+        best = own if alone else max(own, ref[v])
+        hv = dict(hsub, ep=normalised_progress(hsub, best, v, cfg.scorer.progress_threshold_m, cfg.ep))
         human[v] = {k: float(hv[k][0]) for k in SUBSCORES}
     return {"ref_raw_progress": ref, "human": human}
+
+
+def _best_proposal(sub: dict[str, np.ndarray], version: str, cfg: PDMEvalConfig) -> int:
+    """Index of the proposal PDM-Closed picks: the best score, EP normalised among the proposals."""
+    best = float(masked_progress(sub, version, cfg.ep).max())
+    scored = dict(sub, ep=normalised_progress(sub, best, version, cfg.scorer.progress_threshold_m, cfg.ep))
+    return int(np.argmax(combine(scored, version)))
 
 
 def pdm_closed_plan(scene: PDMScene, cfg: PDMEvalConfig = PDMEvalConfig(), version: str = "v1") -> np.ndarray:
@@ -162,12 +205,9 @@ def pdm_closed_plan(scene: PDMScene, cfg: PDMEvalConfig = PDMEvalConfig(), versi
     _check_version(version)
     geom = SceneGeometry(scene)
     proposals = pdm_closed_proposals(scene, cfg.pdm_closed)  # (P, 41, 3)
-    sub = _subscores(geom, track(proposals, scene.ego), scene, None, cfg.scorer)
-    raw = sub["progress"] * _multiplicative(sub, version)
-    scored = dict(sub, ep=normalised_progress(raw, float(raw.max()), version, cfg.scorer.progress_threshold_m))
-    best = int(np.argmax(combine(scored, version)))
+    sub = _subscores(geom, track(proposals, scene.ego, config=cfg.tracker), scene, None, cfg)
     step = round(PLAN_DT_S / PDM_DT_S)
-    return proposals[best, step::step][:8].copy()
+    return proposals[_best_proposal(sub, version, cfg), step::step][:8].copy()
 
 
 # --- one scene --------------------------------------------------------------------------------
@@ -182,15 +222,16 @@ def score_plans(scene: PDMScene, plans: np.ndarray, previous_plan: np.ndarray | 
     """
     _check_version(version)
     geom = geom or SceneGeometry(scene)
-    states = simulate(plans, scene.ego) if states is None else states
-    sub = _subscores(geom, states, scene, previous_states(scene, previous_plan), cfg.scorer)
-    raw = sub["progress"] * _multiplicative(sub, version)
+    states = simulate(plans, scene.ego, cfg.tracker) if states is None else states
+    sub = _subscores(geom, states, scene, previous_states(scene, previous_plan, cfg.tracker), cfg)
+    masked = masked_progress(sub, version, cfg.ep)
     ref = reference["ref_raw_progress"][version]
-    sub["ep"] = np.concatenate([normalised_progress(raw[i:i + 1], max(float(raw[i]), ref), version,
-                                                    cfg.scorer.progress_threshold_m) for i in range(len(raw))])
+    sub["ep"] = np.concatenate([
+        normalised_progress({k: v[i:i + 1] for k, v in sub.items()}, max(float(masked[i]), ref), version,
+                            cfg.scorer.progress_threshold_m, cfg.ep) for i in range(len(masked))])
     if version == "v2":  # human filter
         for k, hv in reference["human"]["v2"].items():
-            if hv == 0.0:
+            if hv == 0.0 and not (cfg.human_filter == "navsim" and k == "ec"):  # navsim computes EC after it
                 sub[k] = np.ones_like(sub[k])
     out = {k: np.asarray(sub[k], dtype=float) for k in SUBSCORES}
     out["progress_m"] = np.asarray(sub["progress"], dtype=float)
@@ -289,15 +330,19 @@ def file_sha256(path: str) -> str:
 
 
 def run_eval_pdm(scenes_path: str, trajectories_path: str, version: str, out_path: str | None,
-                 workers: int = 1, use_cache: bool = True) -> dict:
-    """`tpsdrive eval pdm`: score a trajectory file on a scene file, print the summary, write JSON."""
+                 workers: int = 1, use_cache: bool = True, cfg: PDMEvalConfig = PDMEvalConfig(),
+                 rules: str = "project") -> dict:
+    """`tpsdrive eval pdm`: score a trajectory file on a scene file, print the summary, write JSON.
+
+    cfg: the rules (``rules.rules_config(rules)``); rules: their name, written into the result."""
     _check_version(version)
     t0 = time.perf_counter()
     scenes = load_scenes(scenes_path)
     plans = load_trajectories(trajectories_path)
-    refs = references(scenes, PDMEvalConfig(), workers, scenes_path + ".pdm_cache.json" if use_cache else None,
+    refs = references(scenes, cfg, workers, scenes_path + ".pdm_cache.json" if use_cache else None,
                       file_sha256(scenes_path))
-    result = score_scenes(scenes, plans, version, workers=workers, refs=refs)
+    result = score_scenes(scenes, plans, version, cfg=cfg, workers=workers, refs=refs)
+    result["rules"] = rules
     result["runtime_s"] = time.perf_counter() - t0
     result["scenes_file"], result["trajectories_file"] = os.path.abspath(scenes_path), os.path.abspath(trajectories_path)
     if out_path:

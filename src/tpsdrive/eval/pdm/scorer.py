@@ -40,6 +40,10 @@ Rules (NAVSIM / nuPlan facts; where metrics.md is silent the choice is stated):
   consecutive deviating steps lasts ``lk_max_duration_s`` (n steps last n * 0.1 s).
 - Progress: the arc length along the route centre line between the projections of the box
   centre at the first and the last step (m; negative when driving backwards).
+
+Where navsim's code parts from these rules, ``PDMScorerConfig`` has a switch (``multiple_lanes``,
+``ddc_exempt_intersection``, ``ttc_last_step``, ``lk_reference``, ``lk_intersection``); the
+defaults are the rules above, and ``eval/pdm/rules.py`` names the navsim profiles.
 """
 
 from __future__ import annotations
@@ -55,6 +59,7 @@ from .scene import PDM_DT_S, PDM_STEPS, PDMScene
 from .tracker import StateIndex
 
 COLLISION_WEIGHT = {"vehicle": 0.0, "pedestrian": 0.0, "bicycle": 0.0, "static": 0.5}
+MULTIPLE_LANES_RULES = ("straddle", "navsim")
 
 
 @dataclass(frozen=True)
@@ -71,6 +76,12 @@ class PDMScorerConfig:
     ddc_thresholds_m: tuple[float, float] = (2.0, 6.0)
     lk_max_deviation_m: float = 0.5
     lk_max_duration_s: float = 2.0
+    # Rules where navsim's code and docs/metrics.md part (eval/pdm/rules.py names the profiles):
+    multiple_lanes: str = "straddle"  # "navsim": > 1 lane / connector polygon holds a corner, none holds all four
+    ddc_exempt_intersection: bool = True  # navsim >= v2.1; v1.x counts steps in intersections too
+    ttc_last_step: int | None = None  # None: every step (clipped look-ahead); navsim v2: 40 - 9 = 31
+    lk_reference: str = "lanes"  # distance to every lane's centre line; "route": to the route centre line (navsim)
+    lk_intersection: str = "reset"  # a step in an intersection ends a deviating run; "skip": is passed over (navsim)
 
     def __post_init__(self) -> None:
         if self.stopped_speed < 0 or self.ttc_min_speed < 0:
@@ -84,6 +95,12 @@ class PDMScorerConfig:
         if self.ddc_window_s < PDM_DT_S or self.lk_max_duration_s < PDM_DT_S or self.lk_max_deviation_m <= 0:
             raise ValueError(f"{self.ddc_window_s=}, {self.lk_max_duration_s=} must be >= {PDM_DT_S} s and "
                              f"{self.lk_max_deviation_m=} > 0")
+        for name, allowed in (("multiple_lanes", MULTIPLE_LANES_RULES), ("lk_reference", ("lanes", "route")),
+                              ("lk_intersection", ("reset", "skip"))):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"PDMScorerConfig.{name}={getattr(self, name)!r}, expected one of {allowed}")
+        if self.ttc_last_step is not None and not 0 <= self.ttc_last_step <= PDM_STEPS:
+            raise ValueError(f"{self.ttc_last_step=}, expected None or a step in [0, {PDM_STEPS}]")
 
 
 def ego_corners(states: np.ndarray, vehicle: Vehicle = NUSCENES_CAR) -> np.ndarray:
@@ -174,8 +191,13 @@ class EgoAreas:
     on_route_lane: np.ndarray
 
 
-def ego_areas(geom: SceneGeometry, states: np.ndarray) -> EgoAreas:
-    """Where the ego box lies at every step of every proposal (see the module docstring)."""
+def ego_areas(geom: SceneGeometry, states: np.ndarray, multiple_lanes: str = "straddle") -> EgoAreas:
+    """Where the ego box lies at every step of every proposal (see the module docstring).
+
+    multiple_lanes: "straddle" (the module docstring's rule) or "navsim" (navsim's
+    ``PDMScorer._calculate_ego_area``: more than one lane or connector polygon holds a corner and
+    none holds all four, so a box passing from a lane into its successor is in multiple lanes).
+    """
     B, T = states.shape[:2]
     corners = ego_corners(states, geom.vehicle)  # (B, T, 4, 2)
     centre = corners.mean(axis=2)  # (B, T, 2)
@@ -195,7 +217,11 @@ def ego_areas(geom: SceneGeometry, states: np.ndarray) -> EgoAreas:
             ma, mb = corner_member[:, :, a], corner_member[:, :, b]
             return ma.any(-1) & mb.any(-1) & ~(ma & mb).any(-1)
 
-        multiple = straddles(0, 1) | straddles(3, 2)
+        if multiple_lanes == "navsim":
+            holds = corner_member.sum(axis=2)  # (B, T, L): corners in each lane polygon
+            multiple = ((holds > 0).sum(-1) > 1) & ~(holds == 4).any(-1)
+        else:
+            multiple = straddles(0, 1) | straddles(3, 2)
         on_route = (centre_member & geom.lane_on_route).any(-1)
     in_inter = shapely.intersects_xy(geom.intersection, centre[..., 0], centre[..., 1])
     return EgoAreas(corners, centre, off_road, multiple, in_inter, on_route)
@@ -218,7 +244,7 @@ def score_proposals(geom: SceneGeometry, states: np.ndarray, cfg: PDMScorerConfi
     """All geometric sub-scores of (B, 41, STATE_DIM) simulated proposals in one scene."""
     if states.ndim != 3 or states.shape[1] != PDM_STEPS + 1:
         raise ValueError(f"states has shape {states.shape}, expected (B, {PDM_STEPS + 1}, STATE_DIM)")
-    areas = ego_areas(geom, states)
+    areas = ego_areas(geom, states, cfg.multiple_lanes)
     speed = np.hypot(states[..., StateIndex.VX], states[..., StateIndex.VY])  # (B, T)
     ego_polys = shapely.polygons(areas.corners.reshape(-1, 4, 2))  # (B*T,)
     nc, first_hit = _no_at_fault_collision(geom, states, areas, ego_polys, speed, cfg)
@@ -271,7 +297,7 @@ def _at_fault(areas: EgoAreas, b: int, k: int, agent_poly, ego_speed: float, age
 
 
 def _driving_direction(areas: EgoAreas, cfg) -> np.ndarray:
-    against = ~areas.on_route_lane & ~areas.in_intersection  # (B, T)
+    against = ~areas.on_route_lane & (~areas.in_intersection if cfg.ddc_exempt_intersection else True)  # (B, T)
     step = np.linalg.norm(np.diff(areas.centre, axis=1), axis=-1) * against[:, 1:]  # (B, T-1)
     w = int(round(cfg.ddc_window_s / PDM_DT_S))
     csum = np.concatenate([np.zeros((len(step), 1)), np.cumsum(step, axis=1)], axis=1)
@@ -300,6 +326,8 @@ def _time_to_collision(geom, states, areas, speed, first_hit, cfg) -> np.ndarray
     yaw = states[..., StateIndex.YAW]
     heading = np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)  # (B, T, 2)
     moving = speed >= cfg.ttc_min_speed
+    if cfg.ttc_last_step is not None:
+        moving[:, cfg.ttc_last_step + 1:] = False
     b_idx, k_idx = np.nonzero(moving)
     if len(b_idx) == 0:
         return ttc
@@ -330,12 +358,18 @@ def _time_to_collision(geom, states, areas, speed, first_hit, cfg) -> np.ndarray
 
 def _lane_keeping(geom: SceneGeometry, areas: EgoAreas, cfg) -> np.ndarray:
     B, T = areas.centre.shape[:2]
-    if geom.centre_lines is None:
+    reference = geom.route if cfg.lk_reference == "route" else geom.centre_lines
+    if reference is None:
         return np.ones(B)
-    dist = shapely.distance(geom.centre_lines, shapely.points(areas.centre.reshape(-1, 2))).reshape(B, T)
-    deviating = (dist > cfg.lk_max_deviation_m) & ~areas.in_intersection
+    dist = shapely.distance(reference, shapely.points(areas.centre.reshape(-1, 2))).reshape(B, T)
     need = int(round(cfg.lk_max_duration_s / PDM_DT_S))
-    return (~_has_run(deviating, need)).astype(float)
+    if cfg.lk_intersection == "reset":
+        return (~_has_run((dist > cfg.lk_max_deviation_m) & ~areas.in_intersection, need)).astype(float)
+    lk = np.ones(B)  # "skip": the steps in an intersection are taken out of the sequence
+    for b in range(B):
+        outside = ~areas.in_intersection[b]
+        lk[b] = 0.0 if _has_run((dist[b, outside] > cfg.lk_max_deviation_m)[None], need)[0] else 1.0
+    return lk
 
 
 def _has_run(flags: np.ndarray, length: int) -> np.ndarray:

@@ -89,7 +89,8 @@ into a norm: the norm would overstate forward speed whenever the logged rear axl
 Deliberate differences from navsim, all named:
 
 - Initial steering from the logged yaw rate (navsim takes the ego state's tire steering angle,
-  which nuPlan's database-built ego states set to 0, so navsim's first step drives straight).
+  which nuPlan's database-built ego states set to 0, so navsim's first step drives straight;
+  ``initial_steering="zero"`` reproduces that).
 - AY = v * yaw_rate (``lateral_accel="centripetal"``). navsim's model writes AY = 0 for every
   simulated row (row 0 keeps the measured lateral acceleration), so its v1 lateral-acceleration
   check and the lateral part of |jerk| only ever see row 0; ``lateral_accel="navsim"`` reproduces
@@ -137,6 +138,7 @@ class StateIndex:
 
 STATE_DIM = 9
 LATERAL_ACCEL_MODES = ("centripetal", "navsim")
+INITIAL_STEERING_MODES = ("yaw_rate", "zero")
 
 
 @dataclass(frozen=True)
@@ -167,6 +169,7 @@ class TrackerConfig:
     steer_init_min_speed: float = 0.2  # [m/s] below this the initial steering angle is 0
     wheelbase: float | None = None  # [m]; None: the ego's vehicle's (PDMEgo.vehicle)
     lateral_accel: str = "centripetal"  # AY = v * yaw_rate; "navsim": AY = 0 after row 0
+    initial_steering: str = "yaw_rate"  # atan(L * yaw_rate / v); "zero": navsim's (its ego states' tire angle is 0)
 
     def __post_init__(self) -> None:
         def bad(name: str, expected: str) -> None:
@@ -193,6 +196,8 @@ class TrackerConfig:
                 "min_acceleration < 0 < max_acceleration (+-math.inf for no limit)")
         if self.lateral_accel not in LATERAL_ACCEL_MODES:
             bad("lateral_accel", f"one of {LATERAL_ACCEL_MODES}")
+        if self.initial_steering not in INITIAL_STEERING_MODES:
+            bad("initial_steering", f"one of {INITIAL_STEERING_MODES}")
 
 
 def interpolate_plan(plans: np.ndarray) -> np.ndarray:
@@ -268,7 +273,7 @@ def initial_state(ego: PDMEgo, config: TrackerConfig | None = None) -> np.ndarra
     cfg = _for_vehicle(config if config is not None else TrackerConfig(), ego)
     speed = float(ego.velocity[0])
     accel = min(max(float(ego.acceleration[0]), cfg.min_acceleration), cfg.max_acceleration)
-    if abs(speed) >= cfg.steer_init_min_speed and speed != 0.0:
+    if cfg.initial_steering == "yaw_rate" and abs(speed) >= cfg.steer_init_min_speed and speed != 0.0:
         steer = math.atan(cfg.wheelbase * float(ego.yaw_rate) / speed)
     else:
         steer = 0.0
