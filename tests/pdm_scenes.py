@@ -63,3 +63,11 @@ def stop_at(x_stop: float, v0: float = LIMIT) -> np.ndarray:
     t_stop = v0 / a
     t = np.minimum(PLAN_T, t_stop)
     return np.column_stack([v0 * t - 0.5 * a * t ** 2, np.zeros(8), np.zeros(8)])
+
+
+def save_scenes_file(scenes: list[PDMScene], path) -> str:
+    """Write scenes as a tpsdrive.pdm_scenes/1 file; its path."""
+    from tpsdrive.eval.pdm.scene import save_scenes
+
+    save_scenes(scenes, str(path))
+    return str(path)

@@ -228,20 +228,31 @@ def _cmd_eval_planning(args) -> int:
 
 
 def _cmd_eval_pdm(args) -> int:
-    from .eval.pdm.evaluate import SCORE_NAME, run_eval_pdm
-    from .eval.pdm.rules import check_rules_version, rules_config
+    from .eval.pdm.evaluate import SCORE_NAME
+    from .eval.pdm.rules import check_rules_version
+    from .eval.pdm.run import run_eval_pdm
 
     try:
         check_rules_version(args.rules, args.version)
     except ValueError as e:
         raise ConfigError(str(e)) from None
     res = run_eval_pdm(args.scenes, args.trajectories, args.version, args.out, workers=args.workers,
-                       use_cache=not args.no_cache, cfg=rules_config(args.rules), rules=args.rules)
+                       use_cache=not args.no_cache, rules=args.rules, cache_dir=args.cache_dir)
     name = SCORE_NAME[args.version]
     subs = " ".join(f"{k.upper()} {v:.3f}" for k, v in res["subscores"].items())
     print(f"{name.upper()} {res[name]:.4f} over {res['n_scenes']} scenes, {args.rules} rules ({subs}); "
           f"{res['runtime_s']:.1f} s")
     return 0
+
+
+def _cmd_eval_pdm_cache(args) -> int:
+    from .eval.pdm.run import run_pdm_cache
+
+    report = run_pdm_cache(args.scenes, args.rules, args.cache_dir, args.workers, args.backend, args.ray_address)
+    print(report.summary())
+    for token, reason in list(report.failures.items())[:5]:
+        print(f"  failed {token}: {reason}")
+    return 0 if not report.failures else 1
 
 
 def _cmd_eval_pdm_export(args) -> int:
@@ -543,10 +554,21 @@ def build_parser() -> argparse.ArgumentParser:
     pd.add_argument("--version", choices=("v1", "v2"), default="v2")
     pd.add_argument("--out", default=None, help="result JSON path")
     pd.add_argument("--workers", type=_positive_int, default=1, help="processes scoring scenes in parallel")
-    pd.add_argument("--no-cache", action="store_true", help="recompute the PDM-Closed reference (else <scenes>.pdm_cache.json)")
+    pd.add_argument("--no-cache", action="store_true", help="recompute the PDM-Closed reference (else the metric cache)")
     pd.add_argument("--rules", choices=RULE_PROFILES, default="project",
                     help="project (docs/metrics.md) | navsim-v1 (navsim v1.1, PDMS) | navsim-v2 (navsim v2.2, EPDMS)")
+    pd.add_argument("--cache-dir", default=None, help="the metric cache (default <scenes>.pdm_cache; see eval pdm-cache)")
     pd.set_defaults(func=_cmd_eval_pdm)
+
+    pc = evsub.add_parser("pdm-cache", help="the metric cache of a scene file: PDM-Closed's progress and the human's "
+                                           "sub-scores per scene, in parallel, resumable (eval/pdm/metric_cache.py)")
+    pc.add_argument("--scenes", required=True, help="tpsdrive.pdm_scenes/1 JSON")
+    pc.add_argument("--rules", choices=RULE_PROFILES, default="project", help="the rule profile the entries are for")
+    pc.add_argument("--cache-dir", default=None, help="default: <scenes>.pdm_cache")
+    pc.add_argument("--workers", type=_positive_int, default=1, help="processes (or Ray CPUs for a local cluster)")
+    pc.add_argument("--backend", choices=("processes", "ray"), default="processes")
+    pc.add_argument("--ray-address", default=None, help="a running Ray cluster (with --backend ray; default: start one here)")
+    pc.set_defaults(func=_cmd_eval_pdm_cache)
 
     px = evsub.add_parser("pdm-export", help="export keyframes as PDM scenes: a nuScenes-format dataroot (the "
                           "synthetic world, real nuScenes) or NAVSIM logs (--navsim-root)")

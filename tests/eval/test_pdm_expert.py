@@ -54,7 +54,7 @@ def test_cli_writes_result_and_reuses_the_cache(val_scenes, tmp_path, capsys):
             "--version", "v2", "--out", str(tmp_path / "r.json")]
     assert main(args) == 0
     first = json.loads((tmp_path / "r.json").read_text())
-    assert (tmp_path / "scenes.json.pdm_cache.json").is_file()
+    assert (tmp_path / "scenes.json.pdm_cache" / "manifest.json").is_file()
     assert main(args) == 0
     second = json.loads((tmp_path / "r.json").read_text())
     assert first["per_scene"] == second["per_scene"] and first["n_scenes"] == 12
@@ -70,7 +70,7 @@ def test_a_read_only_scenes_directory_scores_without_the_cache(val_scenes, tmp_p
     save_trajectories({s.token: s.human for s in scenes}, str(ro / "traj.json"))
     os.chmod(ro, 0o555)
     try:
-        with pytest.warns(UserWarning, match="reference cache was not written"):
+        with pytest.warns(UserWarning, match="metric cache was not written"):
             assert main(["eval", "pdm", "--scenes", str(ro / "scenes.json"), "--trajectories", str(ro / "traj.json"),
                          "--version", "v1", "--out", str(tmp_path / "r.json")]) == 0
         assert json.loads((tmp_path / "r.json").read_text())["n_scenes"] == 4
@@ -78,21 +78,14 @@ def test_a_read_only_scenes_directory_scores_without_the_cache(val_scenes, tmp_p
         os.chmod(ro, 0o755)
 
 
-def test_a_cache_that_cannot_be_written_is_a_warning(val_scenes, tmp_path, monkeypatch):
-    """(as root, where a read-only directory is still writable: the write itself fails)"""
-    import builtins
+def test_a_cache_that_cannot_be_written_is_a_warning(val_scenes, tmp_path):
+    """(as root, where a read-only directory is still writable: a file where the cache directory should be)"""
+    from tpsdrive.eval.pdm.metric_cache import build_cache
 
-    real_open = builtins.open
-
-    def no_cache(path, mode="r", *a, **k):
-        if str(path).endswith(".pdm_cache.json.tmp") and "w" in mode:
-            raise PermissionError(13, "Permission denied", str(path))
-        return real_open(path, mode, *a, **k)
-
-    monkeypatch.setattr(builtins, "open", no_cache)
-    with pytest.warns(UserWarning, match="reference cache was not written"):
-        refs = references(val_scenes[:3], cache_path=str(tmp_path / "s.json.pdm_cache.json"), scenes_sha="x")
-    assert len(refs) == 3 and not (tmp_path / "s.json.pdm_cache.json").exists()
+    (tmp_path / "c").write_text("a file, not a directory")
+    with pytest.warns(UserWarning, match="metric cache was not written"):
+        refs, report = build_cache(val_scenes[:3], tmp_path / "c")
+    assert len(refs) == 3 and all(r is not None for r in refs) and report.written == 0
 
 
 def test_cli_one_line_errors(tmp_path, capsys):

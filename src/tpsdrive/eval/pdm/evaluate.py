@@ -21,34 +21,27 @@ scores 0 is set to 1 for the agent (so a red light the human also ran, or a lane
 is not held against the agent).
 
 Everything that depends on the ground truth only (the reference's progress and the human's
-sub-scores) is computed once per scene and cached: in memory per call, and on disk in
-``<scenes file>.pdm_cache.json`` keyed by the scene file's SHA-256, the scorer configs and
-``CACHE_VERSION``, so a second evaluation of the same scene file pays only for the agent.
+sub-scores) is computed once per scene (``scene_reference``; ``references`` for many) and cached
+on disk by ``metric_cache.py`` (one entry per scene, keyed by the scene, the rules and
+``CACHE_VERSION``), so a second evaluation of the same scenes pays only for the agent.
 """
 
 from __future__ import annotations
 
-import contextlib
-import hashlib
-import json
 import multiprocessing as mp
-import os
-import time
-import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
-from ...fileio import atomic_json
 from ...frames import wrap_angle
 from .comfort import COMFORT_RULES, comfort_ok, extended_comfort_ok, history_comfort_ok
 from .reference import PDMClosedConfig, pdm_closed_proposals
-from .scene import PDM_DT_S, PLAN_DT_S, PDMEgo, PDMScene, SceneFormatError, load_scenes, load_trajectories
+from .scene import PDM_DT_S, PLAN_DT_S, PDMEgo, PDMScene, SceneFormatError
 from .scorer import PDMScorerConfig, SceneGeometry, SubScores, score_proposals
 from .tracker import StateIndex, TrackerConfig, interpolate_plan, track
 
 VERSIONS = ("v1", "v2")
-CACHE_VERSION = "pdm-cache/1"
+CACHE_VERSION = "pdm-cache/2"  # bump when a reference's values change for the same scene and config
 MULTIPLICATIVE = {"v1": ("nc", "dac"), "v2": ("nc", "dac", "ddc", "tlc")}
 WEIGHTED = {"v1": {"ep": 5.0, "ttc": 5.0, "c": 2.0}, "v2": {"ep": 5.0, "ttc": 5.0, "lk": 2.0, "hc": 2.0, "ec": 2.0}}
 SCORE_NAME = {"v1": "pdms", "v2": "epdms"}
@@ -271,37 +264,10 @@ def _map(job, n: int, workers: int) -> list:
         return pool.map(job, range(n), chunksize=max(1, n // (4 * workers)))
 
 
-def _cache_key(scenes_sha: str, cfg: PDMEvalConfig) -> str:
-    blob = json.dumps({"scenes": scenes_sha, "cfg": asdict(cfg), "v": CACHE_VERSION}, sort_keys=True, default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()
-
-
-def references(scenes: list[PDMScene], cfg: PDMEvalConfig = PDMEvalConfig(), workers: int = 1,
-               cache_path: str | None = None, scenes_sha: str | None = None) -> list[dict]:
-    """The ground-truth-only part of every scene, from the cache file when it matches, else computed (and cached)."""
-    key = _cache_key(scenes_sha, cfg) if scenes_sha else None
-    if cache_path and key and os.path.isfile(cache_path):
-        try:
-            with open(cache_path) as f:
-                cached = json.load(f)
-            if cached.get("key") == key and len(cached.get("scenes", [])) == len(scenes):
-                return cached["scenes"]
-        except (json.JSONDecodeError, OSError):
-            pass  # a broken cache is recomputed, never trusted
+def references(scenes: list[PDMScene], cfg: PDMEvalConfig = PDMEvalConfig(), workers: int = 1) -> list[dict]:
+    """The ground-truth-only part of every scene, computed (``metric_cache.build_cache`` caches it on disk)."""
     _WORK.update(scenes=scenes, by_token={s.token: s for s in scenes}, cfg=cfg)
-    refs = _map(_reference_job, len(scenes), workers)
-    if cache_path and key:
-        tmp = cache_path + ".tmp"
-        try:
-            with open(tmp, "w") as f:
-                json.dump({"key": key, "scenes": refs}, f)
-            os.replace(tmp, cache_path)
-        except OSError as e:  # a cache: a read-only or full directory costs the next run time, not this result
-            warnings.warn(f"{cache_path}: the reference cache was not written ({e.strerror or e}); the next run "
-                          "recomputes the references", stacklevel=2)
-            with contextlib.suppress(OSError):
-                os.remove(tmp)
-    return refs
+    return _map(_reference_job, len(scenes), workers)
 
 
 def score_scenes(scenes: list[PDMScene], plans: dict[str, np.ndarray], version: str,
@@ -319,32 +285,3 @@ def score_scenes(scenes: list[PDMScene], plans: dict[str, np.ndarray], version: 
     keys = [k for k in SUBSCORES if version == "v2" or k in ("nc", "dac", "ep", "ttc", "c")]
     return {"version": version, "n_scenes": len(rows), name: float(np.mean([r[name] for r in rows])) if rows else float("nan"),
             "subscores": {k: float(np.mean([r[k] for r in rows])) for k in keys} if rows else {}, "per_scene": rows}
-
-
-def file_sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def run_eval_pdm(scenes_path: str, trajectories_path: str, version: str, out_path: str | None,
-                 workers: int = 1, use_cache: bool = True, cfg: PDMEvalConfig = PDMEvalConfig(),
-                 rules: str = "project") -> dict:
-    """`tpsdrive eval pdm`: score a trajectory file on a scene file, print the summary, write JSON.
-
-    cfg: the rules (``rules.rules_config(rules)``); rules: their name, written into the result."""
-    _check_version(version)
-    t0 = time.perf_counter()
-    scenes = load_scenes(scenes_path)
-    plans = load_trajectories(trajectories_path)
-    refs = references(scenes, cfg, workers, scenes_path + ".pdm_cache.json" if use_cache else None,
-                      file_sha256(scenes_path))
-    result = score_scenes(scenes, plans, version, cfg=cfg, workers=workers, refs=refs)
-    result["rules"] = rules
-    result["runtime_s"] = time.perf_counter() - t0
-    result["scenes_file"], result["trajectories_file"] = os.path.abspath(scenes_path), os.path.abspath(trajectories_path)
-    if out_path:
-        atomic_json(out_path, result, indent=1)
-    return result

@@ -129,16 +129,27 @@ class SceneGeometry:
     def __init__(self, scene: PDMScene) -> None:
         self.scene = scene
         self.vehicle = scene.ego.vehicle
-        polys = [shapely.Polygon(ext, holes) for ext, holes in scene.drivable_area]
-        self.drivable = shapely.unary_union([p.buffer(0) if not p.is_valid else p for p in polys]) if polys else shapely.Polygon()
-        shapely.prepare(self.drivable)
-        self.lane_polys = np.array([shapely.Polygon(ln.polygon) for ln in scene.lanes], dtype=object)
+        # The drivable area as its polygons in an STRtree, not their union: a point is on it when some polygon
+        # holds it (boundary included), and the union of a NAVSIM scene's ~100 lane-group polygons costs more
+        # than scoring the plan (benchmarks/bench_pdm.py --navsim-sized).
+        polys = _polygons([ext for ext, _ in scene.drivable_area])
+        for i, (ext, holes) in enumerate(scene.drivable_area):
+            if holes:
+                polys[i] = shapely.Polygon(ext, holes)
+        valid = shapely.is_valid(polys)
+        polys[~valid] = [p.buffer(0) for p in polys[~valid]]
+        self.drivable_polys = polys
+        self.drivable_tree = STRtree(polys) if len(polys) else None
+        shapely.prepare(polys)
+        self.lane_polys = _polygons([ln.polygon for ln in scene.lanes])
         self.lane_tree = STRtree(self.lane_polys) if len(self.lane_polys) else None
+        shapely.prepare(self.lane_polys)
         self.lane_on_route = np.array([ln.on_route for ln in scene.lanes], dtype=bool)
         self.intersection = shapely.unary_union([shapely.Polygon(p) for p in scene.intersections]) if scene.intersections else shapely.Polygon()
         shapely.prepare(self.intersection)
-        centre_lines = [shapely.LineString(ln.centerline[:, :2]) for ln in scene.lanes if not ln.is_connector]
-        self.centre_lines = shapely.MultiLineString(centre_lines) if centre_lines else None
+        lines = [ln.centerline[:, :2] for ln in scene.lanes if not ln.is_connector]
+        self.centre_lines = shapely.multilinestrings(shapely.linestrings(
+            np.concatenate(lines), indices=np.repeat(np.arange(len(lines)), [len(c) for c in lines]))) if lines else None
         self.route = shapely.LineString(scene.route_centerline[:, :2])
         # Red lanes per step: (41, L) bool.
         self.red = np.zeros((PDM_STEPS + 1, len(scene.lanes)), dtype=bool)
@@ -179,6 +190,35 @@ class SceneGeometry:
         return i[keep], n[keep]
 
 
+def _polygons(rings: list[np.ndarray]) -> np.ndarray:
+    """Polygons (object array) of exterior rings of different lengths, built in one vectorised call."""
+    if not rings:
+        return np.zeros(0, dtype=object)
+    sizes = [len(r) for r in rings]
+    ring = shapely.linearrings(np.concatenate(rings)[:, :2], indices=np.repeat(np.arange(len(rings)), sizes))
+    return np.asarray(shapely.polygons(ring), dtype=object)
+
+
+def points_in(tree: STRtree | None, polys: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (point i, polygon j) with point xy[i] in (or on the boundary of) prepared polygon polys[j].
+
+    The tree's bounding boxes give the candidates, ``intersects_xy`` on the prepared polygons decides (an STRtree
+    query with predicate="intersects" prepares the query points, not the polygons, and costs several times more).
+    """
+    if tree is None or not len(xy):
+        return np.zeros(0, dtype=int), np.zeros(0, dtype=int)
+    i, j = tree.query(shapely.points(xy))
+    keep = shapely.intersects_xy(polys[j], xy[i, 0], xy[i, 1])
+    return i[keep], j[keep]
+
+
+def on_drivable(geom: SceneGeometry, xy: np.ndarray) -> np.ndarray:
+    """(N,) bool: each point (N, 2) lies in (or on the boundary of) some drivable polygon."""
+    inside = np.zeros(len(xy), dtype=bool)
+    inside[points_in(geom.drivable_tree, geom.drivable_polys, xy)[0]] = True
+    return inside
+
+
 @dataclass
 class EgoAreas:
     """Per proposal and step (B, 41): corners (B, 41, 4, 2), centre (B, 41, 2) and the area flags."""
@@ -201,13 +241,13 @@ def ego_areas(geom: SceneGeometry, states: np.ndarray, multiple_lanes: str = "st
     B, T = states.shape[:2]
     corners = ego_corners(states, geom.vehicle)  # (B, T, 4, 2)
     centre = corners.mean(axis=2)  # (B, T, 2)
-    off_road = ~shapely.intersects_xy(geom.drivable, corners[..., 0], corners[..., 1]).all(axis=-1)
+    off_road = ~on_drivable(geom, corners.reshape(-1, 2)).reshape(B, T, 4).all(axis=-1)
     n_lanes = len(geom.lane_polys)
     multiple = np.zeros((B, T), dtype=bool)
     on_route = np.zeros((B, T), dtype=bool)
     if n_lanes:
-        pts = shapely.points(np.concatenate([corners.reshape(-1, 2), centre.reshape(-1, 2)]))
-        p, lane = geom.lane_tree.query(pts, predicate="intersects")
+        pts = np.concatenate([corners.reshape(-1, 2), centre.reshape(-1, 2)])
+        p, lane = points_in(geom.lane_tree, geom.lane_polys, pts)
         member = np.zeros((len(pts), n_lanes), dtype=bool)
         member[p, lane] = True
         corner_member = member[: B * T * 4].reshape(B, T, 4, n_lanes)
