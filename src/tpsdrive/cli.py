@@ -255,6 +255,16 @@ def _cmd_eval_pdm_cache(args) -> int:
     return 0 if not report.failures else 1
 
 
+def _cmd_eval_navsim_submission(args) -> int:
+    from .eval.navsim_submission import SubmissionMeta, read_plans, write_submission
+
+    meta = SubmissionMeta(args.team_name, args.authors, args.email, args.institution, args.country)
+    plans = read_plans(args.plans)
+    path = write_submission(plans, args.out, meta, args.navsim_version)
+    print(f"wrote {path}: {len(plans)} plans, navsim {args.navsim_version} submission layout")
+    return 0
+
+
 def _cmd_eval_pdm_export(args) -> int:
     if args.navsim_root is not None:
         return _navsim_pdm_export(args)
@@ -569,6 +579,16 @@ def build_parser() -> argparse.ArgumentParser:
     pc.add_argument("--backend", choices=("processes", "ray"), default="processes")
     pc.add_argument("--ray-address", default=None, help="a running Ray cluster (with --backend ray; default: start one here)")
     pc.set_defaults(func=_cmd_eval_pdm_cache)
+
+    ns = evsub.add_parser("navsim-submission", help="navsim's submission pickle (team metadata and per-token "
+                                                    "Trajectory) of eval model's --plans-out")
+    ns.add_argument("--plans", required=True, help="eval model --plans-out file (.pkl or .json)")
+    ns.add_argument("--out", required=True, help="submission .pkl (written atomically)")
+    for flag in ("--team-name", "--authors", "--email", "--institution", "--country"):
+        ns.add_argument(flag, required=True)
+    ns.add_argument("--navsim-version", choices=("v1", "v2"), default="v2",
+                    help="v2: first / second stage predictions (navsim >= 2.0); v1: predictions")
+    ns.set_defaults(func=_cmd_eval_navsim_submission)
 
     px = evsub.add_parser("pdm-export", help="export keyframes as PDM scenes: a nuScenes-format dataroot (the "
                           "synthetic world, real nuScenes) or NAVSIM logs (--navsim-root)")
