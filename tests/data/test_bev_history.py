@@ -144,7 +144,7 @@ def test_every_preset_has_history_and_derives_the_channel_count(preset):
     assert cfg.bev.history.enabled
     names = make_bev_source(cfg.bev).channel_names
     assert names == cfg.bev.channel_names and names[:22] == CHANNELS
-    planes = 3 if preset == "learn" else 0  # learn.yaml adds the ego-motion planes
+    planes = 3 if preset in ("learn", "ablation") else 0  # learn.yaml (and ablation.yaml on it) add the ego-motion planes
     assert cfg.detector.in_channels == cfg.tokenizer.in_channels == len(names) == 22 + 2 * (N_OCC + 1 + planes)
     assert "hist1_occ_car" in names and "hist2_ego" in names
     # (learn.yaml's L_rec weights name history channels: off, they would match nothing, a config error)

@@ -7,6 +7,9 @@ from dataclasses import dataclass, field
 from .bev import CHANNELS, BEVGridConfig, BEVHistoryConfig, PerceptionNoiseConfig, history_channel_names
 
 
+DATA_FORMATS = ("nuscenes", "navsim")
+
+
 @dataclass(frozen=True)
 class DataConfig:
     """Where the dataset lives and, for the synthetic world, how to make it."""
@@ -21,8 +24,17 @@ class DataConfig:
     delta_keyframes: int = 1  # Δt of the world model, in keyframes (0.5 s each)
     map_radius_m: float = 75.0  # vector-map crop around the ego (covers the ±51.2 m BEV at any heading)
     require_maps: bool = True  # a scene without its maps/expansion/<location>.json is an error; false = no maps
+    # NAVSIM (format: navsim): dataroot = $OPENSCENE_DATA_ROOT (navsim_logs/<split>/, sensor_blobs/<split>/),
+    # train_split / val_split its log splits (trainval, test, mini), each filtered by navsim's scene-filter yaml
+    # (navtrain.yaml, navtest.yaml; "" = every scene), maps_root nuPlan's maps ($NUPLAN_MAPS_ROOT).
+    format: str = "nuscenes"  # nuscenes (real or synthetic nuScenes layout) | navsim (OpenScene logs)
+    maps_root: str = ""
+    train_scene_filter: str = ""
+    val_scene_filter: str = ""
 
     def __post_init__(self) -> None:
+        if self.format not in DATA_FORMATS:
+            raise ValueError(f"data.format={self.format!r}, expected one of {DATA_FORMATS}")
         if self.n_scenes < 1:
             raise ValueError(f"{self.n_scenes=} must be >= 1")
         if self.workers < 1:

@@ -85,14 +85,34 @@ def make_bev_source(bev_cfg):
 
 
 def make_reader(cfg, dataroot: str, split: str | None, with_bev: bool = True):
-    """The nuScenes reader of a config: its version, Δt, map crop and BEV source (`make_bev_source`; none when
-    not ``with_bev``: samples then carry no BEV)."""
+    """The reader of a config: its version, Δt, map crop and BEV source (`make_bev_source`; none when not
+    ``with_bev``: samples then carry no BEV). ``data.format: navsim`` reads NAVSIM logs (`navsim_reader`)."""
+    if cfg.data.format == "navsim":
+        return navsim_reader(cfg, dataroot, split, with_bev)
     from .nuscenes import NuScenesReader
 
     return NuScenesReader(str(dataroot), cfg.data.version, split=split,
                           bev_source=make_bev_source(cfg.bev) if with_bev else None,
                           delta_keyframes=cfg.data.delta_keyframes, map_radius_m=cfg.data.map_radius_m,
                           seed=cfg.data.seed, require_maps=cfg.data.require_maps)
+
+
+def navsim_reader(cfg, dataroot: str, split: str | None, with_bev: bool = True):
+    """A NavsimReader (data/navsim.py) of the config's NAVSIM settings: the split's logs filtered by the scene
+    filter named for it (data.train_scene_filter for data.train_split, data.val_scene_filter for data.val_split),
+    nuPlan's maps from data.maps_root, the BEV source of the config. No camera images: the camera BEV encoder is
+    trained on the nuScenes rig and refused by the reader."""
+    from .navsim import NavsimReader
+    from .navsim_logs import SceneFilter, load_scene_filter
+
+    if split is None:
+        raise ValueError("data.format=navsim needs a split (a navsim_logs/<split> directory), got none")
+    d = cfg.data
+    path = d.train_scene_filter if split == d.train_split else d.val_scene_filter if split == d.val_split else ""
+    scene_filter = load_scene_filter(path) if path else SceneFilter()
+    return NavsimReader(str(dataroot), split, scene_filter, images=False, delta_keyframes=d.delta_keyframes,
+                        maps_root=d.maps_root or None, map_radius_m=d.map_radius_m,
+                        bev_source=make_bev_source(cfg.bev) if with_bev else None, seed=d.seed)
 
 
 def collate_bev(items: list[dict]) -> dict:

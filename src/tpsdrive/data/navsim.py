@@ -43,6 +43,9 @@ its current frame, index num_history_frames - 1 = 3. What each field is, against
 
 from __future__ import annotations
 
+import hashlib
+import re
+
 import zlib
 from pathlib import Path
 
@@ -53,6 +56,7 @@ from ..errors import DatasetError
 from ..frames import Pose, wrap_angle
 from ..types import Boxes, CameraImage, EgoKinematics, Sample, Targets, Trajectory, VectorMap
 from .bev import KeyedBEVSource, SensorBEVSource, TemporalBEVSource
+from .scene.template import LIGHTING_KEY, WEATHER_KEY
 from .navsim_logs import SceneFilter, load_log, scene_windows
 from .nuplan_map import NuPlanMaps
 
@@ -120,6 +124,27 @@ class NavsimReader:
     def __len__(self) -> int:
         return len(self.sample_tokens)
 
+    @property
+    def fingerprint(self) -> str:
+        """SHA-256 of what this reader's scenes are, wherever the logs lie (as NuScenesReader's): per scene, every
+        frame of its window with its token, timestamp, ego pose (mm / 1e-6) and annotation track tokens."""
+        if getattr(self, "_fingerprint", None) is None:
+            digest = hashlib.sha256(f"{self.version}|{self.split}|{self.delta_keyframes}".encode())
+            for token, window in self.scenes.items():
+                digest.update(f"scene {token}:".encode())
+                for fr in window:
+                    t = np.round(np.asarray(fr["ego2global_translation"], dtype=np.float64) * 1e3).astype(np.int64)
+                    r = np.round(np.asarray(fr["ego2global_rotation"], dtype=np.float64) * 1e6).astype(np.int64)
+                    tracks = ",".join(map(str, fr["anns"]["track_tokens"]))
+                    digest.update(f"{fr['token']}|{int(fr['timestamp'])}|{t.tolist()}|{r.tolist()}|{tracks};".encode())
+            self._fingerprint = digest.hexdigest()
+        return self._fingerprint
+
+    @property
+    def dataset_id(self) -> dict:
+        """What a training run records about its data (NuScenesReader.dataset_id): version, split, count, sha256."""
+        return {"version": self.version, "split": self.split, "keyframes": len(self), "sha256": self.fingerprint}
+
     def index_of(self, token: str) -> int:
         try:
             return self._index[token]
@@ -152,7 +177,7 @@ class NavsimReader:
         targets = Targets(boxes=_boxes(cur, self._where(cur)), future_boxes=_boxes(later, self._where(later)),
                           future_token=str(later["token"]), future_ego_pose=ego_pose(later),
                           trajectory=Trajectory(poses, valid, KEYFRAME_DT_S),
-                          scene_labels={"location": str(cur["map_location"]), "log_name": str(cur["log_name"])},
+                          scene_labels=_scene_labels(cur),
                           vector_map=vmap)
         return sample, targets
 
@@ -164,6 +189,17 @@ class NavsimReader:
         window = self.scenes[self.sample_tokens[i]]
         h = self.scene_filter.num_history_frames
         return [(ego_pose(fr), _boxes(fr, self._where(fr))) for fr in window[h:h + steps]]
+
+    def future_bev(self, i: int) -> np.ndarray:
+        """(C, H, W) BEV of scene i's frame delta_keyframes after its current one, in that frame's ego frame, from
+        the window (history channels from the window's frames before it): the world model's target when that frame
+        is not itself a scene of the reader (navsim's scenes are sparse, e.g. navtrain's; `encode_split`)."""
+        if self.bev_source is None:
+            raise ValueError("NavsimReader.future_bev needs a bev_source")
+        window = self.scenes[self.sample_tokens[i]]
+        j = self.scene_filter.num_history_frames - 1 + self.delta_keyframes
+        frame = window[j]
+        return self._bev(str(frame["token"]), window, j, self._vector_map(frame, ego_pose(frame)))
 
     def _bev(self, token: str, window: list[dict], j: int, vmap: VectorMap) -> np.ndarray | None:
         source = self.bev_source
@@ -216,6 +252,22 @@ class NavsimReader:
                 from None
         except (UnidentifiedImageError, OSError) as e:
             raise DatasetError(f"{path}: unreadable camera image ({e})") from None
+
+
+_LOG_HOUR = re.compile(r"^\d{4}\.\d{2}\.\d{2}\.(\d{2})\.")  # nuPlan log names: YYYY.MM.DD.HH.MM.SS_vehicle_...
+
+
+def _scene_labels(frame: dict) -> dict:
+    """Targets.scene_labels of a frame: location and log name, and the lighting / weather s_t reads.
+
+    NAVSIM's logs have no scene description, so: lighting = "night" when the log name's hour (nuPlan's log names
+    start with the local date and time) is before 07 or from 19 on, else "day" (also when the name has no time);
+    weather = "clear" always (the logs say nothing about rain). Both are approximations, stated in the README.
+    """
+    m = _LOG_HOUR.match(str(frame["log_name"]))
+    night = m is not None and not 7 <= int(m.group(1)) < 19
+    return {"location": str(frame["map_location"]), "log_name": str(frame["log_name"]),
+            LIGHTING_KEY: "night" if night else "day", WEATHER_KEY: "clear"}
 
 
 def _command(frame: dict) -> int:

@@ -142,16 +142,23 @@ def encode_split(reader, tokenizer, labeler=None, labels: Mapping[str, object] |
     tokenizer.eval()
     device = next(tokenizer.parameters()).device
     n = len(reader)
-    codes: list[np.ndarray | None] = [None] * n  # (L, H', W') per keyframe
+    # codes[key] (L, H', W'): key = reader index i of a keyframe, or ("future", i) for the future frame of keyframe
+    # i when that frame is not a keyframe of the reader (NavsimReader.future_bev: navsim's scenes are sparse)
+    codes: dict = {}
     rows: list[dict] = []
-    pending: list[tuple[int, np.ndarray]] = []
+    pending: list[tuple[object, np.ndarray]] = []
 
     def flush() -> None:
         bev = torch.from_numpy(np.stack([b for _, b in pending])).to(device)  # (b, C, H, W)
         z = tokenizer.encode(bev, levels=tokenizer.default_levels).cpu().numpy()  # (b, L, H', W'), the trained levels
-        for (i, _), zi in zip(pending, z):
-            codes[i] = zi
+        for (key, _), zi in zip(pending, z):
+            codes[key] = zi
         pending.clear()
+
+    def encode(key, bev: np.ndarray) -> None:
+        pending.append((key, bev))
+        if len(pending) == batch_size:
+            flush()
 
     items = range(n)
     if progress:
@@ -162,18 +169,20 @@ def encode_split(reader, tokenizer, labeler=None, labels: Mapping[str, object] |
         sample, targets = reader[i]
         if sample.bev is None:
             raise ValueError("encode_split needs a reader with a bev_source")
-        pending.append((i, sample.bev))
-        if len(pending) == batch_size:
-            flush()
+        encode(i, sample.bev)
         if targets.future_token is None:
             continue
+        future = _future_index(reader, targets.future_token)
+        if future is None:
+            future = ("future", i)
+            encode(future, reader.future_bev(i))
         text = labels.get(sample.token) if labels is not None else None
         if text is None:
             text = labeler.label_text(LabelInputs.at(sample, targets, scene_description(reader, sample)))
         elif not isinstance(text, str):
             text = labeler.template.render(text)
         k = sample.kinematics
-        rows.append({"i": i, "future": reader.index_of(targets.future_token), "token": sample.token, "text": text,
+        rows.append({"i": i, "future": future, "token": sample.token, "text": text,
                      "command": sample.command,
                      "kin": [*np.asarray(k.velocity, float), *np.asarray(k.acceleration, float), float(k.yaw_rate)],
                      "source": k.source, "traj": targets.trajectory.poses, "valid": targets.trajectory.valid})
@@ -196,6 +205,17 @@ def encode_split(reader, tokenizer, labeler=None, labels: Mapping[str, object] |
         trajectory_valid=np.stack([r["valid"] for r in rows]).astype(bool),
         reader_index=np.array([r["i"] for r in rows], dtype=np.int64),
     )
+
+
+def _future_index(reader, token: str) -> int | None:
+    """Reader index of a future frame's token; None when it is no keyframe of the reader and the reader renders
+    future frames itself (`future_bev`); a KeyError otherwise."""
+    try:
+        return reader.index_of(token)
+    except KeyError:
+        if hasattr(reader, "future_bev"):
+            return None
+        raise
 
 
 def load_or_encode(reader, tokenizer, cache_dir: str | Path, key_parts: Mapping, labeler=None,

@@ -679,7 +679,11 @@ def _lane_points(vmap: VectorMap) -> list[np.ndarray]:
 
 
 def scene_description(reader, sample: Sample) -> str:
-    """The scene description of ``sample`` from a NuScenesReader's devkit tables ('' if none)."""
-    return str(reader.nusc.get("scene", sample.scene_token).get("description", "") or "")
+    """The scene description of ``sample`` from a NuScenesReader's devkit tables ('' if none; a reader without
+    devkit tables, such as NavsimReader, has none: NAVSIM's logs carry no scene descriptions)."""
+    nusc = getattr(reader, "nusc", None)
+    if nusc is None:
+        return ""
+    return str(nusc.get("scene", sample.scene_token).get("description", "") or "")
 
 
