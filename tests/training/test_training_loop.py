@@ -183,3 +183,23 @@ def test_turning_ema_on_for_a_run_trained_without_it_is_refused(tmp_path):
         train(Toy(), _data(), dataclasses.replace(cfg, ema_decay=0.9), tmp_path / "run", {}, progress=False)
     with pytest.raises(ValueError, match="ema_decay=1.0 must lie in"):
         TrainConfig(ema_decay=1.0)
+
+
+def test_a_config_field_added_since_the_checkpoint_resumes_at_its_default(tmp_path):
+    """A run saved before `data.format` existed resumes while the field holds its default ("nuscenes"), and is
+    refused when the field is set to something else (the run was not trained on that; the resumed run recorded the
+    default)."""
+    import pytest
+
+    from tpsdrive.training.loop import CheckpointMismatchError
+
+    cfg = TrainConfig(steps=2, batch_size=4)
+    old = {"data": {"version": "v1.0-synthetic"}}
+    train(Toy(), _data(), cfg, tmp_path / "run", old, progress=False)
+    longer = TrainConfig(steps=3, batch_size=4)
+    logs = train(Toy(), _data(), longer, tmp_path / "run", {"data": {"version": "v1.0-synthetic", "format": "nuscenes"}},
+                 progress=False)
+    assert [r["step"] for r in logs][-1] == 2  # resumed: one more step
+    with pytest.raises(CheckpointMismatchError, match=r"data.format: \"nuscenes\" -> \"navsim\""):
+        train(Toy(), _data(), TrainConfig(steps=4, batch_size=4), tmp_path / "run",
+              {"data": {"version": "v1.0-synthetic", "format": "navsim"}}, progress=False)

@@ -139,6 +139,28 @@ def _resume_key(config: dict) -> dict:
     return out
 
 
+def _with_new_defaults(saved, now, defaults):
+    """`saved` plus every key it lacks where `now` holds that key's default (`defaults`, the config's defaults
+    tree): a field added to the config after the checkpoint was written, at its default, changes nothing the run
+    was trained with, so it must not refuse the resume. Any other difference stays."""
+    if not (isinstance(saved, dict) and isinstance(now, dict)):
+        return saved
+    defaults = defaults if isinstance(defaults, dict) else {}
+    out = dict(saved)
+    for k, v in now.items():
+        if k in saved:
+            out[k] = _with_new_defaults(saved[k], v, defaults.get(k))
+        elif k in defaults and v == defaults[k]:
+            out[k] = v
+    return out
+
+
+def _config_defaults() -> dict:
+    from ..config import TPSDriveConfig, to_dict
+
+    return json.loads(json.dumps(to_dict(TPSDriveConfig())))
+
+
 def dataset_record(data) -> dict:
     """``{"dataset": data.dataset_id}`` for a run config when the data knows what it is (`BEVFrames`,
     `NuScenesReader`), else ``{}``: the part of a run config that refuses a resume on other data."""
@@ -199,6 +221,7 @@ def train(module: nn.Module, dataset, cfg: TrainConfig, out_dir: str | Path, run
     if resume and last.is_dir():
         model_state, opt_state, state, saved_config = load_checkpoint(last)
         now = json.loads(json.dumps(run_config))
+        saved_config = _with_new_defaults(saved_config, now, _config_defaults())
         if _resume_key(saved_config) != _resume_key(now):
             diff = config_diff(_resume_key(saved_config), _resume_key(now))
             more = f" (+{len(diff) - 4} more)" if len(diff) > 4 else ""
