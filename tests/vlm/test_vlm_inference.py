@@ -302,3 +302,30 @@ def test_residual_inputs_reach_the_plan_and_zero_tables_plan_as_the_plain_model(
         np.testing.assert_array_equal(p.world_codes, z.world_codes)
         np.testing.assert_allclose(p.trajectory, z.trajectory, atol=1e-5)
     assert any(not np.allclose(p.trajectory, r.trajectory, atol=1e-4) for p, r in zip(plans["plain"], plans["random"]))
+
+
+def test_a_primary_only_tokenizer_plans(run_dir, items, tmp_path):
+    """Table 4's first rows: a primary-phase tokenizer (one level) and a world model without residual heads, with
+    the persistence prior on: B_t has no residual codes, and the plan is made (it used to fail reshaping them)."""
+    import json
+    import shutil
+
+    from tpsdrive.tokenizer.model import AgentCentricTokenizer
+    from tpsdrive.vlm.inference import TPSDrive
+    from tpsdrive.vlm.model import TPSDriveModel
+
+    tok = AgentCentricTokenizer.from_pretrained(run_dir / "stage1" / "tokenizer").set_phase("primary")
+    tok.save_pretrained(str(tmp_path / "tokenizer"))
+    base = TPSDriveModel.from_pretrained(run_dir / "stage2" / "model")
+    model = TPSDriveModel(dataclasses.replace(base.config, num_residual_levels=0, persistence_prior=True),
+                          backbone=base.backbone, planner=base.planner)
+    run = tmp_path / "stage2"
+    shutil.copytree(run_dir / "stage2", run)
+    shutil.rmtree(run / "model")
+    model.save_pretrained(run / "model")
+    rc = json.loads((run / "run_config.json").read_text())
+    rc["tokenizer_dir"] = str(tmp_path / "tokenizer")
+    (run / "run_config.json").write_text(json.dumps(rc))
+    planner = TPSDrive.from_pretrained(run, detector_dir=run_dir / "stage0")
+    outs = planner.plan([s for s, _ in items[:2]])
+    assert all(o.world_codes.shape[0] == 1 and np.isfinite(o.trajectory).all() for o in outs)

@@ -389,7 +389,7 @@ class TPSDrive(Agent):
         seqs = [self.builder.prefix_from_sample(s, current[i, 0]) for i, s in enumerate(samples)]
         batch = self.builder.collate(seqs, padding_side="left")
         cfg = dataclasses.replace(self.decoding, greedy=bool(greedy))
-        cur_res = current[:, 1:].reshape(b, current.shape[1] - 1, -1)  # (B, L-1, N) B_t's residual codes
+        cur_res = current[:, 1:].flatten(2)  # (B, L-1, N) B_t's residual codes (L-1 = 0 for a primary-only tokenizer)
         out = self.decoder.generate(batch[INPUT_IDS], batch[ATTENTION_MASK], pixel_values=batch.get(PIXEL_VALUES),
                                     image_grid_thw=batch.get(IMAGE_GRID_THW), config=cfg, generator=generator,
                                     current_residual=cur_res)
