@@ -386,7 +386,7 @@ def _cmd_eval_model(args) -> int:
     with tempfile.TemporaryDirectory(prefix="tpsdrive_eval_") as work:  # the devkit's files; OUT.json is the result
         plans: dict = {}
         row = score(planner, reader, work, max_samples=args.max_samples, workers=args.workers, plans=plans,
-                    rules=args.rules)
+                    rules=args.rules, pdm_cache=args.pdm_cache)
     doc = {"checkpoint": str(Path(args.checkpoint).resolve()), "dataroot": str(Path(reader.dataroot).resolve()),
            "version": reader.version, "split": args.split, **row}
     _write_json_atomic(Path(args.out), doc)
@@ -628,6 +628,8 @@ def build_parser() -> argparse.ArgumentParser:
     mo.add_argument("--workers", type=_positive_int, default=1, help="processes scoring PDM scenes in parallel")
     mo.add_argument("--rules", choices=RULE_PROFILES, default="project",
                     help="PDM rules: project (PDMS and EPDMS) | navsim-v1 (PDMS) | navsim-v2 (EPDMS)")
+    mo.add_argument("--pdm-cache", default=None, help="a metric-cache directory for the PDM references (reused by "
+                                                      "later runs on the same scenes and rules; eval pdm-cache)")
     mo.add_argument("--tokenizer", default=None, help="default: the tokenizer the checkpoint's run_config names")
     mo.add_argument("--detector", default=None, help="Stage-0 detector dir (default: run_config, else ../stage0)")
     mo.add_argument("--head", default=None, help="head fine-tuned on decoded features (default: run_config's head_dir)")

@@ -112,10 +112,11 @@ def test_on_navsim_logs_planning_and_pdm_are_given_and_detection_is_skipped(run_
     v2 = tmp_path / "navsim_v2_row.json"  # navsim v2.2's rules: EPDMS only
     assert main(["eval", "model", "--checkpoint", str(run_dir / "stage2"), "--navsim-root", str(tmp_path / "openscene"),
                  "--maps-root", str(tmp_path / "maps"), "--scene-filter", str(filt), "--split", "mini",
-                 "--out", str(v2), "--rules", "navsim-v2"]) == 0
+                 "--out", str(v2), "--rules", "navsim-v2", "--pdm-cache", str(tmp_path / "cache")]) == 0
     row = json.loads(v2.read_text())
     assert math.isfinite(row["epdms"]) and row["pdm_v2"]["rules"] == "navsim-v2" and row["pdms"] is None
     assert "navsim-v2" in row["skipped"]["pdms"]
+    assert len(list((tmp_path / "cache" / "entries").rglob("*.json"))) == 3  # the metric cache, one entry a scene
     assert main(["eval", "model", "--checkpoint", str(run_dir / "stage2"), "--split", "mini", "--out",
                  str(tmp_path / "x.json")]) == 2
     assert "--navsim-root" in capsys.readouterr().err

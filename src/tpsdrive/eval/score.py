@@ -53,6 +53,7 @@ from ..constants import NUSCENES_FUTURE_STEPS
 from .agent import Agent
 from .detection import evaluate_tokens
 from .pdm.evaluate import SCORE_NAME, PDMEvalConfig, references, score_scenes
+from .pdm.metric_cache import build_cache
 from .pdm.rules import NAVSIM_TAG, PROFILE_VERSIONS, rules_config
 from .pdm.export import export_scenes, missing_maps
 from .planning import PlanningInputs, build_planning_npz, evaluate_planning
@@ -105,11 +106,12 @@ class Scorer:
     max_samples: score only the first keyframes (tests, quick runs). batch_size: samples per `plan` call.
     workers: processes of the PDM scoring. pdm_config: the PDM scorer's settings, else those of the rule
     profile `rules` (eval/pdm/rules.py), which also names the scores given (navsim-v1: PDMS only, navsim-v2:
-    EPDMS only; the other is skipped with the reason).
+    EPDMS only; the other is skipped with the reason). pdm_cache: a metric-cache directory for the PDM references.
     """
 
     def __init__(self, reader, max_samples: int | None = None, batch_size: int = 8, workers: int = 1,
-                 pdm_config: PDMEvalConfig | None = None, rules: str = "project") -> None:
+                 pdm_config: PDMEvalConfig | None = None, rules: str = "project",
+                 pdm_cache: str | Path | None = None) -> None:
         n = len(reader) if max_samples is None else min(len(reader), int(max_samples))
         if n < 1:
             raise ValueError(f"max_samples={max_samples}: nothing to evaluate")
@@ -120,6 +122,7 @@ class Scorer:
         self.batch_size, self.workers = batch_size, workers
         self.pdm_config = pdm_config or rules_config(rules)
         self.rules, self.pdm_versions = rules, PROFILE_VERSIONS[rules]
+        self.pdm_cache = pdm_cache
         self._planning: PlanningInputs | None = None
         self._scenes: tuple[list | None, str | None] | None = None
         self._refs: list[dict] | None = None
@@ -163,8 +166,19 @@ class Scorer:
         return [navsim_pdm_scene(self.gt, i, maps) for i in self.indices], None
 
     def pdm_references(self) -> list[dict]:
+        """The GT-only part of every PDM scene: from the metric cache `pdm_cache` when given (computed and written
+        where missing; eval/pdm/metric_cache.py), else computed in memory."""
         if self._refs is None:
-            self._refs = references(self.pdm_scenes()[0], self.pdm_config, self.workers)
+            scenes = self.pdm_scenes()[0]
+            if self.pdm_cache is None:
+                self._refs = references(scenes, self.pdm_config, self.workers)
+            else:
+                refs, report = build_cache(scenes, self.pdm_cache, self.pdm_config, self.rules, self.workers)
+                if report.failures:
+                    token, reason = next(iter(report.failures.items()))
+                    raise ValueError(f"{report.failed} of {len(scenes)} PDM scenes could not be scored "
+                                     f"(first: {token!r}: {reason})")
+                self._refs = refs
         return self._refs
 
     # -- one agent ------------------------------------------------------------------------------------
@@ -304,6 +318,8 @@ def _is_navsim(reader) -> bool:
 
 def score(agent: Agent, reader, out_dir: str | Path, max_samples: int | None = None, batch_size: int = 8,
           workers: int = 1, pdm_config: PDMEvalConfig | None = None, name: str | None = None,
-          extra: Sequence[RowMetric] = (), plans: dict | None = None, rules: str = "project") -> dict:
+          extra: Sequence[RowMetric] = (), plans: dict | None = None, rules: str = "project",
+          pdm_cache: str | Path | None = None) -> dict:
     """The metrics row of one agent on `reader` (a `Scorer` used once; `plans` as `Scorer.score` takes it)."""
-    return Scorer(reader, max_samples, batch_size, workers, pdm_config, rules).score(agent, out_dir, name, extra, plans)
+    return Scorer(reader, max_samples, batch_size, workers, pdm_config, rules, pdm_cache).score(agent, out_dir, name,
+                                                                                                extra, plans)
