@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from fixtures import navsim_layout, nuplan_map_layout
+from fixtures import navsim_layout
 from tiny_tpsdrive import TINY_PRESET, tiny_config
 
 from tpsdrive.cli import main
@@ -21,10 +21,7 @@ SPLIT = "mini"
 
 @pytest.fixture(scope="module")
 def navsim_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("navsim_train")
-    navsim_layout.write_navsim_root(root / "data", n_logs=2, images=False, path="lane")
-    nuplan_map_layout.write_nuplan_maps(root / "maps")
-    (root / "every.yaml").write_text("frame_interval: 1\n")
+    root = navsim_layout.write_navsim_with_maps(tmp_path_factory.mktemp("navsim_train"), path="lane")
     (root / "sparse.yaml").write_text("frame_interval: 3\n")
     return root
 

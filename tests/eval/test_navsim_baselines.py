@@ -9,7 +9,7 @@ MLP (fitted on the same 10 scenes: in-sample, so it nearly reproduces the human)
 from __future__ import annotations
 
 import pytest
-from fixtures import navsim_layout, nuplan_map_layout
+from fixtures import navsim_layout
 from tiny_tpsdrive import tiny_config
 
 from tpsdrive.data.datasets import make_reader
@@ -20,10 +20,7 @@ ORDER = ["Constant velocity", "Constant velocity + yaw rate", "Ego status MLP", 
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory):
-    root = tmp_path_factory.mktemp("navsim_baselines")
-    navsim_layout.write_navsim_root(root / "data", n_logs=2, images=False, path="turn")
-    nuplan_map_layout.write_nuplan_maps(root / "maps")
-    (root / "every.yaml").write_text("frame_interval: 1\n")
+    root = navsim_layout.write_navsim_with_maps(tmp_path_factory.mktemp("navsim_baselines"), path="turn")
     cfg = tiny_config(["data.format=navsim", f"data.maps_root={root / 'maps'}", "data.train_split=mini",
                        "data.val_split=mini", f"data.train_scene_filter={root / 'every.yaml'}",
                        f"data.val_scene_filter={root / 'every.yaml'}"])
