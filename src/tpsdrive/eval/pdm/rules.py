@@ -60,9 +60,6 @@ RULE_PROFILES = ("project", "navsim-v1", "navsim-v2")
 PROFILE_VERSIONS = {"project": ("v1", "v2"), "navsim-v1": ("v1",), "navsim-v2": ("v2",)}
 NAVSIM_TAG = {"navsim-v1": "v1.1", "navsim-v2": "v2.2"}
 
-_NAVSIM_TRACKER = TrackerConfig(initial_steering="zero", lateral_accel="navsim")
-
-
 def rules_config(name: str, base: PDMEvalConfig | None = None) -> PDMEvalConfig:
     """The PDMEvalConfig of a profile (``RULE_PROFILES``); base supplies every field a profile leaves alone."""
     if name not in RULE_PROFILES:
@@ -75,8 +72,7 @@ def rules_config(name: str, base: PDMEvalConfig | None = None) -> PDMEvalConfig:
     last_ttc = PDM_STEPS - round(max(base.scorer.ttc_times_s) / PDM_DT_S)  # navsim v2: 40 - 9 = 31
     scorer: PDMScorerConfig = r(base.scorer, multiple_lanes="navsim", ddc_exempt_intersection=v2,
                                 ttc_last_step=last_ttc if v2 else None, lk_reference="route", lk_intersection="skip")
-    tracker = r(base.tracker, initial_steering=_NAVSIM_TRACKER.initial_steering,
-                lateral_accel=_NAVSIM_TRACKER.lateral_accel)
+    tracker: TrackerConfig = r(base.tracker, initial_steering="zero", lateral_accel="navsim")
     return r(base, scorer=scorer, tracker=tracker, comfort="navsim_v2" if v2 else "navsim_v1",
              ep="navsim_v2" if v2 else "navsim_v1", human_filter="navsim")
 
