@@ -181,3 +181,55 @@ def test_eval_pdm_cli_refuses_a_profile_with_the_other_version(tmp_path, capsys)
                "--version", "v1", "--rules", "navsim-v2"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc != 0 and len(err) == 1 and "--rules navsim-v2 scores --version v2" in err[0]
+
+
+def test_navsim_never_forgives_hc_even_when_the_human_is_uncomfortable():
+    # the human brakes harshly (its own comfort fails); navsim scores it without a past, so its HC is 1 and the
+    # agent's (the same brake) is not forgiven; the project scores the human's HC on the past too and forgives it
+    scene = make_scene(v0=14.0, human=stop_at(8.0, v0=14.0))
+    plan = stop_at(8.0, v0=14.0)
+    assert _scored(scene, plan, "project", "v2")["hc"] == 1.0
+    assert _scored(scene, plan, "navsim-v2", "v2")["hc"] == 0.0
+
+
+def test_navsim_history_rows_run_to_the_current_frame_minus_one_sample():
+    from tpsdrive.eval.pdm.comfort import navsim_history_rows
+
+    times = np.round(np.arange(-20, 0) * 0.1, 1)  # -2.0 .. -0.1 s
+    rows = navsim_history_rows(times)
+    assert times[rows].tolist() == np.round(np.arange(-15, -1) * 0.1, 1).tolist()  # -1.5 .. -0.2 s, 14 rows
+
+
+def test_navsim_ddc_window_holds_eleven_displacements():
+    # 1.9 m/s along the oncoming lane for the whole horizon: 10 steps of it are 1.9 m (< 2: DDC 1), 11 are 2.09 m
+    states = _states(1.9 * T, np.full(41, 3.5), speed=1.9)
+    assert _raw(make_scene(), states, "project").ddc[0] == 1.0
+    assert _raw(make_scene(), states, "navsim-v2").ddc[0] == 0.5
+
+
+def _truck_beside():
+    """A truck across the road 5.5 m ahead and 3.5 m left of the rear axle (its near side overlaps the ego's lane):
+    the bearing, 32.5 deg, is neither ahead (< 30) nor behind; the ego's box reaches it only when projected 0.3 s
+    ahead at 10 m/s. States: the ego held at the origin at 10 m/s (the scorer takes any states)."""
+    truck = agent("truck", 5.5, 3.5, 0.0, length=8.0, width=1.9, yaw=np.pi / 2)
+    return truck, _states(np.zeros(41), np.zeros(41), speed=10.0)
+
+
+def test_navsim_tests_ttcs_intersection_at_the_rear_axle():
+    truck, states = _truck_beside()
+    scene = make_scene(agents=[truck])
+    c = scene.ego.vehicle.rear_axle_to_centre
+    scene.intersections = [rect(-1.0, c / 2, -1.75, 1.75)]  # holds the rear axle, not the box centre
+    assert _raw(scene, states, "project").nc[0] == 1.0
+    assert _raw(scene, states, "project").ttc[0] == 1.0  # not "in an intersection": a lateral object is fine
+    assert _raw(scene, states, "navsim-v2").ttc[0] == 0.0
+
+
+def test_navsim_ttc_lets_an_objects_first_hit_decide():
+    # first the truck is hit while lateral (no infraction: navsim skips it from then on); from step 20 the ego is
+    # turned 0.6 rad toward it, so the projected hits are ahead: an infraction for the project
+    truck, states = _truck_beside()
+    states[0, 20:, StateIndex.YAW] = 0.6
+    scene = make_scene(agents=[truck])
+    assert _raw(scene, states, "project").ttc[0] == 0.0
+    assert _raw(scene, states, "navsim-v2").ttc[0] == 1.0

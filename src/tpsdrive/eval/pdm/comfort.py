@@ -62,7 +62,7 @@ Lateral acceleration: the tracker writes AY = v * yaw_rate by default. navsim's 
 writes AY = 0 for every simulated row (row 0 is the measured value), so in navsim the lateral check
 and the lateral part of |jerk| / EC acceleration see only row 0; ``TrackerConfig(lateral_accel=
 "navsim")`` reproduces that. HC under the navsim rules pads with navsim's past rows only
-(``navsim_history_rows``: -1.5 .. -0.7 s).
+(``navsim_history_rows``: -1.5 .. -0.2 s).
 
 References: navsim (github.com/autonomousvision/navsim), ``navsim/planning/simulation/planner/
 pdm_planner/scoring/pdm_comfort_metrics.py`` (v1 and v2) and ``scene_aggregator.py`` (v2);
@@ -77,7 +77,7 @@ from functools import lru_cache
 import numpy as np
 from scipy.signal import savgol_filter
 
-from tpsdrive.eval.pdm.scene import PDM_DT_S, PLAN_DT_S
+from tpsdrive.eval.pdm.scene import PDM_DT_S
 from tpsdrive.eval.pdm.tracker import STATE_DIM, StateIndex
 
 # C / HC bounds (strict)
@@ -175,8 +175,9 @@ def history_comfort_ok(past: np.ndarray, states: np.ndarray, dt: float = PDM_DT_
 
     past rows are ``PDMEgo.past``: [t_s, x, y, yaw, vx, vy, ax, ay], t_s < 0 ascending at spacing dt
     up to -dt (so that the sequence with states' row 0 at t = 0 is uniformly sampled). P = 0 is C.
-    Under the navsim rules only the rows navsim pads with are used (``navsim_history_rows``), and
-    their yaw rate (which the comfort's centre shift reads) is the heading's central difference.
+    Under the navsim rules only the rows navsim pads with are used (``navsim_history_rows``). The past rows'
+    YAW_RATE (read by navsim_v2's centre shift only) is 0: navsim's logged ego states carry no angular velocity
+    (``navsim_scenario_utils.ego_status_to_ego_state`` passes none).
     """
     states = _check_states(states, "states")
     _check_rules(rules)
@@ -194,8 +195,6 @@ def history_comfort_ok(past: np.ndarray, states: np.ndarray, dt: float = PDM_DT_
     rows = np.zeros((past.shape[0], STATE_DIM), dtype=np.float64)  # columns comfort does not read stay 0
     rows[:, [StateIndex.X, StateIndex.Y, StateIndex.YAW, StateIndex.VX, StateIndex.VY,
              StateIndex.AX, StateIndex.AY]] = past[:, 1:]
-    if len(past) > 1:
-        rows[:, StateIndex.YAW_RATE] = np.gradient(_unwrap(past[None, :, 3])[0], past[:, 0])
     history = np.broadcast_to(rows, (states.shape[0], *rows.shape))  # (B, P, STATE_DIM)
     return comfort_ok(np.concatenate([history, states], axis=1), dt, rules, rear_axle_to_centre)
 
@@ -204,15 +203,14 @@ def navsim_history_rows(times: np.ndarray, dt: float = PDM_DT_S) -> np.ndarray:
     """Indices of the past rows (times t_s < 0, spacing dt) navsim's HC pads the proposal with.
 
     navsim v2 (``PDMScorer._calculate_history_comfort`` on the metric cache's
-    ``get_ego_past_trajectory(0, 1.5)``: the scene's three history frames at -1.5, -1.0, -0.5 s,
-    the current one excluded) samples that trajectory at ``arange(start, end, 0.1 s)`` and drops
-    the last sample: -1.5 .. -0.7 s. The rows are then treated as if they were followed 0.1 s
-    later by the simulated row 0 (navsim's time axis is ``arange(n) * 0.1``), so the 0.7-s gap is
-    part of navsim's rule, reproduced here. A past shorter than 1.5 s starts where it starts.
+    ``get_ego_past_trajectory(0, 1.5)``: the frames at -1.5, -1.0, -0.5 s and the current one, as
+    ``sample_past_indices`` gives offsets -3 .. 0) samples that trajectory at ``arange(start, end,
+    0.1 s)`` and drops the last sample: -1.5 .. -0.2 s (14 rows). They are then treated as if the
+    simulated row 0 followed 0.1 s later (navsim's time axis is ``arange(n) * 0.1``), so the 0.2-s
+    gap is part of navsim's rule, reproduced here. A past shorter than 1.5 s starts where it starts.
     """
     start = max(float(times[0]), -NAVSIM_PAST_S)
-    end = -PLAN_DT_S  # the last history frame
-    grid = np.arange(start, end - 1e-9, dt)[:-1]
+    grid = np.arange(start, -1e-9, dt)[:-1]  # end = the current frame, t = 0
     return np.flatnonzero(np.isin(np.round(times / dt), np.round(grid / dt)))
 
 

@@ -154,13 +154,13 @@ def combine(sub: dict[str, np.ndarray], version: str) -> np.ndarray:
 
 
 def _subscores(geom: SceneGeometry, states: np.ndarray, scene: PDMScene, prev: np.ndarray | None,
-               cfg: PDMEvalConfig, past: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """All sub-scores but EP (raw progress under 'progress') of (B, 41, D) states; past: the ego's (default)."""
+               cfg: PDMEvalConfig) -> dict[str, np.ndarray]:
+    """All sub-scores but EP (raw progress under 'progress') of (B, 41, D) states."""
     s: SubScores = score_proposals(geom, states, cfg.scorer)
     out = {k: getattr(s, k) for k in ("nc", "dac", "ddc", "tlc", "ttc", "lk", "progress")}
     comfort = dict(rules=cfg.comfort, rear_axle_to_centre=scene.ego.vehicle.rear_axle_to_centre)
     out["c"] = comfort_ok(states, **comfort).astype(float)
-    out["hc"] = history_comfort_ok(scene.ego.past if past is None else past, states, **comfort).astype(float)
+    out["hc"] = history_comfort_ok(scene.ego.past, states, **comfort).astype(float)
     out["ec"] = np.ones(len(states)) if prev is None else extended_comfort_ok(states, np.repeat(prev, len(states), 0)).astype(float)
     return out
 
@@ -175,7 +175,9 @@ def scene_reference(scene: PDMScene, geom: SceneGeometry, previous_human: np.nda
     human_states = simulate(scene.human[None], scene.ego, cfg.tracker)
     alone = cfg.human_filter == "navsim"  # navsim: the human alone, no past, no earlier plan
     prev = None if alone else previous_states(scene, previous_human, cfg.tracker)
-    hsub = _subscores(geom, human_states, scene, prev, cfg, past=np.zeros((0, 8)) if alone else None)
+    hsub = _subscores(geom, human_states, scene, prev, cfg)
+    if alone:  # navsim's scorer gives HC 1 to a proposal scored without a past trajectory: nothing to forgive
+        hsub["hc"] = np.ones_like(hsub["hc"])
     human = {}
     for v in VERSIONS:
         own = float(masked_progress(hsub, v, cfg.ep)[0])

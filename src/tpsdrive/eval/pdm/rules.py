@@ -21,17 +21,22 @@ scorer.multiple_lanes      front / rear pair straddle  > 1 lane holds a corner, 
 scorer.ddc_exempt_inter.   yes                         no (DDC weight 0 in PDMS)   yes (since v2.1)
 scorer.ttc_last_step       every step (clipped)        every step (observation     0 .. 31 (40 - 9)
                                                        extended by 1 s)
+scorer.ddc_window_incl.    10 displacements a window   11 (steps t - 10 .. t)      11
+scorer.ttc_intersection_p. box centre                  rear axle                   rear axle
+scorer.ttc_skip            from NC's first contact     after the object's first    same as v1
+                                                       hit that is no infraction
 scorer.lk_reference        every lane centre line      (no LK in PDMS)             the route centre line
 scorer.lk_intersection     resets the run              (no LK in PDMS)             skipped
 ep                         masked / best (v2 clipped)  max(0, .) masked / best;    clip(max(0, .) / best);
                                                        0 if a multiplier fails     1 for all under 5 m
-human_filter               with past and earlier plan  (no filter in PDMS)         alone: HC, EC never
-                                                                                   forgiven; EC not filtered
+human_filter               with past and earlier plan  (no filter in PDMS)         alone: HC 1 (no past), EC
+                                                                                   never forgiven
+HC past rows               the whole past              (no HC in PDMS)             -1.5 .. -0.2 s, yaw rate 0
 =========================  ==========================  ==========================  ==========================
 
 Files (navsim, ``navsim/planning/simulation/planner/pdm_planner/``): initial steering and AY:
-``simulation/batch_kinematic_bicycle.py`` and nuPlan's ``EgoState.build_from_rear_axle``
-(tire_steering_angle 0); comfort: ``scoring/pdm_comfort_metrics.py``; multiple lanes, DDC, TTC
+``simulation/batch_kinematic_bicycle.py`` and navsim's own ego states (``NavSimScenario`` /
+``navsim_scenario_utils.ego_status_to_ego_state``: tire_steering_angle 0, no angular velocity); comfort: ``scoring/pdm_comfort_metrics.py``; multiple lanes, DDC, TTC
 (``n_proposal_steps_to_evaluate = num_poses - max(future_time_idcs)``), LK (``self._centerline``,
 ``continue`` in intersections) and EP: ``scoring/pdm_scorer.py``; the human filter:
 ``navsim/evaluate/pdm_score.py`` (the human simulated and scored as a batch of one, without
@@ -41,8 +46,7 @@ in every profile.
 
 Approximated in the navsim profiles (the scene format has no room for them): navsim-v1's TTC
 looks 0.9 s past the horizon on an observation navsim extends by 1 s, here clipped to the last
-step; navsim's DDC / TTC observation is interpolated from 2 Hz tracks as the scene file is; the
-past rows' yaw rate (read by v2's centre shift in HC) is the heading's central difference;
+step; navsim's DDC / TTC observation is interpolated from 2 Hz tracks as the scene file is;
 navsim-v2's two-stage (synthetic second-stage scene) aggregation is not modelled — scenes are
 scored as navsim's first stage (``SceneFrameType.ORIGINAL``).
 """
@@ -71,7 +75,8 @@ def rules_config(name: str, base: PDMEvalConfig | None = None) -> PDMEvalConfig:
     v2 = name == "navsim-v2"
     last_ttc = PDM_STEPS - round(max(base.scorer.ttc_times_s) / PDM_DT_S)  # navsim v2: 40 - 9 = 31
     scorer: PDMScorerConfig = r(base.scorer, multiple_lanes="navsim", ddc_exempt_intersection=v2,
-                                ttc_last_step=last_ttc if v2 else None, lk_reference="route", lk_intersection="skip")
+                                ttc_last_step=last_ttc if v2 else None, lk_reference="route", lk_intersection="skip",
+                                ddc_window_inclusive=True, ttc_intersection_point="rear_axle", ttc_skip="first_hit")
     tracker: TrackerConfig = r(base.tracker, initial_steering="zero", lateral_accel="navsim")
     return r(base, scorer=scorer, tracker=tracker, comfort="navsim_v2" if v2 else "navsim_v1",
              ep="navsim_v2" if v2 else "navsim_v1", human_filter="navsim")

@@ -34,7 +34,8 @@ Rules (NAVSIM / nuPlan facts; where metrics.md is silent the choice is stated):
   bearing from the ego rear axle to its centre within ``ahead_angle_deg`` of the heading) or, when
   the ego is in multiple lanes / off road / in an intersection at k, when it is not *behind*
   (bearing beyond ``behind_angle_deg``). Objects ignored by NC at step 0, and objects from the step
-  NC registered a collision with them on, are skipped (navsim does the same).
+  NC registered a collision with them on, are skipped (navsim instead skips an object after its first projected
+  hit that is no infraction: ``ttc_skip="first_hit"``).
 - LK: a step deviates when the box centre is more than ``lk_max_deviation_m`` from every lane
   (not connector) centre line; steps in an intersection never deviate; LK = 0 when some run of
   consecutive deviating steps lasts ``lk_max_duration_s`` (n steps last n * 0.1 s).
@@ -82,6 +83,10 @@ class PDMScorerConfig:
     ttc_last_step: int | None = None  # None: every step (clipped look-ahead); navsim v2: 40 - 9 = 31
     lk_reference: str = "lanes"  # distance to every lane's centre line; "route": to the route centre line (navsim)
     lk_intersection: str = "reset"  # a step in an intersection ends a deviating run; "skip": is passed over (navsim)
+    ddc_window_inclusive: bool = False  # navsim sums steps t - 10 .. t: 11 displacements in a 1-s window, not 10
+    ttc_intersection_point: str = "centre"  # "in an intersection" for TTC: the box centre; "rear_axle" (navsim)
+    ttc_skip: str = "nc_contact"  # objects TTC skips: from NC's first contact on; "first_hit" (navsim): after a
+    #   projected hit that is no infraction (each object counts once: its first hit decides)
 
     def __post_init__(self) -> None:
         if self.stopped_speed < 0 or self.ttc_min_speed < 0:
@@ -96,7 +101,8 @@ class PDMScorerConfig:
             raise ValueError(f"{self.ddc_window_s=}, {self.lk_max_duration_s=} must be >= {PDM_DT_S} s and "
                              f"{self.lk_max_deviation_m=} > 0")
         for name, allowed in (("multiple_lanes", MULTIPLE_LANES_RULES), ("lk_reference", ("lanes", "route")),
-                              ("lk_intersection", ("reset", "skip"))):
+                              ("lk_intersection", ("reset", "skip")), ("ttc_intersection_point", ("centre", "rear_axle")),
+                              ("ttc_skip", ("nc_contact", "first_hit"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"PDMScorerConfig.{name}={getattr(self, name)!r}, expected one of {allowed}")
         if self.ttc_last_step is not None and not 0 <= self.ttc_last_step <= PDM_STEPS:
@@ -339,7 +345,7 @@ def _at_fault(areas: EgoAreas, b: int, k: int, agent_poly, ego_speed: float, age
 def _driving_direction(areas: EgoAreas, cfg) -> np.ndarray:
     against = ~areas.on_route_lane & (~areas.in_intersection if cfg.ddc_exempt_intersection else True)  # (B, T)
     step = np.linalg.norm(np.diff(areas.centre, axis=1), axis=-1) * against[:, 1:]  # (B, T-1)
-    w = int(round(cfg.ddc_window_s / PDM_DT_S))
+    w = int(round(cfg.ddc_window_s / PDM_DT_S)) + int(cfg.ddc_window_inclusive)
     csum = np.concatenate([np.zeros((len(step), 1)), np.cumsum(step, axis=1)], axis=1)
     window = csum[:, w:] - csum[:, :-w] if step.shape[1] >= w else csum[:, -1:]
     worst = window.max(axis=1)
@@ -371,27 +377,40 @@ def _time_to_collision(geom, states, areas, speed, first_hit, cfg) -> np.ndarray
     b_idx, k_idx = np.nonzero(moving)
     if len(b_idx) == 0:
         return ttc
-    polys, src_b, src_k, dst_k = [], [], [], []
-    for dt in cfg.ttc_times_s:
+    polys, src_b, src_k, src_d, dst_k = [], [], [], [], []
+    for d, dt in enumerate(cfg.ttc_times_s):
         shift = (speed[b_idx, k_idx] * dt)[:, None, None] * heading[b_idx, k_idx][:, None, :]
         polys.append(shapely.polygons(areas.corners[b_idx, k_idx] + shift))
         src_b.append(b_idx)
         src_k.append(k_idx)
+        src_d.append(np.full(len(b_idx), d))
         dst_k.append(np.minimum(k_idx + int(round(dt / PDM_DT_S)), T - 1))
-    polys, src_b, src_k, dst_k = map(np.concatenate, (polys, src_b, src_k, dst_k))
+    polys, src_b, src_k, src_d, dst_k = map(np.concatenate, (polys, src_b, src_k, src_d, dst_k))
     i, n = geom.query_agents(polys, dst_k)
     if len(i) == 0:
         return ttc
-    b, k, a = src_b[i], src_k[i], geom.agent_idx[n]
+    b, k, d, a = src_b[i], src_k[i], src_d[i], geom.agent_idx[n]
     fh = first_hit[b, a]
-    live = (fh != -1) & (k < fh)  # not ignored, not yet collided (NC owns it from then on)
     rear = states[b, k][:, [StateIndex.X, StateIndex.Y]]
     to_agent = geom.agent_xy[n] - rear
     cosang = (to_agent * heading[b, k]).sum(-1) / np.maximum(np.linalg.norm(to_agent, axis=-1), 1e-9)
     ahead = cosang > np.cos(np.deg2rad(cfg.ahead_angle_deg))
     behind = cosang < np.cos(np.deg2rad(cfg.behind_angle_deg))
-    loose = areas.multiple_lanes[b, k] | areas.off_road[b, k] | areas.in_intersection[b, k]
-    hit = live & (ahead | (loose & ~behind))
+    if cfg.ttc_intersection_point == "rear_axle":
+        in_intersection = shapely.intersects_xy(geom.intersection, rear[:, 0], rear[:, 1])
+    else:
+        in_intersection = areas.in_intersection[b, k]
+    loose = areas.multiple_lanes[b, k] | areas.off_road[b, k] | in_intersection
+    infraction = ahead | (loose & ~behind)
+    if cfg.ttc_skip == "first_hit":  # navsim: an object's first hit (in step, then look-ahead order) decides
+        keep = fh != -1  # objects overlapping the ego at step 0 are skipped throughout
+        b, a, k, d, infraction = b[keep], a[keep], k[keep], d[keep], infraction[keep]
+        order = np.lexsort((d, k, a, b))
+        _, first = np.unique((b * len(geom.scene.agents) + a)[order], return_index=True)
+        hit = np.zeros(len(b), dtype=bool)
+        hit[order[first]] = infraction[order[first]]
+    else:
+        hit = (fh != -1) & (k < fh) & infraction  # not ignored, not yet collided (NC owns it from then on)
     ttc[np.unique(b[hit])] = 0.0
     return ttc
 
