@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import configio
-from .data.bev import BEVGridConfig
+from .data.bev import BEVGridConfig, ego_motion_channels
 from .data.bev_camera import CameraBEVConfig
 from .data.configuration import BEVConfig, DataConfig  # re-exported: sections of TPSDriveConfig
 from .data.world.generate import WorldConfig
@@ -303,6 +303,15 @@ class TPSDriveConfig:
             raise ValueError(f"stage2.model.num_residual_levels={m.num_residual_levels} exceeds the tokenizer's "
                              f"L - 1 = {levels} (tokenizer.num_levels={t.num_levels}); leave it unset")
         resolved = {**derived, "num_residual_levels": levels if m.num_residual_levels < 0 else m.num_residual_levels}
+        if m.motion_inputs:  # the number of B_t's ego-motion planes (vlm/motion_inputs.py)
+            motion = len(ego_motion_channels(self.bev.channel_names))
+            if not motion:
+                raise ValueError("stage2.model.motion_inputs=true needs the BEV's ego-motion planes: set "
+                                 "bev.history.enabled and bev.history.ego_motion")
+            if m.num_motion and m.num_motion != motion:
+                raise ValueError(f"stage2.model.num_motion={m.num_motion} differs from the BEV's {motion} ego-motion "
+                                 "planes; leave it unset")
+            resolved["num_motion"] = motion
         if any(getattr(m, k) != v for k, v in resolved.items()):
             object.__setattr__(self, "stage2", dataclasses.replace(self.stage2, model=dataclasses.replace(m, **resolved)))
 

@@ -44,6 +44,7 @@ OUT_RESTARTED = "restarted"  # (l,) codes restarted by this call
 SEQUENCE = "sequence"  # one sample's token ids (T,)
 RESIDUAL_CODES = "residual_codes"  # (B, L-1, N) future residual codes
 CURRENT_RESIDUAL_CODES = "current_residual_codes"  # (B, L-1, N) B_t's residual codes
+CURRENT_MOTION = "current_motion"  # (B, n_motion) float: B_t's ego-motion planes' values (vlm/motion_inputs.py)
 TRAJECTORY, TRAJECTORY_VALID = "trajectory", "trajectory_valid"  # (B, 8, 3) ego frame at t; (B, 8) bool
 EGO_STATUS = "ego_status"  # (B, 5) `EgoKinematics.vector()`
 COMMAND = "command"  # (B,) int64 navigation command index (also the planner's keyword input)

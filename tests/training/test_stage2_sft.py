@@ -325,7 +325,8 @@ def test_build_model_fits_the_persistence_prior_for_primary_only_and_residual_to
     m, rng = 6, np.random.default_rng(0)
     future = rng.integers(0, 16, (m, 1 + residual_levels, 4, 4))
     samples = SFTSamples(tokens=[f"t{i}" for i in range(m)], current_codes=future[:, 0].copy(),  # every code persists
-                         current_residual_codes=future[:, 1:].copy(), future_codes=future,
+                         current_residual_codes=future[:, 1:].copy(), current_motion=np.zeros((m, 0), np.float32),
+                         future_codes=future,
                          scene_texts=[""] * m, command=np.zeros(m, np.int64), kinematics=np.zeros((m, 5), np.float32),
                          kinematics_source=["can_bus"] * m,
                          trajectory=np.cumsum(np.ones((m, 8, 3), np.float32), 1), trajectory_valid=np.ones((m, 8), bool),

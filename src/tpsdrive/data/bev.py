@@ -563,6 +563,18 @@ def ego_motion(past_to_current: Pose, dt_s: float) -> np.ndarray:
                      -wrap_angle(past_to_current.yaw) / dt_s / YAW_RATE_SCALE_RPS], dtype=np.float32)
 
 
+def ego_motion_channels(channel_names: tuple[str, ...]) -> list[int]:
+    """Indices of a BEV's ego-motion planes (``hist{h}_ego_vx`` / ``_vy`` / ``_yaw_rate`` per offset, in channel
+    order; `BEVHistoryConfig.ego_motion`), [] when it has none."""
+    suffixes = tuple(f"_{n}" for n in HISTORY_EGO_MOTION_CHANNELS)
+    return [i for i, n in enumerate(channel_names) if n.startswith("hist") and n.endswith(suffixes)]
+
+
+def ego_motion_values(bev: np.ndarray, channels: list[int]) -> np.ndarray:
+    """(len(channels),) float32: the values of a (C, H, W) BEV's constant ego-motion planes (their means)."""
+    return np.asarray(bev, dtype=np.float32)[channels].mean(axis=(1, 2)) if channels else np.zeros(0, np.float32)
+
+
 def ego_footprint_raster(past_to_current: Pose, grid: BEVGridConfig) -> np.ndarray:
     """(H, W) float32 in {0, 1}: the ego box (`frames.ego_footprint`) at a past pose, drawn in the current ego frame.
 
@@ -674,6 +686,6 @@ __all__ = [
     "HISTORY_EGO_MOTION_CHANNELS", "HISTORY_GROUPS",
     "HISTORY_MISSING", "MAP_CHANNELS", "OCCUPANCY_CHANNELS", "PerceptionNoiseConfig", "RasterBEVSource",
     "TemporalBEVSource", "VELOCITY_SCALE_MPS", "YAW_RATE_SCALE_RPS", "cell_to_xy",
-    "ego_footprint_raster", "ego_motion_planes", "history_channel_names",
+    "ego_footprint_raster", "ego_motion_channels", "ego_motion_planes", "ego_motion_values", "history_channel_names",
     "occupancy_fraction", "simulate_detections", "warp_to_current", "xy_to_cell",
 ]

@@ -9,6 +9,8 @@ One sample per keyframe t of the split that has a keyframe Δt later (`Targets.f
     current_codes     (M, H', W') long     primary codes z(1)_t of B_t (the prompt's purified BEV)
     current_residual_codes (M, L-1, H', W') long  residual levels of B_t (the residual persistence
                                            prior's input; not in the prompt)
+    current_motion    (M, n) float32       B_t's ego-motion planes' values (data/bev.py ego_motion_values; n = 0
+                                           without them): the motion inputs (vlm/motion_inputs.py)
     future_codes      (M, L, H', W') long  all L levels of B_{t+Δt} (ego frame at t+Δt): level 0 is
                                            the <world> span, levels 1..L-1 the residual heads' targets
     scene_texts       M strings            s_t (RuleLabeler, or given labels), canonical template text
@@ -39,11 +41,12 @@ import numpy as np
 import torch
 
 from ..fileio import read_safetensors, safetensors_metadata, write_safetensors
-from ..keys import CURRENT_RESIDUAL_CODES, INDEX, RESIDUAL_CODES, SEQUENCE, TRAJECTORY, TRAJECTORY_VALID
+from ..keys import CURRENT_MOTION, CURRENT_RESIDUAL_CODES, INDEX, RESIDUAL_CODES, SEQUENCE, TRAJECTORY, TRAJECTORY_VALID
 from ..types import EgoKinematics
 
-FORMAT = "tpsdrive.sft_samples/2"  # /2: + current_residual_codes
-_ARRAYS = ("current_codes", "current_residual_codes", "future_codes", "command", "kinematics", "trajectory", "trajectory_valid", "reader_index")
+FORMAT = "tpsdrive.sft_samples/3"  # /2: + current_residual_codes; /3: + current_motion
+_ARRAYS = ("current_codes", "current_residual_codes", "current_motion", "future_codes", "command", "kinematics",
+           "trajectory", "trajectory_valid", "reader_index")
 _STRINGS = ("tokens", "scene_texts", "kinematics_source")
 
 
@@ -54,6 +57,7 @@ class SFTSamples:
     tokens: list[str]
     current_codes: np.ndarray
     current_residual_codes: np.ndarray
+    current_motion: np.ndarray
     future_codes: np.ndarray
     scene_texts: list[str]
     command: np.ndarray
@@ -72,7 +76,10 @@ class SFTSamples:
         if tuple(self.current_residual_codes.shape) != want:
             raise ValueError(f"SFTSamples: current_residual_codes must be {want} like the future's residual levels, "
                              f"got {tuple(self.current_residual_codes.shape)}")
+        if self.current_motion.ndim != 2:
+            raise ValueError(f"SFTSamples: current_motion must be (M, n_motion), got {self.current_motion.shape}")
         shapes = {"current_codes": self.current_codes.shape[0], "future_codes": self.future_codes.shape[0],
+                  CURRENT_MOTION: self.current_motion.shape[0],
                   "scene_texts": len(self.scene_texts), "command": len(self.command),
                   "kinematics": len(self.kinematics), "kinematics_source": len(self.kinematics_source),
                   "trajectory": len(self.trajectory), "trajectory_valid": len(self.trajectory_valid),
@@ -135,6 +142,7 @@ def encode_split(reader, tokenizer, labeler=None, labels: Mapping[str, object] |
     labeler: a RuleLabeler (default one when None) giving s_t; `labels` (token -> SceneStruct or
         template text, e.g. reviewed VLM labels) takes precedence where it has the token.
     """
+    from .bev import ego_motion_channels, ego_motion_values
     from .scene.rules import LabelInputs, RuleLabeler, scene_description
 
     labeler = labeler or RuleLabeler()
@@ -142,6 +150,7 @@ def encode_split(reader, tokenizer, labeler=None, labels: Mapping[str, object] |
     tokenizer.eval()
     device = next(tokenizer.parameters()).device
     n = len(reader)
+    motion_channels = ego_motion_channels(tuple(getattr(reader.bev_source, "channel_names", ())))
     # codes[key] (L, H', W'): key = reader index i of a keyframe, or ("future", i) for the future frame of keyframe
     # i when that frame is not a keyframe of the reader (NavsimReader.future_bev: navsim's scenes are sparse)
     codes: dict = {}
@@ -183,6 +192,7 @@ def encode_split(reader, tokenizer, labeler=None, labels: Mapping[str, object] |
             text = labeler.template.render(text)
         k = sample.kinematics
         rows.append({"i": i, "future": future, "token": sample.token, "text": text,
+                     "motion": ego_motion_values(sample.bev, motion_channels),
                      "command": sample.command,
                      "kin": [*np.asarray(k.velocity, float), *np.asarray(k.acceleration, float), float(k.yaw_rate)],
                      "source": k.source, "traj": targets.trajectory.poses, "valid": targets.trajectory.valid})
@@ -196,6 +206,7 @@ def encode_split(reader, tokenizer, labeler=None, labels: Mapping[str, object] |
         tokens=[r["token"] for r in rows],
         current_codes=np.stack([codes[r["i"]][0] for r in rows]).astype(np.int64),
         current_residual_codes=np.stack([codes[r["i"]][1:] for r in rows]).astype(np.int64),
+        current_motion=np.stack([r["motion"] for r in rows]).astype(np.float32),
         future_codes=np.stack([codes[r["future"]] for r in rows]).astype(np.int64),
         scene_texts=[r["text"] for r in rows],
         command=np.array([r["command"] for r in rows], dtype=np.int64),
@@ -270,6 +281,7 @@ class SFTDataset(torch.utils.data.Dataset):
         levels, cells = future.shape[0] - 1, future[0].size
         return {SEQUENCE: seq, RESIDUAL_CODES: torch.from_numpy(future[1:].reshape(levels, cells)),
                 CURRENT_RESIDUAL_CODES: torch.from_numpy(s.current_residual_codes[i].reshape(levels, cells)),
+                CURRENT_MOTION: torch.from_numpy(s.current_motion[i]),
                 TRAJECTORY: torch.from_numpy(s.trajectory[i]),
                 TRAJECTORY_VALID: torch.from_numpy(s.trajectory_valid[i]), INDEX: i}
 
@@ -286,6 +298,7 @@ class SFTDataset(torch.utils.data.Dataset):
         batch = self.builder.collate([it[SEQUENCE] for it in items],
                                      residual_codes=torch.stack([it[RESIDUAL_CODES] for it in items]),
                                      current_residual_codes=torch.stack([it[CURRENT_RESIDUAL_CODES] for it in items]),
+                                     current_motion=torch.stack([it[CURRENT_MOTION] for it in items]),
                                      trajectory=torch.stack([it[TRAJECTORY] for it in items]),
                                      trajectory_valid=torch.stack([it[TRAJECTORY_VALID] for it in items]),
                                      ego_status=torch.from_numpy(self.samples.kinematics[[it[INDEX] for it in items]]))

@@ -35,6 +35,7 @@ import torch
 from ..keys import (
     ATTENTION_MASK,
     COMMAND,
+    CURRENT_MOTION,
     CURRENT_RESIDUAL_CODES,
     EGO_STATUS,
     IMAGE_GRID_THW,
@@ -65,6 +66,7 @@ class Rollouts:
     ego: torch.Tensor | None = None
     command: torch.Tensor | None = None
     current_residual: torch.Tensor | None = None  # (R, L-1, N) B_t's residual codes (the model's residual inputs)
+    current_motion: torch.Tensor | None = None  # (R, n_motion) B_t's ego-motion values (the model's motion inputs)
 
     def planner_inputs(self) -> dict[str, torch.Tensor | None]:
         """The planner's ego / command inputs of every rollout row (None where it reads none)."""
@@ -80,7 +82,7 @@ def repeat_prompts(batch: dict, group_size: int) -> dict:
     ids, mask = batch[INPUT_IDS], batch[ATTENTION_MASK]
     b = ids.shape[0]
     out = {INPUT_IDS: ids.repeat_interleave(group_size, 0), ATTENTION_MASK: mask.repeat_interleave(group_size, 0)}
-    for key in (EGO_STATUS, COMMAND, CURRENT_RESIDUAL_CODES):
+    for key in (EGO_STATUS, COMMAND, CURRENT_RESIDUAL_CODES, CURRENT_MOTION):
         if batch.get(key) is not None:
             out[key] = batch[key].repeat_interleave(group_size, 0)
     if batch.get(PIXEL_VALUES) is not None:
@@ -116,16 +118,18 @@ def _positions(prompt_length: int, scene_lengths: torch.Tensor, n: int, a: int) 
 def world_logprobs(model, sequences: torch.Tensor, attention_mask: torch.Tensor, world_positions: torch.Tensor,
                    world_codes: torch.Tensor, temperature: float, pixel_values: torch.Tensor | None = None,
                    image_grid_thw: torch.Tensor | None = None,
-                   current_residual: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                   current_residual: torch.Tensor | None = None,
+                   current_motion: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(R, N) log-probs of the sampled codes (module docstring) and the (R, T', D) hidden states;
-    current_residual (R, L-1, N) when the model reads B_t's residual codes (residual_inputs)."""
+    current_residual (R, L-1, N) / current_motion (R, n_motion) when the model reads B_t's residual codes /
+    ego-motion values (residual_inputs, motion_inputs)."""
     bb = model.backbone
     was_training = bb.training
     bb.eval()
     try:
         out = bb(input_ids=sequences, attention_mask=attention_mask, pixel_values=pixel_values,
                  image_grid_thw=image_grid_thw, compute_logits=False,
-                 input_offsets=model.input_offsets(sequences, current_residual))
+                 input_offsets=model.input_offsets(sequences, current_residual, current_motion))
     finally:
         bb.train(was_training)
     hidden = out.hidden_states  # (R, T', D)
@@ -146,7 +150,7 @@ def generate_rollouts(model, decoder: ConstrainedDecoder, batch: dict, group_siz
     rep = repeat_prompts(batch, group_size)
     out = decoder.generate(rep[INPUT_IDS], rep[ATTENTION_MASK], pixel_values=rep.get(PIXEL_VALUES),
                            image_grid_thw=rep.get(IMAGE_GRID_THW), config=decoding, generator=generator,
-                           current_residual=rep.get(CURRENT_RESIDUAL_CODES))
+                           current_residual=rep.get(CURRENT_RESIDUAL_CODES), current_motion=rep.get(CURRENT_MOTION))
     n, a = decoder.num_world_tokens, len(decoder.action_ids)
     world, cond_pos, cond_mask = _positions(out.prompt_length, out.scene_lengths, n, a)
     cond, mask = out.condition()
@@ -159,4 +163,5 @@ def generate_rollouts(model, decoder: ConstrainedDecoder, batch: dict, group_siz
                     prompt_length=out.prompt_length, world_positions=world, world_codes=out.world_codes,
                     cond_positions=cond_pos, cond_mask=cond_mask, trajectories=traj,
                     pixel_values=rep.get(PIXEL_VALUES), image_grid_thw=rep.get(IMAGE_GRID_THW), ego=inputs[PLANNER_EGO],
-                    command=inputs[COMMAND], current_residual=rep.get(CURRENT_RESIDUAL_CODES))
+                    command=inputs[COMMAND], current_residual=rep.get(CURRENT_RESIDUAL_CODES),
+                    current_motion=rep.get(CURRENT_MOTION))

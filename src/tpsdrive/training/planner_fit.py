@@ -39,6 +39,7 @@ from ..keys import (
     COND_CACHE_MASK,
     COND_MASK,
     COND_POSITIONS,
+    CURRENT_MOTION,
     CURRENT_RESIDUAL_CODES,
     IMAGE_GRID_THW,
     INPUT_IDS,
@@ -89,14 +90,16 @@ def condition_cache(model, dataset, cfg: PlannerFitConfig, progress: bool = True
             batch = model.builder.collate(seqs, padding_side="left")
             out = decoder.generate(batch[INPUT_IDS], batch[ATTENTION_MASK], pixel_values=batch.get(PIXEL_VALUES),
                                    image_grid_thw=batch.get(IMAGE_GRID_THW), config=DecodingConfig(greedy=True),
-                                   current_residual=torch.stack([it[CURRENT_RESIDUAL_CODES] for it in items]))
+                                   current_residual=torch.stack([it[CURRENT_RESIDUAL_CODES] for it in items]),
+                                   current_motion=torch.stack([it[CURRENT_MOTION] for it in items]))
             cond, mask = out.condition()  # (b, S, D), (b, S)
         else:
             batch = dataset.collate(items)
             hidden = model.backbone(input_ids=batch[INPUT_IDS], attention_mask=batch[ATTENTION_MASK],
                                     pixel_values=batch.get(PIXEL_VALUES), image_grid_thw=batch.get(IMAGE_GRID_THW),
                                     compute_logits=False, input_offsets=model.input_offsets(
-                                        batch[INPUT_IDS], batch.get(CURRENT_RESIDUAL_CODES))).hidden_states
+                                        batch[INPUT_IDS], batch.get(CURRENT_RESIDUAL_CODES),
+                                        batch.get(CURRENT_MOTION))).hidden_states
             cond, mask = model.planner_condition(hidden, batch[COND_POSITIONS], batch[COND_MASK])
         rows += [(c[m.bool()].float().cpu(), m) for c, m in zip(cond, mask)]  # packed: [world, scene, action]
     width = max(len(c) for c, _ in rows)

@@ -95,17 +95,19 @@ class PromptDataset(torch.utils.data.Dataset):
                                      trajectory=torch.from_numpy(s.trajectory[idx]),
                                      trajectory_valid=torch.from_numpy(s.trajectory_valid[idx]),
                                      ego_status=torch.from_numpy(s.kinematics[idx]),
-                                     current_residual_codes=torch.from_numpy(s.current_residual_codes[idx]).flatten(2))
+                                     current_residual_codes=torch.from_numpy(s.current_residual_codes[idx]).flatten(2),
+                                     current_motion=torch.from_numpy(s.current_motion[idx]))
         batch[INDEX] = torch.tensor(idx, dtype=torch.long)
         return batch
 
 
 def frozen_in_stage3(model: TPSDriveModel) -> list[str]:
-    """Freeze what Stage 3 does not train (the residual heads, the residual input tables, and the persistence priors: they shape the
+    """Freeze what Stage 3 does not train (the residual heads, the residual / motion inputs, and the persistence priors: they shape the
     forecast's distribution, but pi_ref -- `SnapshotReference` -- snapshots the backbone only, so a prior
     trained here would move pi and pi_ref together and escape the KL term); returns their names."""
     parts = {"residual_heads": model.residual_heads, "persistence": model.persistence,
-             "residual_persistence": model.residual_persistence, "residual_inputs": model.residual_inputs}
+             "residual_persistence": model.residual_persistence, "residual_inputs": model.residual_inputs,
+             "motion_inputs": model.motion_inputs}
     names = [f"{k}.{n}" for k, m in parts.items() if m is not None for n, p in m.named_parameters() if p.requires_grad]
     for m in parts.values():
         if m is not None:
@@ -153,7 +155,7 @@ class GRPOModule(nn.Module):
                                    tokens, self.scene)
         adv = group_advantages(total)  # (B, G)
         args = (ro.sequences, ro.attention_mask, ro.world_positions, ro.world_codes, s3.temperature,
-                ro.pixel_values, ro.image_grid_thw, ro.current_residual)
+                ro.pixel_values, ro.image_grid_thw, ro.current_residual, ro.current_motion)
         logp_old, _ = world_logprobs(self.model, *args)
         with self.reference.swapped_in():
             logp_ref, _ = world_logprobs(self.model, *args)
@@ -171,7 +173,8 @@ class GRPOModule(nn.Module):
         rd, ro = self._round, self._round["ro"]
         mask = torch.ones_like(ro.world_codes, dtype=torch.bool)  # (R, N): every world code is an action
         logp, hidden = world_logprobs(self.model, ro.sequences, ro.attention_mask, ro.world_positions, ro.world_codes,
-                                      s3.temperature, ro.pixel_values, ro.image_grid_thw, ro.current_residual)
+                                      s3.temperature, ro.pixel_values, ro.image_grid_thw, ro.current_residual,
+                                      ro.current_motion)
         l_clip, stats = clipped_ratio_loss(logp, rd["logp_old"], rd["adv"].reshape(-1), mask, s3.clip_eps)
         kl = k3_kl(logp, rd["logp_ref"], mask)
         cond, cond_mask = self.model.planner_condition(hidden, ro.cond_positions, ro.cond_mask)

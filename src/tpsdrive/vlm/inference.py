@@ -265,6 +265,16 @@ class TPSDrive(Agent):
         self.builder = model.builder
         self.decoder = model.decoder()
         self.grid_shape = (tc.input_size[0] // tc.downsample, tc.input_size[1] // tc.downsample)
+        self.motion_channels: list[int] = []
+        if cfg.motion_inputs:  # B_t's ego-motion planes, found by name in the run's BEV channels
+            from ..configio import build
+            from ..data.bev import ego_motion_channels
+            from ..data.configuration import BEVConfig
+
+            self.motion_channels = ego_motion_channels(build(BEVConfig, self.run_config.get("bev", {})).channel_names)
+            if len(self.motion_channels) != cfg.num_motion:
+                raise ValueError(f"TPSDrive: the model reads {cfg.num_motion} ego-motion values (motion_inputs) but the "
+                                 f"run's BEV has {len(self.motion_channels)} ego-motion planes (bev.history.ego_motion)")
 
     @property
     def forecast_decoder(self) -> TPSDrive:
@@ -390,9 +400,14 @@ class TPSDrive(Agent):
         batch = self.builder.collate(seqs, padding_side="left")
         cfg = dataclasses.replace(self.decoding, greedy=bool(greedy))
         cur_res = current[:, 1:].flatten(2)  # (B, L-1, N) B_t's residual codes (L-1 = 0 for a primary-only tokenizer)
+        motion = None
+        if self.motion_channels:
+            from ..data.bev import ego_motion_values
+
+            motion = torch.from_numpy(np.stack([ego_motion_values(s.bev, self.motion_channels) for s in samples]))
         out = self.decoder.generate(batch[INPUT_IDS], batch[ATTENTION_MASK], pixel_values=batch.get(PIXEL_VALUES),
                                     image_grid_thw=batch.get(IMAGE_GRID_THW), config=cfg, generator=generator,
-                                    current_residual=cur_res)
+                                    current_residual=cur_res, current_motion=motion)
         t_dec = clock()
         primary = out.world_codes.cpu()  # (B, N)
         levels = [primary]

@@ -84,6 +84,7 @@ from ..keys import (
     COMMAND,
     COND_MASK,
     COND_POSITIONS,
+    CURRENT_MOTION,
     CURRENT_RESIDUAL_CODES,
     EGO_STATUS,
     IMAGE_GRID_THW,
@@ -114,6 +115,7 @@ from .backbone import Backbone, _effective_weight, build_backbone
 from .configuration import VLMConfig
 from .persistence_prior import PersistencePrior, ShiftedPersistencePrior, current_codes
 from .prompt import IGNORE_INDEX, PromptConfig, SequenceBuilder
+from .motion_inputs import MotionInputEmbedding
 from .residual_inputs import ResidualInputEmbedding
 
 PRIMARY_LOGITS = ("spatial", "full")
@@ -122,6 +124,7 @@ LEGACY_FORMAT = "tpsdrive.world_model/1"  # world_model.json's format before pre
 META_NAME = "world_model.json"
 HEADS_NAME = "residual_heads.safetensors"
 RESIDUAL_INPUTS_NAME = "residual_inputs.safetensors"
+MOTION_INPUTS_NAME = "motion_inputs.safetensors"
 PRIOR_NAME = "persistence_prior.safetensors"
 
 # (the keys of the dict `TPSDriveModel.forward` returns are in tpsdrive.keys: OUT_LOSS, OUT_L_*)
@@ -180,6 +183,10 @@ class WorldModelConfig:
     residual_inputs: B_t's residual codes enter the VLM's input: each current cell's input embedding
         gets + sum_l E_l[z(l)_n] (residual_inputs.py; zero-initialised tables, saved as
         residual_inputs.safetensors). False = the prompt holds the primary codes only (the paper's).
+    motion_inputs: B_t's ego-motion planes enter the VLM's input unquantised: each current cell's input
+        embedding gets + W m + b, m the planes' values (motion_inputs.py; zero-initialised, saved as
+        motion_inputs.safetensors; batch CURRENT_MOTION). Needs bev.history.ego_motion; num_motion (the
+        number of planes) is derived from the BEV's channels (config.py). False = the paper's token-only prompt.
     scheduled_sampling: p in [0, 1), the probability that a world input token is the model's
         own teacher-forced argmax instead of the true code during training (module docstring);
         0 = plain teacher forcing.
@@ -209,6 +216,8 @@ class WorldModelConfig:
     persistence_shifts: tuple[int, ...] = (0,)
     persistence_gate: bool = False
     residual_inputs: bool = False
+    motion_inputs: bool = False
+    num_motion: int = 0
     scheduled_sampling: float = 0.0
     seed: int = 0
 
@@ -354,6 +363,7 @@ class TPSDriveModel(PreTrained, nn.Module):
             raise ValueError("TPSDriveModel: residual_inputs=True needs residual levels (num_residual_levels=0)")
         self.residual_inputs = (ResidualInputEmbedding(cfg.num_residual_levels, cfg.residual_codebook_size, d)
                                 if cfg.residual_inputs else None)  # zero-initialised: no draw from the RNG
+        self.motion_inputs = MotionInputEmbedding(cfg.num_motion, d) if cfg.motion_inputs else None  # zero-initialised
         self.builder = SequenceBuilder.from_backbone(self.backbone, cfg.prompt, cfg.num_cells)
         self.backbone.spatial_grid = None
         if cfg.prompt.bev_positions == "grid":
@@ -388,18 +398,26 @@ class TPSDriveModel(PreTrained, nn.Module):
 
         return ConstrainedDecoder(self.backbone, num_world_tokens=self.config.num_cells, action_ids=self.action_ids,
                                   persistence=self.persistence, residual_inputs=self.residual_inputs,
-                                  template=self.builder.template)
+                                  motion_inputs=self.motion_inputs, template=self.builder.template)
 
-    def input_offsets(self, input_ids: torch.Tensor, current_residual: torch.Tensor | None) -> torch.Tensor | None:
-        """(B, T) ids holding the current map, (B, L-1, N) its residual codes -> (B, T, D) offsets to the
-        input embeddings (residual_inputs.py), or None when the model has no residual inputs."""
-        if self.residual_inputs is None:
-            return None
-        if current_residual is None:
-            raise KeyError(f"residual_inputs=True: the prompt's residual codes are needed; pass batch["
-                           f"{CURRENT_RESIDUAL_CODES!r}] ({input_ids.shape[0]}, {self.config.num_residual_levels}, "
-                           f"{self.config.num_cells})")
-        return self.residual_inputs(input_ids, current_residual, self.backbone.vocab)
+    def input_offsets(self, input_ids: torch.Tensor, current_residual: torch.Tensor | None,
+                      current_motion: torch.Tensor | None = None) -> torch.Tensor | None:
+        """(B, T) ids holding the current map, (B, L-1, N) its residual codes, (B, n_motion) its ego-motion values
+        -> (B, T, D) offsets to the input embeddings (residual_inputs.py + motion_inputs.py), or None when the
+        model has neither."""
+        parts = []
+        if self.residual_inputs is not None:
+            if current_residual is None:
+                raise KeyError(f"residual_inputs=True: the prompt's residual codes are needed; pass batch["
+                               f"{CURRENT_RESIDUAL_CODES!r}] ({input_ids.shape[0]}, {self.config.num_residual_levels}, "
+                               f"{self.config.num_cells})")
+            parts.append(self.residual_inputs(input_ids, current_residual, self.backbone.vocab))
+        if self.motion_inputs is not None:
+            if current_motion is None:
+                raise KeyError(f"motion_inputs=True: B_t's ego-motion values are needed; pass batch["
+                               f"{CURRENT_MOTION!r}] ({input_ids.shape[0]}, {self.config.num_motion})")
+            parts.append(self.motion_inputs(input_ids, current_motion, self.backbone.vocab, self.config.num_cells))
+        return sum(parts[1:], parts[0]) if parts else None
 
     def condition_segments(self, cond_mask: torch.Tensor) -> torch.Tensor:
         """(B, S) mask of f_t = [world (N), scene (S_b), action (A)] -> (B, S) SEGMENT_* ids.
@@ -499,7 +517,7 @@ class TPSDriveModel(PreTrained, nn.Module):
         ids = batch[INPUT_IDS] if input_ids is None else input_ids
         hidden = self.backbone(input_ids=ids, attention_mask=batch[ATTENTION_MASK], pixel_values=batch.get(PIXEL_VALUES),
                                image_grid_thw=batch.get(IMAGE_GRID_THW), compute_logits=False,
-                               input_offsets=self.input_offsets(ids, batch.get(CURRENT_RESIDUAL_CODES))).hidden_states
+                               input_offsets=self.input_offsets(ids, batch.get(CURRENT_RESIDUAL_CODES), batch.get(CURRENT_MOTION))).hidden_states
         return self.world_code_logits(_select(hidden, batch[WORLD_POSITIONS] - 1), ids).argmax(-1)  # (B, N)
 
     def world_code_logits(self, h_pred: torch.Tensor, input_ids: torch.Tensor, full_vocab: bool = False) -> torch.Tensor:
@@ -562,7 +580,7 @@ class TPSDriveModel(PreTrained, nn.Module):
         out = self.backbone(input_ids=input_ids, attention_mask=batch[ATTENTION_MASK],
                             pixel_values=batch.get(PIXEL_VALUES), image_grid_thw=batch.get(IMAGE_GRID_THW),
                             compute_logits=False,
-                            input_offsets=self.input_offsets(input_ids, batch.get(CURRENT_RESIDUAL_CODES)))
+                            input_offsets=self.input_offsets(input_ids, batch.get(CURRENT_RESIDUAL_CODES), batch.get(CURRENT_MOTION)))
         hidden = out.hidden_states  # (B, T, D)
         head = self.lm_head_weight()  # (V, D)
 
@@ -623,6 +641,7 @@ class TPSDriveModel(PreTrained, nn.Module):
     #     residual_heads.safetensors     g_l weights
     #     persistence_prior.safetensors  beta (and beta_l of the residual levels) of the persistence prior
     #     residual_inputs.safetensors    E_2..E_L of the current map's residual codes (residual_inputs=True)
+    #     motion_inputs.safetensors      W, b of the current map's ego-motion values (motion_inputs=True)
     #     planner/                       DiffusionPlanner.save_pretrained (weights + normaliser + config)
     config_class = WorldModelConfig
     meta_name = META_NAME
@@ -639,6 +658,9 @@ class TPSDriveModel(PreTrained, nn.Module):
         if self.residual_inputs is not None:
             write_safetensors({k: v.detach().cpu().contiguous() for k, v in self.residual_inputs.state_dict().items()},
                               directory / RESIDUAL_INPUTS_NAME)
+        if self.motion_inputs is not None:
+            write_safetensors({k: v.detach().cpu().contiguous() for k, v in self.motion_inputs.state_dict().items()},
+                              directory / MOTION_INPUTS_NAME)
         if self.persistence is not None:
             tensors = {f"primary_{k}" if k != "beta" else k: v.detach().cpu().reshape(-1 if k == "beta" else v.shape)
                        .contiguous() for k, v in self.persistence.state_dict().items()}
@@ -668,6 +690,10 @@ class TPSDriveModel(PreTrained, nn.Module):
             if not (directory / RESIDUAL_INPUTS_NAME).is_file():
                 raise FileNotFoundError(f"{directory}: config.residual_inputs=True but no {RESIDUAL_INPUTS_NAME}")
             self.residual_inputs.load_state_dict(read_safetensors(directory / RESIDUAL_INPUTS_NAME))
+        if self.motion_inputs is not None:
+            if not (directory / MOTION_INPUTS_NAME).is_file():
+                raise FileNotFoundError(f"{directory}: config.motion_inputs=True but no {MOTION_INPUTS_NAME}")
+            self.motion_inputs.load_state_dict(read_safetensors(directory / MOTION_INPUTS_NAME))
         if self.persistence is not None:
             if not (directory / PRIOR_NAME).is_file():
                 raise FileNotFoundError(f"{directory}: config.persistence_prior={self.config.persistence_prior} but no "
@@ -683,7 +709,7 @@ class TPSDriveModel(PreTrained, nn.Module):
             self.train()
         else:
             self.residual_heads.requires_grad_(False)
-            for prior in (self.persistence, self.residual_persistence, self.residual_inputs):
+            for prior in (self.persistence, self.residual_persistence, self.residual_inputs, self.motion_inputs):
                 if prior is not None:
                     prior.requires_grad_(False)
             self.planner.requires_grad_(False)

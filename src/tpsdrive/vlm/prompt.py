@@ -71,6 +71,8 @@ PAD_POSITION under a False mask.
     RESIDUAL_CODES                         (B, L-1, N) long  targets of the residual heads (optional)
     CURRENT_RESIDUAL_CODES                 (B, L-1, N) long  the residual codes of B_t, the residual
                                            persistence prior's input (optional)
+    CURRENT_MOTION                         (B, n) float      B_t's ego-motion planes' values, the motion
+                                           inputs (optional)
     TRAJECTORY / TRAJECTORY_VALID          (B, 8, 3) float / (B, 8) bool (optional)
     EGO_STATUS                             (B, 5) float (vx, vy, ax, ay, yaw rate), the planner's ego
                                            input with PlannerConfig.ego_dim = 5 (optional)
@@ -98,6 +100,7 @@ from ..keys import (
     COMMAND,
     COND_MASK,
     COND_POSITIONS,
+    CURRENT_MOTION,
     CURRENT_RESIDUAL_CODES,
     EGO_STATUS,
     IMAGE_GRID_THW,
@@ -538,12 +541,14 @@ def _pad_index(rows: Sequence[torch.Tensor], offsets: Sequence[int]) -> tuple[to
 def collate(seqs: Sequence[EncodedSequence], pad_token_id: int, padding_side: str = "right",
             residual_codes: torch.Tensor | None = None, trajectory: torch.Tensor | None = None,
             trajectory_valid: torch.Tensor | None = None, ego_status: torch.Tensor | None = None,
-            current_residual_codes: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+            current_residual_codes: torch.Tensor | None = None,
+            current_motion: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Pad a batch (see the module docstring for the keys and shapes); nothing is shifted.
 
     residual_codes: (B, L-1, N) long targets of the residual heads; trajectory: (B, T, 3)
     ego-frame poses; trajectory_valid: (B, T) bool; ego_status: (B, 5) kinematics;
-    current_residual_codes: (B, L-1, N) long. Each is added under its key when given.
+    current_residual_codes: (B, L-1, N) long; current_motion: (B, n_motion) float. Each is added under its key when
+    given.
     """
     if not seqs:
         raise ValueError("collate: empty batch")
@@ -593,6 +598,11 @@ def collate(seqs: Sequence[EncodedSequence], pad_token_id: int, padding_side: st
             raise ValueError(f"collate: current_residual_codes must be ({b}, L-1, {n or 'N'}), got "
                              f"{tuple(current_residual_codes.shape)}")
         batch[CURRENT_RESIDUAL_CODES] = current_residual_codes
+    if current_motion is not None:
+        current_motion = torch.as_tensor(current_motion).float()
+        if current_motion.dim() != 2 or current_motion.shape[0] != b:
+            raise ValueError(f"collate: current_motion must be ({b}, n_motion), got {tuple(current_motion.shape)}")
+        batch[CURRENT_MOTION] = current_motion
     if trajectory is not None:
         trajectory = torch.as_tensor(trajectory).float()
         if trajectory.dim() != 3 or trajectory.shape[0] != b or trajectory.shape[2] != 3:

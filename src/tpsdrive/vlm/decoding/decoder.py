@@ -118,7 +118,8 @@ class ConstrainedDecoder:
     """
 
     def __init__(self, backbone, num_world_tokens: int, action_ids: Sequence[int] | None = None,
-                 template: SceneTemplate | None = None, persistence=None, residual_inputs=None) -> None:
+                 template: SceneTemplate | None = None, persistence=None, residual_inputs=None,
+                 motion_inputs=None) -> None:
         if backbone.vocab is None:
             raise ValueError("ConstrainedDecoder: the backbone has no spatial vocabulary (build it with num_codes=K)")
         self.bb = backbone
@@ -131,6 +132,7 @@ class ConstrainedDecoder:
         self.num_world_tokens = int(num_world_tokens)
         self.persistence = persistence
         self.residual_inputs = residual_inputs  # ResidualInputEmbedding (vlm/residual_inputs.py) or None
+        self.motion_inputs = motion_inputs  # MotionInputEmbedding (vlm/motion_inputs.py) or None
 
     @property
     def columns(self) -> torch.Tensor:
@@ -154,11 +156,12 @@ class ConstrainedDecoder:
                  pixel_values: torch.Tensor | None = None, image_grid_thw: torch.Tensor | None = None,
                  mm_token_type_ids: torch.Tensor | None = None, config: DecodingConfig | None = None,
                  generator: torch.Generator | None = None,
-                 current_residual: torch.Tensor | None = None) -> ReasoningOutput:
+                 current_residual: torch.Tensor | None = None,
+                 current_motion: torch.Tensor | None = None) -> ReasoningOutput:
         """Decode scene, world and action segments for a batch of prompt prefixes (module docstring).
 
-        current_residual (B, L-1, N): the prompts' residual codes of B_t, required when the decoder has
-        residual inputs (their offsets enter the prefill)."""
+        current_residual (B, L-1, N) / current_motion (B, n_motion): the prompts' residual codes / ego-motion values
+        of B_t, required when the decoder has residual / motion inputs (their offsets enter the prefill)."""
         cfg = config or DecodingConfig()
         t_start = time.perf_counter()
         tb = self.tables
@@ -189,6 +192,12 @@ class ConstrainedDecoder:
                 raise ValueError("ConstrainedDecoder.generate: this model reads B_t's residual codes (residual_inputs); "
                                  f"pass current_residual ({b}, L-1, {n})")
             offsets = self.residual_inputs(ids, current_residual.to(device), self.vocab)  # (B, T, D)
+        if self.motion_inputs is not None:
+            if current_motion is None:
+                raise ValueError("ConstrainedDecoder.generate: this model reads B_t's ego-motion values (motion_inputs); "
+                                 f"pass current_motion ({b}, {self.motion_inputs.num_motion})")
+            moved = self.motion_inputs(ids, current_motion.to(device), self.vocab, n)  # (B, T, D)
+            offsets = moved if offsets is None else offsets + moved
         gen_max = int(tb.gen_length(cfg.max_scene_tokens))
         positions, _ = bb.rope_index(ids, image_grid_thw.to(device) if image_grid_thw is not None else None, mask)
         positions = positions.to(device)
