@@ -174,10 +174,7 @@ class Scorer:
                 self._refs = references(scenes, self.pdm_config, self.workers)
             else:
                 refs, report = build_cache(scenes, self.pdm_cache, self.pdm_config, self.rules, self.workers)
-                if report.failures:
-                    token, reason = next(iter(report.failures.items()))
-                    raise ValueError(f"{report.failed} of {len(scenes)} PDM scenes could not be scored "
-                                     f"(first: {token!r}: {reason})")
+                report.check(f"the PDM scenes of {self.reader.dataroot}")
                 self._refs = refs
         return self._refs
 

@@ -226,7 +226,7 @@ def score_plans(scene: PDMScene, plans: np.ndarray, previous_plan: np.ndarray | 
                             cfg.scorer.progress_threshold_m, cfg.ep) for i in range(len(masked))])
     if version == "v2":  # human filter
         for k, hv in reference["human"]["v2"].items():
-            if hv == 0.0 and not (cfg.human_filter == "navsim" and k == "ec"):  # navsim computes EC after it
+            if hv == 0.0:  # (navsim's human, scored alone, has HC = EC = 1: nothing of those is forgiven)
                 sub[k] = np.ones_like(sub[k])
     out = {k: np.asarray(sub[k], dtype=float) for k in SUBSCORES}
     out["progress_m"] = np.asarray(sub["progress"], dtype=float)

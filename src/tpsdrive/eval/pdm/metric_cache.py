@@ -48,7 +48,7 @@ import numpy as np
 from ...errors import ConfigError
 from ...fileio import atomic_json
 from .evaluate import CACHE_VERSION, PDMEvalConfig, scene_reference
-from .scene import PDMScene
+from .scene import PDMScene, SceneFormatError
 from .scorer import SceneGeometry
 
 CACHE_FORMAT = "tpsdrive.pdm_metric_cache/1"
@@ -82,6 +82,13 @@ class CacheReport:
         return (f"{self.n_scenes} scenes: {self.written} written, {self.reused} reused, {self.failed} failed"
                 f"{f' ({reasons})' if reasons else ''}; {self.runtime_s:.1f} s, {self.backend} x {self.workers} "
                 f"-> {self.cache_dir}")
+
+    def check(self, what: str) -> None:
+        """Raise SceneFormatError (one line, naming `what` and the first failure) if any scene failed."""
+        if self.failures:
+            token, reason = next(iter(self.failures.items()))
+            raise SceneFormatError(f"{what}: {self.failed} of {self.n_scenes} scenes could not be scored "
+                                   f"(first: {token!r}: {reason})")
 
     def to_json(self) -> dict:
         return {**asdict(self), "failed": self.failed, "failures_by_reason": self.by_reason()}

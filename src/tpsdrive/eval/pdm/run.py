@@ -15,7 +15,7 @@ from ...fileio import atomic_json
 from .evaluate import references, score_scenes
 from .metric_cache import CacheReport, build_cache, default_cache_dir
 from .rules import check_rules_version, rules_config
-from .scene import SceneFormatError, load_scenes, load_trajectories
+from .scene import load_scenes, load_trajectories
 
 
 def run_pdm_cache(scenes_path: str, rules: str = "project", cache_dir: str | None = None, workers: int = 1,
@@ -43,10 +43,7 @@ def run_eval_pdm(scenes_path: str, trajectories_path: str, version: str, out_pat
     cache = None
     if use_cache:
         refs, report = build_cache(scenes, directory, cfg, rules, workers)
-        if report.failures:
-            token, reason = next(iter(report.failures.items()))
-            raise SceneFormatError(f"{scenes_path}: {report.failed} of {len(scenes)} scenes could not be scored "
-                                   f"(first: {token!r}: {reason})")
+        report.check(scenes_path)
         cache = {"dir": os.path.abspath(directory), "written": report.written, "reused": report.reused}
     else:
         refs = references(scenes, cfg, workers)
