@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from tpsdrive.config import load_config
+from tpsdrive.vlm.motion_inputs import with_motion_source
 from tpsdrive.data.sft_dataset import SFTDataset, SFTSamples
 from tpsdrive.vlm.inference import TPSDrive
 
@@ -33,6 +34,8 @@ planner = TPSDrive.from_pretrained(run)
 model = planner.model
 vocab = model.backbone.vocab
 samples = SFTSamples.load(sorted(glob.glob(f"{run}/sft_cache_val/*.safetensors"))[0])
+if model.config.motion_inputs:  # the model's motion values (the cache holds the planes)
+    samples = with_motion_source(samples, model.config.motion_source)
 rc = json.load(open(f"{run}/run_config.json"))
 val = planner.make_reader(rc["data"]["dataroot"] or f"{run}/../data", load_config(cfg_path).data.val_split)
 idx = np.linspace(0, len(samples) - 1, n).astype(int)

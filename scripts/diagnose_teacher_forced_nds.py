@@ -10,6 +10,7 @@ import sys, glob, json, torch
 torch.set_num_threads(1)
 from pathlib import Path
 from tpsdrive.config import load_config
+from tpsdrive.vlm.motion_inputs import with_motion_source
 from tpsdrive.data.sft_dataset import SFTSamples, SFTDataset
 from tpsdrive.eval.agent import Agent, AgentOutput
 from tpsdrive.eval.score import Scorer
@@ -18,6 +19,8 @@ run, cfgp, out = sys.argv[1], sys.argv[2], Path(sys.argv[3])
 planner = TPSDrive.from_pretrained(run)
 model = planner.model
 samples = SFTSamples.load(glob.glob(f"{run}/sft_cache_val/*.safetensors")[0])
+if model.config.motion_inputs:  # the model's motion values (the cache holds the planes)
+    samples = with_motion_source(samples, model.config.motion_source)
 val = planner.make_reader(json.load(open(f"{run}/run_config.json"))["data"]["dataroot"] or f"{run}/../data", load_config(cfgp).data.val_split)
 ds = SFTDataset(samples, model.builder)
 vocab = model.backbone.vocab

@@ -47,6 +47,7 @@ from tpsdrive.planner.smoothing import SMOOTHING_DEGREES, polynomial_projection
 from tpsdrive.training.configuration import PlannerFitConfig
 from tpsdrive.training.planner_fit import fit_planner
 from tpsdrive.vlm.inference import TPSDrive, reader_of_run, run_config_of
+from tpsdrive.vlm.motion_inputs import with_motion_source
 
 
 
@@ -126,6 +127,8 @@ def main() -> None:
     sft = load_file(str(run / "checkpoint-last/model.safetensors"))
     sft_planner = {k[len("planner."):]: v for k, v in sft.items() if k.startswith("planner.")}
     samples = SFTSamples.load(next((run / "sft_cache").glob("*.safetensors")))
+    if model.config.motion_inputs:  # the model's motion values (the cache holds the planes)
+        samples = with_motion_source(samples, model.config.motion_source)
     base = model.planner.config
     for variant in variants:
         fit_kw = dict(variant)

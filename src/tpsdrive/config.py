@@ -26,7 +26,7 @@ from .perception.centerpoint import CenterPointConfig
 from .rl.rewards import RewardConfig
 from .tokenizer.configuration import TokenizerConfig
 from .training.configuration import PlannerFitConfig, TrainConfig
-from .vlm.model import WorldModelConfig
+from .vlm.model import EGO_DIM, WorldModelConfig
 
 
 @dataclass(frozen=True)
@@ -303,14 +303,14 @@ class TPSDriveConfig:
             raise ValueError(f"stage2.model.num_residual_levels={m.num_residual_levels} exceeds the tokenizer's "
                              f"L - 1 = {levels} (tokenizer.num_levels={t.num_levels}); leave it unset")
         resolved = {**derived, "num_residual_levels": levels if m.num_residual_levels < 0 else m.num_residual_levels}
-        if m.motion_inputs:  # the number of B_t's ego-motion planes (vlm/motion_inputs.py)
-            motion = len(ego_motion_channels(self.bev.channel_names))
+        if m.motion_inputs:  # the number of motion values: B_t's ego-motion planes or the CAN-bus kinematics (vlm/motion_inputs.py)
+            motion = EGO_DIM if m.motion_source == "can_bus" else len(ego_motion_channels(self.bev.channel_names))
             if not motion:
                 raise ValueError("stage2.model.motion_inputs=true needs the BEV's ego-motion planes: set "
                                  "bev.history.enabled and bev.history.ego_motion")
             if m.num_motion and m.num_motion != motion:
-                raise ValueError(f"stage2.model.num_motion={m.num_motion} differs from the BEV's {motion} ego-motion "
-                                 "planes; leave it unset")
+                raise ValueError(f"stage2.model.num_motion={m.num_motion} differs from the {motion} motion values of "
+                                 f"motion_source={m.motion_source!r}; leave it unset")
             resolved["num_motion"] = motion
         if any(getattr(m, k) != v for k, v in resolved.items()):
             object.__setattr__(self, "stage2", dataclasses.replace(self.stage2, model=dataclasses.replace(m, **resolved)))

@@ -107,3 +107,53 @@ def test_zero_motion_inputs_plan_as_the_plain_model_and_the_values_reach_the_pla
         base.motion_inputs.proj.weight.normal_(0.0, 50.0)
     moved = planner.plan(samples)
     assert any(not np.array_equal(a.world_codes, b.world_codes) for a, b in zip(moved, without))
+
+
+CAN_BUS = ["stage2.model.motion_inputs=true", "stage2.model.motion_source=can_bus"]  # no history planes needed
+
+
+def test_can_bus_source_is_the_scaled_kinematics_and_needs_no_planes(cfg, world):
+    from tpsdrive.config import ConfigError
+    from tpsdrive.data.datasets import make_reader
+    from tpsdrive.data.sft_dataset import encode_split
+    from tpsdrive.tokenizer.model import AgentCentricTokenizer
+    from tpsdrive.vlm.motion_inputs import can_bus_values, motion_values, with_motion_source
+
+    can = load_config(None, TINY + CAN_BUS)
+    assert can.stage2.model.num_motion == 5 and not ego_motion_channels(can.bev.channel_names)
+    # one keyframe by hand: 7 m/s forward, 0.5 m/s left, braking at 1 m/s^2, turning at 0.2 rad/s
+    np.testing.assert_allclose(can_bus_values(np.array([[7.0, 0.5, -1.0, 0.0, 0.2]])), [[0.7, 0.05, -0.5, 0.0, 0.2]],
+                               rtol=1e-6)
+    with pytest.raises(ValueError, match="NaN"):
+        can_bus_values(np.array([[np.nan, 0, 0, 0, 0]]))
+    with pytest.raises(ValueError, match="kinematics at t"):
+        motion_values("can_bus", np.zeros((1, 0)), None)
+    with pytest.raises((ValueError, ConfigError), match="motion_source"):
+        load_config(None, TINY + ["stage2.model.motion_source=odometry"])
+    # the cache keeps the planes; the model's samples get the kinematics (cfg: the planes' config, same world)
+    reader = make_reader(cfg, world.dataroot, SPLIT)
+    torch.manual_seed(0)
+    samples = encode_split(reader, AgentCentricTokenizer(cfg.tokenizer).set_phase("residual").eval(), batch_size=8)
+    assert with_motion_source(samples, "planes") is samples
+    moved = with_motion_source(samples, "can_bus")
+    np.testing.assert_array_equal(moved.current_motion, can_bus_values(samples.kinematics))
+    np.testing.assert_array_equal(moved.kinematics, samples.kinematics)
+    assert moved.current_motion.shape == (len(samples), 5) and samples.current_motion.shape[1] == 6
+
+
+def test_can_bus_inputs_reach_the_plan_through_the_kinematics(world, tmp_path):
+    from tpsdrive.vlm.inference import TPSDrive
+
+    can = load_config(None, TINY + CAN_BUS)
+    planner = TPSDrive.from_pretrained(build_tiny_run(can, tmp_path / "run") / "stage2")
+    reader = planner.make_reader(world.dataroot, SPLIT)
+    samples = [reader[i][0] for i in (3, 20)]
+    with torch.no_grad():
+        planner.model.motion_inputs.proj.weight.normal_(0.0, 50.0)
+    base = planner.plan(samples)
+    assert [a.world_codes.tolist() for a in base] == [a.world_codes.tolist() for a in planner.plan(samples)]
+    faster = [dataclasses.replace(s, kinematics=dataclasses.replace(
+        s.kinematics, velocity=np.asarray(s.kinematics.velocity) + [5.0, 0.0])) for s in samples]
+    assert any(not np.array_equal(a.world_codes, b.world_codes) for a, b in zip(base, planner.plan(faster)))
+    with pytest.raises(ValueError, match="kinematics"):
+        planner.plan([dataclasses.replace(samples[0], kinematics=None)])

@@ -39,6 +39,7 @@ from ..tokenizer.model import AgentCentricTokenizer
 from ..vlm.backbone import VISUAL
 from ..vlm.inference import relative_dirs
 from ..vlm.model import TPSDriveModel, WorldModelConfig
+from ..vlm.motion_inputs import with_motion_source
 from .loop import dataset_record, train
 from .planner_fit import fit_planner
 from .scalars import ScalarLog
@@ -161,6 +162,8 @@ def train_sft(cfg: TPSDriveConfig, data, tokenizer_dir: str | Path, out: str | P
     if samples.future_codes.shape[1] - 1 != s2.model.num_residual_levels:
         raise ConfigError(f"the samples hold {samples.future_codes.shape[1]} code levels, stage2.model."
                           f"num_residual_levels={s2.model.num_residual_levels}")
+    if s2.model.motion_inputs:  # the model's motion values m (the planes as cached, or the CAN-bus kinematics)
+        samples = with_motion_source(samples, s2.model.motion_source)
     model = build_model(cfg, samples)
     dataset = SFTDataset(samples, model.builder, image_reader if s2.model.prompt.cameras else None)
     # the planner's own schedule is not part of the SFT resume check (it runs after the SFT steps)

@@ -60,6 +60,7 @@ from ..rl.scene_rewards import SceneRewards, full_reward
 from ..vlm.decoding import DecodingConfig
 from ..vlm.inference import RECORDED_DIRS, default_detector_dir, recorded_dir, relative_dirs, resolve_bev_paths
 from ..vlm.model import TPSDriveModel
+from ..vlm.motion_inputs import with_motion_source
 from .loop import dataset_record, train
 from .scalars import ScalarLog
 from .stage2_sft import MODEL_DIR, RUN_CONFIG, freeze_unfed_parts, sft_samples
@@ -230,6 +231,8 @@ def train_grpo(cfg: TPSDriveConfig, data, sft_dir: str | Path, out: str | Path, 
     if s3.max_prompts:
         samples = samples.subset(prompt_subset(len(samples), s3))
     policy = TPSDriveModel.from_pretrained(sft_dir / MODEL_DIR, trainable=True)
+    if policy.config.motion_inputs:  # the policy's motion values m (vlm/motion_inputs.py)
+        samples = with_motion_source(samples, policy.config.motion_source)
     if policy.config.prompt.cameras and image_reader is None:
         raise ConfigError("the Stage-2 model reads cameras: pass the reader (image_reader)")
     freeze_unfed_parts(policy)

@@ -266,7 +266,7 @@ class TPSDrive(Agent):
         self.decoder = model.decoder()
         self.grid_shape = (tc.input_size[0] // tc.downsample, tc.input_size[1] // tc.downsample)
         self.motion_channels: list[int] = []
-        if cfg.motion_inputs:  # B_t's ego-motion planes, found by name in the run's BEV channels
+        if cfg.motion_inputs and cfg.motion_source == "planes":  # B_t's ego-motion planes, by name in the run's BEV channels
             from ..configio import build
             from ..data.bev import ego_motion_channels
             from ..data.configuration import BEVConfig
@@ -401,10 +401,16 @@ class TPSDrive(Agent):
         cfg = dataclasses.replace(self.decoding, greedy=bool(greedy))
         cur_res = current[:, 1:].flatten(2)  # (B, L-1, N) B_t's residual codes (L-1 = 0 for a primary-only tokenizer)
         motion = None
-        if self.motion_channels:
+        if self.model.config.motion_inputs:  # the model's motion values m (vlm/motion_inputs.py)
             from ..data.bev import ego_motion_values
+            from .motion_inputs import motion_values
 
-            motion = torch.from_numpy(np.stack([ego_motion_values(s.bev, self.motion_channels) for s in samples]))
+            if self.model.config.motion_source == "can_bus" and any(s.kinematics is None for s in samples):
+                raise ValueError("TPSDrive.plan: motion_source='can_bus' reads the kinematics at t; a sample has none")
+            planes = np.stack([ego_motion_values(s.bev, self.motion_channels) for s in samples])
+            kinematics = (np.stack([s.kinematics.vector() for s in samples])
+                          if self.model.config.motion_source == "can_bus" else None)
+            motion = torch.from_numpy(motion_values(self.model.config.motion_source, planes, kinematics))
         out = self.decoder.generate(batch[INPUT_IDS], batch[ATTENTION_MASK], pixel_values=batch.get(PIXEL_VALUES),
                                     image_grid_thw=batch.get(IMAGE_GRID_THW), config=cfg, generator=generator,
                                     current_residual=cur_res, current_motion=motion)

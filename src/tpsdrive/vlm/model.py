@@ -115,7 +115,7 @@ from .backbone import Backbone, _effective_weight, build_backbone
 from .configuration import VLMConfig
 from .persistence_prior import PersistencePrior, ShiftedPersistencePrior, current_codes
 from .prompt import IGNORE_INDEX, PromptConfig, SequenceBuilder
-from .motion_inputs import MotionInputEmbedding
+from .motion_inputs import MOTION_SOURCES, MotionInputEmbedding
 from .residual_inputs import ResidualInputEmbedding
 
 PRIMARY_LOGITS = ("spatial", "full")
@@ -187,6 +187,9 @@ class WorldModelConfig:
         embedding gets + W m + b, m the planes' values (motion_inputs.py; zero-initialised, saved as
         motion_inputs.safetensors; batch CURRENT_MOTION). Needs bev.history.ego_motion; num_motion (the
         number of planes) is derived from the BEV's channels (config.py). False = the paper's token-only prompt.
+    motion_source: what m is with motion_inputs (motion_inputs.py): "planes" (the BEV's ego-motion planes,
+        the mean motion over each history window from past poses) or "can_bus" (the kinematics at t, what
+        BEVFormer's can_bus vector adds to every BEV query; num_motion = 5, no history planes needed).
     scheduled_sampling: p in [0, 1), the probability that a world input token is the model's
         own teacher-forced argmax instead of the true code during training (module docstring);
         0 = plain teacher forcing.
@@ -217,6 +220,7 @@ class WorldModelConfig:
     persistence_gate: bool = False
     residual_inputs: bool = False
     motion_inputs: bool = False
+    motion_source: str = "planes"
     num_motion: int = 0
     scheduled_sampling: float = 0.0
     seed: int = 0
@@ -253,6 +257,8 @@ class WorldModelConfig:
                              f"in [0, {side})")
         if not (0.0 <= self.scheduled_sampling < 1.0):
             raise ValueError(f"WorldModelConfig: scheduled_sampling={self.scheduled_sampling} must be in [0, 1)")
+        if self.motion_source not in MOTION_SOURCES:
+            raise ValueError(f"WorldModelConfig: motion_source={self.motion_source!r} must be one of {MOTION_SOURCES}")
         if self.primary_logits not in PRIMARY_LOGITS:
             raise ValueError(f"WorldModelConfig: {self.primary_logits=} must be one of {PRIMARY_LOGITS}")
         if self.vlm.is_tiny and self.planner.cond_dim != self.vlm.tiny.hidden_size:

@@ -17,17 +17,71 @@ is not zero, so it trains from step 1). Only the CURRENT map gets the offset; ev
 position's is 0. `WorldModelConfig.motion_inputs` turns it on (off: the paper's token-only
 prompt, a documented departure when on); it enters every pass over a prompt through
 `TPSDriveModel.input_offsets`, as the residual inputs do (residual_inputs.py).
+
+What m holds (`WorldModelConfig.motion_source`):
+- "planes": the BEV's ego-motion planes, the mean motion over each history window from the past
+  poses (6 values with the offsets 0.5 / 1 s). They lag the present: on the learn preset's world 0
+  they give the current speed to 0.38 m/s RMSE at best (a ridge fit on the training keyframes
+  that have a history), which costs the plan its first 0.5 s (README, *Does it learn?*).
+- "can_bus": the ego's kinematics at t (vx, vy, ax, ay, yaw rate, `EgoKinematics.vector`, scaled
+  like the planes): what BEVFormer's can_bus vector carries into every BEV query (the CAN bus's
+  velocity, acceleration and rotation rate), so the variant "without ego status" reads its current
+  motion through the BEV as BEVFormer-based planners do. It needs no history planes. It is the
+  channel through which such planners see their ego status (the AD-MLP / BEV-Planner argument);
+  the model without it is the stricter variant.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
+import numpy as np
 import torch
 from torch import nn
 
+from ..data.bev import VELOCITY_SCALE_MPS, YAW_RATE_SCALE_RPS
+from ..data.sft_dataset import SFTSamples
 from .persistence_prior import current_map_positions
 from .vocab import SpatialVocab
 
-__all__ = ["MotionInputEmbedding"]
+__all__ = ["CAN_BUS_SCALES", "MOTION_SOURCES", "MotionInputEmbedding", "can_bus_values", "motion_values",
+           "with_motion_source"]
+
+MOTION_SOURCES = ("planes", "can_bus")
+# "can_bus" divides (vx, vy, ax, ay, yaw rate) by these so that each value is O(1), as the planes' are
+# (data/bev.py: VELOCITY_SCALE_MPS, YAW_RATE_SCALE_RPS; accelerations of a car are a few m/s^2)
+CAN_BUS_SCALES = (VELOCITY_SCALE_MPS, VELOCITY_SCALE_MPS, 2.0, 2.0, YAW_RATE_SCALE_RPS)
+
+
+def can_bus_values(kinematics: np.ndarray) -> np.ndarray:
+    """(..., 5) kinematics (vx, vy m/s, ax, ay m/s^2, yaw rate rad/s) -> (..., 5) float32 "can_bus" motion values."""
+    k = np.asarray(kinematics, dtype=np.float32)
+    if k.shape[-1] != len(CAN_BUS_SCALES):
+        raise ValueError(f"can_bus motion values need (..., {len(CAN_BUS_SCALES)}) kinematics (vx, vy, ax, ay, yaw "
+                         f"rate), got shape {k.shape}")
+    if not np.isfinite(k).all():
+        raise ValueError("can_bus motion values: the kinematics hold NaN / inf; expected finite (vx, vy, ax, ay, yaw rate)")
+    return k / np.asarray(CAN_BUS_SCALES, dtype=np.float32)
+
+
+def motion_values(source: str, planes: np.ndarray, kinematics: np.ndarray | None) -> np.ndarray:
+    """The model's motion inputs m (B, n_motion) float32: the planes' values (B, n_planes) for "planes", the scaled
+    kinematics (B, 5) for "can_bus" (module docstring)."""
+    if source == "planes":
+        return np.asarray(planes, dtype=np.float32)
+    if source == "can_bus":
+        if kinematics is None:
+            raise ValueError("motion_source='can_bus' needs the ego kinematics at t (Sample.kinematics), got None")
+        return can_bus_values(kinematics)
+    raise ValueError(f"motion_source={source!r}: expected one of {MOTION_SOURCES}")
+
+
+def with_motion_source(samples: SFTSamples, source: str) -> SFTSamples:
+    """SFT samples whose `current_motion` is the model's m: as encoded (the planes) for "planes", the scaled
+    kinematics for "can_bus". The cache keeps the planes, so one cache serves both sources."""
+    if source == "planes":
+        return samples
+    return dataclasses.replace(samples, current_motion=motion_values(source, samples.current_motion, samples.kinematics))
 
 
 class MotionInputEmbedding(nn.Module):
