@@ -22,7 +22,8 @@ What m holds (`WorldModelConfig.motion_source`):
 - "planes": the BEV's ego-motion planes, the mean motion over each history window from the past
   poses (6 values with the offsets 0.5 / 1 s). They lag the present: on the learn preset's world 0
   they give the current speed to 0.38 m/s RMSE at best (a ridge fit on the training keyframes
-  that have a history), which costs the plan its first 0.5 s (README, *Does it learn?*).
+  that have a history), so the plan trails constant velocity over its first 2 s (README, *Does it
+  learn?*, per horizon).
 - "can_bus": the ego's kinematics at t (vx, vy, ax, ay, yaw rate, `EgoKinematics.vector`, scaled
   like the planes): what BEVFormer's can_bus vector carries into every BEV query (the CAN bus's
   velocity, acceleration and rotation rate), so the variant "without ego status" reads its current
