@@ -15,8 +15,8 @@ import torch
 
 from tpsdrive.config import load_config
 from tpsdrive.config import ConfigError
-from tpsdrive.experiments.method_ablation import (METRICS, ROWS, SCENE_ROW, add_runtime, collect_ablation, markdown_table,
-                                                  parse_scene_terms, seeded, summarise)
+from tpsdrive.experiments.method_ablation import (METRICS, ROWS, SCENE_ROW, CallClock, add_runtime, collect_ablation,
+                                                  markdown_table, parse_scene_terms, seeded, summarise)
 
 
 def test_seeded_sets_every_training_seed_and_nothing_else():
@@ -49,6 +49,16 @@ def test_a_seeds_runtime_adds_up_over_its_calls(tmp_path):
     assert add_runtime(tmp_path / "seed0", 100.0) == 100.0
     assert add_runtime(tmp_path / "seed0", 20.5) == 120.5  # a resumed call adds its own time
     assert json.loads((tmp_path / "seed0" / "runtime.json").read_text()) == {"calls_s": [100.0, 20.5], "total_s": 120.5}
+
+
+def test_a_killed_call_keeps_its_time_up_to_its_last_tick(tmp_path):
+    add_runtime(tmp_path / "seed0", 100.0)
+    clock = CallClock(tmp_path / "seed0")
+    assert clock.tick(30.0) == 130.0  # after its first stage
+    assert clock.tick(50.0) == 150.0  # the same call's entry is rewritten, not appended
+    # the call is killed here: the next call finds both entries and appends its own
+    assert json.loads((tmp_path / "seed0" / "runtime.json").read_text())["calls_s"] == [100.0, 50.0]
+    assert CallClock(tmp_path / "seed0").tick(5.0) == 155.0
 
 
 def test_collect_summarises_the_seeds_scored_rows_and_names_a_missing_one(tmp_path):

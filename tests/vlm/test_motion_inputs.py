@@ -157,3 +157,6 @@ def test_can_bus_inputs_reach_the_plan_through_the_kinematics(world, tmp_path):
     assert any(not np.array_equal(a.world_codes, b.world_codes) for a, b in zip(base, planner.plan(faster)))
     with pytest.raises(ValueError, match="kinematics"):
         planner.plan([dataclasses.replace(samples[0], kinematics=None)])
+    # a caller that forgot with_motion_source hands the model the 6 planes' values: named, not a shape error deep down
+    with pytest.raises(ValueError, match="with_motion_source"):
+        planner.model.input_offsets(torch.zeros(1, 8, dtype=torch.long), None, torch.zeros(1, 6))

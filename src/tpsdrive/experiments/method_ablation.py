@@ -31,8 +31,10 @@ is shared. `DIR/results.json`:
      "n_val_keyframes", "cr_step_percent", "runtime_s", "seed_runtime_s", "config"}
 
 `runtime_s` is this call's wall time; `seed_runtime_s` {seed: seconds} sums, per seed, the wall
-time of every call that worked on it (kept in `DIR/seed<k>/runtime.json`), so a seed that was
-resumed, or trained by its own process beside the others, reports what it cost in total.
+time of every call that worked on it (kept in `DIR/seed<k>/runtime.json`, each call's entry rewritten
+after every trained stage and scored row, so a call killed mid-seed keeps the time up to its last
+stage), so a seed that was resumed, or trained by its own process beside the others, reports what it
+cost in total.
 
 `cr_step_percent` = 100 / n_val_keyframes: how far one collision at one horizon moves that
 horizon's CR (the ST-P3 Avg moves by a third of it). `DIR/table.md` is the markdown table.
@@ -63,7 +65,7 @@ LABELS = {"recon_only": "Reconstruction-only tokenizer", "task_guided": "Task-gu
           SCENE_ROW: "+ reward-driven refinement, scene reward terms on"}
 METRICS = ("nds", "l2", "cr", "epdms", "reward")
 
-__all__ = ["LABELS", "METRICS", "ROWS", "SCENE_ROW", "add_runtime", "collect_ablation", "markdown_table",
+__all__ = ["LABELS", "METRICS", "ROWS", "SCENE_ROW", "CallClock", "add_runtime", "collect_ablation", "markdown_table",
            "parse_scene_terms", "run_ablation", "seeded", "summarise"]
 
 
@@ -131,12 +133,27 @@ RUNTIME = "runtime.json"
 
 def add_runtime(seed_dir: Path, seconds: float) -> float:
     """Append one call's `seconds` to `seed_dir/runtime.json`; returns the seed's total over its calls."""
-    path = Path(seed_dir) / RUNTIME
-    calls = json.loads(path.read_text())["calls_s"] if path.is_file() else []
-    calls.append(float(seconds))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"calls_s": calls, "total_s": sum(calls)}, indent=1))
-    return sum(calls)
+    return CallClock(seed_dir).tick(float(seconds))
+
+
+class CallClock:
+    """One call's wall time on a seed, kept as its own entry of `seed_dir/runtime.json` and rewritten at every
+    `tick()`: a call killed mid-seed (a session's end) keeps the time up to its last tick, where writing once at
+    the end lost the whole call. Entries of earlier calls are never touched."""
+
+    def __init__(self, seed_dir: Path) -> None:
+        self.path = Path(seed_dir) / RUNTIME
+        self.calls = json.loads(self.path.read_text())["calls_s"] if self.path.is_file() else []
+        self.index = len(self.calls)
+        self.calls.append(0.0)
+        self.start = time.perf_counter()
+
+    def tick(self, elapsed: float | None = None) -> float:
+        """Record this call's time so far (`elapsed` s, default: since it began); returns the seed's total."""
+        self.calls[self.index] = time.perf_counter() - self.start if elapsed is None else float(elapsed)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_text(self.path, json.dumps({"calls_s": self.calls, "total_s": sum(self.calls)}, indent=1))
+        return sum(self.calls)
 
 
 SOURCE_STAMP = "source_tree_stamp"  # score.json: the tree_stamp of the model dir it scored
@@ -169,8 +186,9 @@ def _score(planner, val, out: Path, reward_config) -> dict:
 
 
 def _one_seed(cfg: TPSDriveConfig, dataroot: Path, out: Path, progress: bool,
-              scene_terms: dict[str, float] | None = None) -> dict[str, dict]:
-    """The four rows of one seed, five with `scene_terms` (module docstring); returns {row: metrics}."""
+              scene_terms: dict[str, float] | None = None, tick=lambda: None) -> dict[str, dict]:
+    """The four rows of one seed, five with `scene_terms` (module docstring); returns {row: metrics}.
+    `tick()` is called after every trained stage and scored row (CallClock.tick)."""
     from ..data.datasets import BEVFrames, make_reader
     from ..training.stage0_detector import train_detector
     from ..training.stage1_tokenizer import train_tokenizer
@@ -183,6 +201,7 @@ def _one_seed(cfg: TPSDriveConfig, dataroot: Path, out: Path, progress: bool,
     frames = BEVFrames(train_reader, progress=progress)
     head = train_detector(cfg, frames, out / "stage0", progress=progress)
     head.freeze()
+    tick()
     tokenizers = {
         "recon_only": train_tokenizer(cfg, frames, out / "recon_only" / "stage1", "primary", head=None,
                                       guidance=Stage1Config(0.0, 0.0), progress=progress),
@@ -191,12 +210,15 @@ def _one_seed(cfg: TPSDriveConfig, dataroot: Path, out: Path, progress: bool,
     tokenizers["task_guided_residual"] = train_tokenizer(cfg, frames, out / "task_guided_residual" / "stage1",
                                                          "residual", primary_dir=out / "task_guided" / "stage1",
                                                          progress=progress)
+    tick()
     val = make_reader(cfg, dataroot, cfg.data.val_split)
     scores = {}
 
     def score(model_dir: Path, eval_dir: Path) -> dict:
-        return cached_score(eval_dir, lambda: _score(TPSDrive.from_pretrained(model_dir), val, eval_dir,
-                                                     cfg.stage3.reward), source=Path(model_dir) / MODEL_DIR)
+        row = cached_score(eval_dir, lambda: _score(TPSDrive.from_pretrained(model_dir), val, eval_dir,
+                                                    cfg.stage3.reward), source=Path(model_dir) / MODEL_DIR)
+        tick()
+        return row
 
     for name, tok in tokenizers.items():
         levels = tok.default_levels
@@ -233,9 +255,10 @@ def run_ablation(cfg: TPSDriveConfig, out: str | Path, seeds: tuple[int, ...] = 
     per_seed, seed_runtime = {}, {}
     for seed in seeds:
         print(f"[ablation] seed {seed}")
-        ts = time.perf_counter()
-        per_seed[seed] = _one_seed(seeded(cfg, seed), dataroot, out / f"seed{seed}", progress, scene_terms)
-        seed_runtime[seed] = add_runtime(out / f"seed{seed}", time.perf_counter() - ts)
+        clock = CallClock(out / f"seed{seed}")
+        per_seed[seed] = _one_seed(seeded(cfg, seed), dataroot, out / f"seed{seed}", progress, scene_terms,
+                                   tick=clock.tick)
+        seed_runtime[seed] = clock.tick()
     return _write_results(cfg, out, seeds, per_seed, seed_runtime, time.perf_counter() - t0, scene_terms)
 
 

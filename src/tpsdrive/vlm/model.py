@@ -422,6 +422,10 @@ class TPSDriveModel(PreTrained, nn.Module):
             if current_motion is None:
                 raise KeyError(f"motion_inputs=True: B_t's ego-motion values are needed; pass batch["
                                f"{CURRENT_MOTION!r}] ({input_ids.shape[0]}, {self.config.num_motion})")
+            if current_motion.shape[-1] != self.config.num_motion:  # the planes given to a "can_bus" model, or back
+                raise ValueError(f"motion_source={self.config.motion_source!r} takes {self.config.num_motion} motion "
+                                 f"values per sample, got {current_motion.shape[-1]}: pass SFT samples through "
+                                 f"with_motion_source(samples, {self.config.motion_source!r}) (vlm/motion_inputs.py)")
             parts.append(self.motion_inputs(input_ids, current_motion, self.backbone.vocab, self.config.num_cells))
         return sum(parts[1:], parts[0]) if parts else None
 
