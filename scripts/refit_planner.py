@@ -161,9 +161,10 @@ def main() -> None:
             tokens_all = sorted(plans)
             cubic = polynomial_projection(torch.from_numpy(np.stack([plans[t] for t in tokens_all])), KEYFRAME_DT_S, 3)
             row["cubic"] = score(dict(zip(tokens_all, cubic.numpy())))["raw"]
-        if planner_kw.get("prior") == "ego_mlp":
-            prior = {t: p.numpy() for (_, _, kw), toks in zip(calls, tokens)
-                     for t, p in zip(toks, model.planner.prior(kw["ego"], torch.device("cpu"), kw.get("command")))}
+        if planner_kw.get("prior") in ("ego_mlp", "condition"):  # the learned prior's own plans
+            prior = {t: p.numpy() for (cond, mask, kw), toks in zip(calls, tokens)
+                     for t, p in zip(toks, model.planner.prior(kw.get("ego"), torch.device("cpu"), kw.get("command"),
+                                                               cond, mask, kw.get("segments")))}
             row["prior_alone"] = score(prior)
         print(json.dumps(row), flush=True)
 

@@ -102,6 +102,9 @@ class Stage2Config(TrainConfig):
         bad = [v for v in self.variants if v not in STAGE2_VARIANTS]
         if bad or not self.variants or len(set(self.variants)) != len(self.variants):
             raise ValueError(f"stage2.variants={list(self.variants)}: expected a non-empty subset of {list(STAGE2_VARIANTS)}")
+        if self.model.planner.prior == "condition" and self.planner_fit is None:
+            raise ValueError("stage2.model.planner.prior='condition' is fitted on the planner fit's cached conditions: "
+                             "set stage2.planner_fit (training/planner_fit.py)")
 
 
 SCHEDULERS = ("ddim", "ddpm")

@@ -633,3 +633,64 @@ def test_ego_mlp_prior_is_fitted_on_the_kinematics_frozen_saved_and_denoised_aro
         DiffusionPlanner(cfg).fit_normalizer(poses, ego=ego)
     with pytest.raises(ValueError, match=r"valid must be \(48, 8\)"):
         DiffusionPlanner(cfg).fit_normalizer(poses, ego=ego, command=command, valid=valid[:, :6])
+
+
+def test_condition_prior_is_a_ridge_of_the_pooled_scene_states_fitted_once_and_denoised_around(tmp_path):
+    """prior="condition" (no ego status): a linear map of the mean scene / action state and the command, fitted in
+    closed form on training conditions (the world states and padding poses left out), frozen, saved, and the
+    planner denoises the residual to it."""
+    from tpsdrive.config import ConfigError, load_config
+    from tpsdrive.planner.prior import from_residual, to_residual
+
+    g = torch.Generator().manual_seed(0)
+    n = 60
+    speed, command = 4 + 8 * torch.rand(n, generator=g), torch.randint(0, 3, (n,), generator=g)
+    poses = braking_arcs(speed, command)  # linear in (speed, command): a ridge can be exact
+    cond, mask, seg = layout_inputs(b=n, seed=4)
+    cond[:, 16:, 0] = speed[:, None] + 0.01 * torch.randn(n, 5, generator=g)  # the scene states hold the speed
+    cfg = tiny_config(grid=GRID, num_commands=3, prior="condition")
+    planner = DiffusionPlanner(cfg).fit_normalizer(poses, command=command)
+    assert torch.equal(planner.prior(None, torch.device("cpu"), command, cond, mask, seg), torch.zeros(n, T, 3))
+    valid = torch.ones(n, T, dtype=torch.bool)
+    valid[::5, 6:] = False
+    garbage = poses.clone()
+    garbage[::5, 6:] = 1e3  # padding past a scene's end must not move the fit
+    record = planner.fit_condition_prior(cond, mask, seg, command, garbage, valid)
+    assert record["n"] == n and record["lambda"] <= 1.0 and max(record["cv_l2_m"]) < 0.1, record
+    prior = planner.prior(None, torch.device("cpu"), command, cond, mask, seg)
+    assert float(mean_l2(prior, poses).max()) < 0.05
+    # the world states are not pooled; the normaliser is refitted on the residuals
+    other_world = cond.clone()
+    other_world[:, :16] = torch.randn(n, 16, COND_DIM, generator=g)
+    torch.testing.assert_close(planner.prior(None, torch.device("cpu"), command, other_world, mask, seg), prior)
+    want = TrajectoryNormalizer(T, 4).fit(poses_to_features(to_residual(garbage, prior)))
+    torch.testing.assert_close(planner.normalizer.data_max, want.data_max)
+    # the planner's loss never moves the prior; sample = prior + denoised residual; save / load keeps it
+    before = planner.prior_condition.weight.clone()
+    planner.requires_grad_(True)
+    opt = torch.optim.AdamW(planner.parameters(), lr=1e-2, weight_decay=0.1)
+    for _ in range(2):
+        planner(cond, mask, poses, command=command, segments=seg)[OUT_LOSS].backward()
+        opt.step()
+        opt.zero_grad()
+    assert torch.equal(planner.prior_condition.weight, before)
+    noise = torch.randn(n, T, 4, generator=g)
+    out = planner.sample(cond, mask, noise=noise, command=command, segments=seg)
+    assert float((out - prior)[..., :2].abs().max()) <= float(
+        (planner.normalizer.data_max - planner.normalizer.data_min)[..., :2].max())  # a residual in the fitted range
+    torch.testing.assert_close(from_residual(to_residual(out, prior), prior)[..., :2], out[..., :2])
+    planner.save_pretrained(tmp_path / "p")
+    loaded = DiffusionPlanner.from_pretrained(tmp_path / "p")
+    assert torch.equal(loaded.sample(cond, mask, noise=noise, command=command, segments=seg), out)
+    faster = cond.clone()
+    faster[:, 16:, 0] += 3.0  # the same scene 3 m/s faster: the plan goes ~1.5 m further per 0.5 s
+    gain = loaded.prior(None, torch.device("cpu"), command, faster, mask, seg)[:, 0, 0] - prior[:, 0, 0]
+    torch.testing.assert_close(gain, torch.full((n,), 1.5), atol=0.05, rtol=0.0)
+    with pytest.raises(ValueError, match="reads the condition"):
+        planner.prior(None, torch.device("cpu"), command)
+    with pytest.raises(ValueError, match="at least 10 training conditions"):
+        DiffusionPlanner(cfg).fit_condition_prior(cond[:4], mask[:4], seg[:4], command[:4], poses[:4])
+    with pytest.raises(ValueError, match="not 'condition'"):
+        fitted_planner().fit_condition_prior(cond, mask, seg, command, poses)
+    with pytest.raises(ConfigError, match="set stage2.planner_fit"):
+        load_config("configs/demo.yaml", ["stage2.model.planner.prior=condition", "stage2.planner_fit=null"])

@@ -312,6 +312,26 @@ def test_planner_fit_on_decoded_conditions(samples, cfg, tok_dir, tmp_path, monk
     assert any(not torch.equal(p, q) for p, q in zip(extended.planner.parameters(), model.planner.parameters()))
 
 
+def test_planner_fit_fits_the_condition_prior_on_the_cache_and_saves_it(samples, cfg, tok_dir, tmp_path):
+    """planner.prior='condition': zero through the SFT steps, fitted in closed form on the planner fit's cached
+    conditions (recorded), saved with model/, and a plan of the saved model reads it."""
+    import tpsdrive.training.planner_fit as pf
+    from tpsdrive.training.stage2_sft import MODEL_DIR, PLANNER_FIT_DIR, train_sft
+
+    data = samples.subset(range(0, len(samples), 10))  # 16 samples
+    m = cfg.stage2.model
+    fit = pf.PlannerFitConfig(steps=4, batch_size=8, warmup_steps=0, log_every=4, decode_batch_size=8)
+    c = dataclasses.replace(cfg, stage2=dataclasses.replace(cfg.stage2, steps=2, planner_fit=fit, model=dataclasses.replace(
+        m, planner=dataclasses.replace(m.planner, prior="condition"))))
+    model = train_sft(c, data, tok_dir, tmp_path / "s2", progress=False)
+    record = json.loads((tmp_path / "s2" / PLANNER_FIT_DIR / pf.PRIOR_NAME).read_text())
+    assert record["n"] == 16 and len(record["cv_l2_m"]) == m.planner.horizon
+    weight = model.planner.prior_condition.weight
+    assert weight.abs().sum() > 0
+    saved = TPSDriveModel.from_pretrained(tmp_path / "s2" / MODEL_DIR)
+    assert torch.equal(saved.planner.prior_condition.weight, weight)
+
+
 @pytest.mark.parametrize("residual_levels", [0, 2])
 def test_build_model_fits_the_persistence_prior_for_primary_only_and_residual_tokenizers(residual_levels):
     """Table 4's recon-only / task-guided rows train Stage 2 on a primary-only tokenizer (L - 1 = 0): the prior's

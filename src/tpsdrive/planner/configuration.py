@@ -16,7 +16,7 @@ from .smoothing import POLICY_SMOOTHINGS
 
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
 PREDICTION_TYPES = ("epsilon", "sample")
-PRIORS = ("none", "cv_yaw_rate", "ego_mlp")
+PRIORS = ("none", "cv_yaw_rate", "ego_mlp", "condition")
 POLICY_NOISES = ("zeros", "per_sample")
 TIMESTEP_SPACINGS = ("leading", "trailing", "linspace")
 
@@ -99,6 +99,11 @@ class PlannerConfig:
         command (`planner.prior.EgoPriorMLP`: the ego-status MLP baseline's model, with the
         heading), fitted full-batch on the training trajectories by `fit_normalizer` and frozen,
         so the planner starts from that baseline's plan and learns what f_t adds.
+        "condition" (any variant; no ego status): the prior is a linear map of the mean of f_t's scene
+        and action states and the command (`planner.prior.ConditionPrior`), fitted by ridge regression
+        on the planner fit's cached training conditions (so it needs `stage2.planner_fit`) and frozen;
+        the normaliser is refitted on the residuals then. Zero until that fit: the SFT phase denoises
+        the poses themselves.
     prior_hidden: width of the "ego_mlp" prior's two hidden layers (the baseline's: 64).
     prior_fit_steps: full-batch Adam steps of the "ego_mlp" prior's fit (the baseline's: 500).
     policy_noise: the initial noise tau^K of the DETERMINISTIC policy (`TPSDrive.plan` without a

@@ -54,7 +54,7 @@ from ..keys import OUT_LOSS, OUT_PER_SAMPLE_LOSS
 from ..pretrained import PreTrained
 from .configuration import PlannerConfig
 from .normalizer import TrajectoryNormalizer
-from .prior import EgoPriorMLP, cv_yaw_rate_prior, from_residual, to_residual
+from .prior import ConditionPrior, EgoPriorMLP, cv_yaw_rate_prior, from_residual, pool_condition, to_residual
 
 POSE_DIM = 3  # (x, y, heading) of the output poses
 # Segments of the memory layout (`PlannerConfig.grid`): which part of f_t a row comes from.
@@ -184,6 +184,8 @@ class DiffusionPlanner(PreTrained, nn.Module):
             if self.config.prior == "ego_mlp":
                 self.prior_mlp = EgoPriorMLP(self.config.ego_dim, self.config.num_commands, self.config.horizon,
                                              self.config.prior_hidden).requires_grad_(False)
+        if self.config.prior == "condition":  # fitted on the planner fit's cached conditions (fit_condition_prior)
+            self.prior_condition = ConditionPrior(self.config.cond_dim, self.config.num_commands, self.config.horizon)
         kwargs = self.config.scheduler_kwargs()
         # add_noise reads only the fixed schedule tables, so `sample(scheduler="ddpm")` may
         # set_timesteps on this same instance.
@@ -217,10 +219,17 @@ class DiffusionPlanner(PreTrained, nn.Module):
 
     # --- the prior ---------------------------------------------------------------------------------
     @torch.no_grad()
-    def prior(self, ego: torch.Tensor | None, device: torch.device,
-              command: torch.Tensor | None = None) -> torch.Tensor | None:
-        """(B, T, 3) prior poses of `config.prior` (None for "none", and without the ego status: ego_dim = 0);
-        "ego_mlp" reads the command (B,) too. Never differentiated: the prior is fixed once fitted."""
+    def prior(self, ego: torch.Tensor | None, device: torch.device, command: torch.Tensor | None = None,
+              cond: torch.Tensor | None = None, cond_mask: torch.Tensor | None = None,
+              segments: torch.Tensor | None = None) -> torch.Tensor | None:
+        """(B, T, 3) prior poses of `config.prior` (None for "none", and for the ego-status priors without the ego
+        status: ego_dim = 0); "ego_mlp" and "condition" read the command (B,) too, "condition" the condition
+        (cond (B, S, D), cond_mask (B, S), segments (B, S) with a grid). Never differentiated: fixed once fitted."""
+        if self.config.prior == "condition":
+            if cond is None or cond_mask is None:
+                raise ValueError("prior='condition' reads the condition: pass cond (B, S, D) and cond_mask (B, S)")
+            pooled = pool_condition(cond.to(device), self.condition_pool(cond_mask, segments))
+            return self.prior_condition(pooled, command)
         if self.config.prior == "none" or not self.config.ego_dim:
             return None
         if self.config.prior == "cv_yaw_rate":
@@ -229,10 +238,40 @@ class DiffusionPlanner(PreTrained, nn.Module):
         return self.prior_mlp((ego - self.ego_mean) / self.ego_std,
                               None if command is None else torch.as_tensor(command).to(device)).float()
 
-    def _target_poses(self, poses: torch.Tensor, ego: torch.Tensor | None,
-                      command: torch.Tensor | None = None) -> torch.Tensor:
+    def condition_pool(self, cond_mask: torch.Tensor, segments: torch.Tensor | None) -> torch.Tensor:
+        """(B, S) bool: the states the "condition" prior averages -- the real scene and action states (the world
+        states too when the planner has no cell layout, i.e. no segments)."""
+        keep = cond_mask.bool()
+        if segments is not None:
+            keep = keep & (segments.to(keep.device) != SEGMENT_WORLD)
+        return keep
+
+    @torch.no_grad()
+    def fit_condition_prior(self, cond: torch.Tensor, cond_mask: torch.Tensor, segments: torch.Tensor | None,
+                            command: torch.Tensor | None, trajectories: torch.Tensor,
+                            valid: torch.Tensor | None = None, chunk: int = 256) -> dict:
+        """prior="condition": fit the linear prior on (M, S, D) training conditions (their (M, S) masks and segments,
+        (M,) commands) and (M, T, 3) poses valid where (M, T) `valid`, then the normaliser on the residuals to it
+        (it was fitted on the poses while the prior was 0). Returns `ConditionPrior.fit`'s record."""
+        if self.config.prior != "condition":
+            raise ValueError(f"fit_condition_prior: this planner's prior is {self.config.prior!r}, not 'condition'")
+        self._check_trajectory(trajectories, "trajectories", batch=cond.shape[0])
+        command = self._check_command(command, cond.shape[0])
+        pooled = torch.cat([pool_condition(cond[i:i + chunk], self.condition_pool(
+            cond_mask[i:i + chunk], None if segments is None else segments[i:i + chunk]))
+            for i in range(0, cond.shape[0], chunk)])  # (M, D)
+        record = self.prior_condition.fit(pooled, command, trajectories.float(), valid)
+        prior = self.prior_condition(pooled, command)
+        self.normalizer.fit(poses_to_features(to_residual(trajectories.float(), prior)))
+        return record
+
+    def _target_poses(self, poses: torch.Tensor, ego: torch.Tensor | None, command: torch.Tensor | None = None,
+                      cond: torch.Tensor | None = None, cond_mask: torch.Tensor | None = None,
+                      segments: torch.Tensor | None = None) -> torch.Tensor:
         """What the network denoises: the poses themselves, or their residual to the prior (B, T, 3)."""
-        prior = self.prior(ego, poses.device, command)
+        if self.config.prior == "condition" and cond is None:  # fit_normalizer before the prior's fit: the poses
+            return poses
+        prior = self.prior(ego, poses.device, command, cond, cond_mask, segments)
         return poses if prior is None else to_residual(poses, prior)
 
     # --- input checks ----------------------------------------------------------------------------
@@ -343,7 +382,8 @@ class DiffusionPlanner(PreTrained, nn.Module):
         m = cfg.train_noise_samples if noise_samples is None else int(noise_samples)
         if m < 1:
             raise ValueError(f"noise_samples={noise_samples} must be >= 1")
-        denoised = self._target_poses(trajectory.to(device=device, dtype=torch.float32), ego, command)  # (B, T, 3)
+        denoised = self._target_poses(trajectory.to(device=device, dtype=torch.float32), ego, command, cond, cond_mask,
+                                      segments)  # (B, T, 3)
         x0 = self.normalizer.normalize(poses_to_features(denoised))  # (B, T, F)
         if m > 1:  # row j B + i = noising j of sample i
             memory, padding, x0 = memory.repeat(m, 1, 1), padding.repeat(m, 1), x0.repeat(m, 1, 1)
@@ -424,7 +464,7 @@ class DiffusionPlanner(PreTrained, nn.Module):
         finally:
             self.denoiser.train(was_training)
         poses = features_to_poses(self.normalizer.unnormalize(x))  # (B, T, 3): the trajectory, or its residual
-        prior = self.prior(ego, device, command)
+        prior = self.prior(ego, device, command, cond, cond_mask, segments)
         return poses if prior is None else from_residual(poses, prior)
 
     # --- checkpoints -----------------------------------------------------------------------------

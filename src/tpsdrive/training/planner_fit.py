@@ -19,6 +19,9 @@ it is compared with is fitted to convergence on the same inputs. So after the SF
    the small denoiser alone;
 3. the fitted planner replaces the SFT one in `<out>/model`.
 
+With `planner.prior: condition` the linear prior is fitted on the cache first (closed form, recorded in
+`<out>/planner_fit/condition_prior.json`) and the denoiser then learns the residual to it.
+
     fit = fit_planner(model, samples, cfg.stage2.planner_fit, out / "planner_fit")
 """
 
@@ -56,6 +59,7 @@ from .configuration import PlannerFitConfig
 from .loop import LAST, train
 
 CACHE_NAME = "conditions.safetensors"
+PRIOR_NAME = "condition_prior.json"  # prior="condition": the ridge's lambda and cross-validated error
 # Keys of a cached batch
 
 
@@ -186,6 +190,16 @@ def fit_planner(model, dataset, cfg: PlannerFitConfig, out: str | Path, progress
     planner = model.planner
     planner.requires_grad_(True)
     segments = model.condition_segments(cache[COND_CACHE_MASK])  # (M, S)
+    if planner.config.prior == "condition":  # closed form on the cache, before the denoiser's fit (same on a resume)
+        fit_on = dataset.samples
+        record = planner.fit_condition_prior(
+            cache[COND], cache[COND_CACHE_MASK], segments,
+            torch.from_numpy(fit_on.command).long() if planner.config.num_commands else None,
+            torch.from_numpy(fit_on.trajectory).float(), torch.from_numpy(fit_on.trajectory_valid))
+        if state.is_main_process:
+            (out / PRIOR_NAME).write_text(json.dumps(record))
+            print(f"[planner_fit] condition prior: ridge lambda {record['lambda']}, cross-validated L2 per pose "
+                  f"{record['cv_l2_m']} m ({record['n']} conditions)", flush=True)
     run_config = {"stage": "planner_fit", "fit": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
                   "planner": planner.config.to_dict(), "samples": len(dataset), "vlm_sha256": json.loads(key)["vlm_sha256"]}
     last = out / LAST
