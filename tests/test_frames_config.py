@@ -113,3 +113,26 @@ def test_every_stage_of_a_cpu_preset_checkpoints_mid_stage(preset):
     for name in (*camera, "stage0", "stage1_primary", "stage1_residual", "head_finetune", "stage2", "planner_fit"):
         stage = cfg.stage2.planner_fit if name == "planner_fit" else getattr(cfg, name)
         assert 0 < stage.save_every < stage.steps, (preset, name, stage.save_every, stage.steps)
+
+
+def test_variant_model_sets_one_variants_model_keys_and_names_bad_ones():
+    """stage2.variant_model: the variant without ego status reads the CAN bus and the condition prior while TPS-Drive*
+    keeps the preset's model; the derived sizes follow each variant (5 CAN-bus values; the ego-status planner)."""
+    from tpsdrive.training.pipeline import variant_config
+
+    override = "stage2.variant_model={tps_drive: {motion_inputs: true, motion_source: can_bus, planner: {prior: condition}}}"
+    cfg = load_config("configs/learn.yaml", [override])
+    plain, ego = variant_config(cfg, "tps_drive").stage2.model, variant_config(cfg, "tps_drive_ego").stage2.model
+    assert (plain.motion_inputs, plain.motion_source, plain.num_motion, plain.planner.prior) == (True, "can_bus", 5, "condition")
+    assert (plain.prompt.ego_status, plain.planner.ego_dim) == (False, 0)
+    assert (ego.motion_inputs, ego.num_motion, ego.planner.prior, ego.planner.ego_dim) == (False, 0, "cv_yaw_rate", 5)
+    assert ego == variant_config(load_config("configs/learn.yaml"), "tps_drive_ego").stage2.model
+    assert to_dict(cfg)["stage2"]["variant_model"]["tps_drive"]["motion_source"] == "can_bus"  # saved with the run
+    for bad, fragment in (("{tps_drive: {motion_sorce: can_bus}}", "stage2.variant_model.tps_drive.motion_sorce"),
+                          ("{tps_drive_x: {motion_inputs: true}}", "tps_drive_x"),
+                          ("{tps_drive: {motion_source: odometry}}", "odometry")):
+        with pytest.raises(ConfigError, match=fragment):
+            load_config("configs/learn.yaml", [f"stage2.variant_model={bad}"])
+    with pytest.raises(ConfigError, match="needs stage2.planner_fit"):
+        load_config("configs/learn.yaml", ["stage2.planner_fit=null",
+                                           "stage2.variant_model={tps_drive: {planner: {prior: condition}}}"])

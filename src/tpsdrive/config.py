@@ -81,6 +81,10 @@ class Stage2Config(TrainConfig):
     encode_batch_size: BEV maps per tokenizer forward while the codes are precomputed.
     variants: which models `tpsdrive demo` trains from this section: "tps_drive" (no ego
         status) and / or "tps_drive_ego" (TPS-Drive*: `model.prompt.ego_status` switched on).
+    variant_model: per variant, the `model` keys it sets differently (nested as in `model`), e.g.
+        `{tps_drive: {motion_inputs: true, motion_source: can_bus, planner: {prior: condition}}}`:
+        applied by `variant_config` on top of `model` (the derived sizes are derived again), so the
+        two variants of one run can differ in more than the ego status. Empty: both are `model`.
     planner_fit: None (the planner trains only beside the SFT steps), or the detached planner's
         own schedule after them, on cached conditions (training/planner_fit.py).
     """
@@ -92,6 +96,7 @@ class Stage2Config(TrainConfig):
     model: WorldModelConfig = field(default_factory=WorldModelConfig)
     encode_batch_size: int = 16
     variants: tuple[str, ...] = STAGE2_VARIANTS
+    variant_model: dict = field(default_factory=dict, hash=False)
     planner_fit: PlannerFitConfig | None = None
 
     def __post_init__(self) -> None:
@@ -102,9 +107,30 @@ class Stage2Config(TrainConfig):
         bad = [v for v in self.variants if v not in STAGE2_VARIANTS]
         if bad or not self.variants or len(set(self.variants)) != len(self.variants):
             raise ValueError(f"stage2.variants={list(self.variants)}: expected a non-empty subset of {list(STAGE2_VARIANTS)}")
+        unknown = sorted(set(self.variant_model) - set(STAGE2_VARIANTS))
+        if unknown or not all(isinstance(v, dict) for v in self.variant_model.values()):
+            raise ValueError(f"stage2.variant_model: expected {{variant: {{model key: value}}}} with variants in "
+                             f"{list(STAGE2_VARIANTS)}, got {self.variant_model!r}")
+        for variant in self.variant_model:
+            model = self.variant_model_config(variant)  # a bad key or value fails here, naming the variant
+            if model.planner.prior == "condition" and self.planner_fit is None:
+                raise ValueError(f"stage2.variant_model.{variant}: planner.prior='condition' needs stage2.planner_fit")
         if self.model.planner.prior == "condition" and self.planner_fit is None:
             raise ValueError("stage2.model.planner.prior='condition' is fitted on the planner fit's cached conditions: "
                              "set stage2.planner_fit (training/planner_fit.py)")
+
+
+    def variant_model_config(self, variant: str) -> WorldModelConfig:
+        """`model` with `variant_model[variant]` applied (the motion count and the planner's derived fields reset,
+        so they follow the variant's settings); `model` itself for a variant without overrides."""
+        override = self.variant_model.get(variant)
+        if not override:
+            return self.model
+        tree = to_dict(self.model)
+        tree["num_motion"] = 0  # derived again from the variant's motion source (TPSDriveConfig)
+        for k in ("ego_dim", "grid", "num_commands"):  # derived again by WorldModelConfig
+            tree["planner"].pop(k, None)
+        return build(WorldModelConfig, configio.deep_merge(tree, override), f"stage2.variant_model.{variant}")
 
 
 SCHEDULERS = ("ddim", "ddpm")

@@ -104,11 +104,11 @@ def _set_dotted(tree: dict, dotted: str, raw: str) -> None:
 BASE_KEY = "base"  # a preset may start from another: `base: demo.yaml` (path relative to the preset)
 
 
-def _deep_merge(base: dict, top: dict) -> dict:
+def deep_merge(base: dict, top: dict) -> dict:
     """`top` over `base`, recursively for nested mappings (lists and scalars are replaced)."""
     out = dict(base)
     for k, v in top.items():
-        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
     return out
 
 
@@ -129,7 +129,7 @@ def _read_tree(p: Path, seen: tuple[Path, ...] = ()) -> dict:
         return tree
     if not isinstance(base, str):
         raise ConfigError(f"config file {p}: {BASE_KEY}: {base!r} must be a file name")
-    return _deep_merge(_read_tree(p.parent / base, (*seen, p.resolve())), tree)
+    return deep_merge(_read_tree(p.parent / base, (*seen, p.resolve())), tree)
 
 
 def load_config(cls, path: str | Path | None = None, overrides: list[str] | None = None):

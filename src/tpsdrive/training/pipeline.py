@@ -38,10 +38,12 @@ STAGE3_DIRS = {"tps_drive": "stage3", "tps_drive_ego": "stage3_ego"}
 VARIANTS = (("tps_drive", "TPS-Drive", False), ("tps_drive_ego", "TPS-Drive*", True))  # key, name, ego status
 
 
-def variant_config(cfg: TPSDriveConfig, ego_status: bool) -> TPSDriveConfig:
-    """`cfg` with the prompt's ego status switched on (TPS-Drive*) or off (TPS-Drive)."""
+def variant_config(cfg: TPSDriveConfig, variant: str) -> TPSDriveConfig:
+    """`cfg` for one of VARIANTS: the prompt's ego status switched on (TPS-Drive*) or off (TPS-Drive), after the
+    variant's `stage2.variant_model` overrides (its derived sizes derived again by TPSDriveConfig)."""
     r = dataclasses.replace
-    m = cfg.stage2.model
+    ego_status = dict((key, ego) for key, _, ego in VARIANTS)[variant]
+    m = cfg.stage2.variant_model_config(variant)
     return r(cfg, stage2=r(cfg.stage2, model=r(m, prompt=r(m.prompt, ego_status=ego_status))))
 
 
@@ -103,7 +105,7 @@ class Pipeline:
         ]
         variants = [v for v in VARIANTS if v[0] in cfg.stage2.variants]
         for i, (key, name, ego) in enumerate(variants):
-            vcfg = variant_config(cfg, ego)
+            vcfg = variant_config(cfg, key)
             steps.append(Step(f"stage2_sft_{key}", f"Stage 2: SFT of {name} (the VLM world model and the diffusion "
                               "planner)", out / STAGE2_DIRS[key], cfg.stage2.steps,
                               functools.partial(self._stage2, vcfg, out / STAGE2_DIRS[key]), key, name))
