@@ -173,3 +173,19 @@ def test_help_does_not_import_the_models():
     for argv in (["--help"], ["generate", "--help"], ["train", "sft", "--help"]):
         done = subprocess.run([sys.executable, "-m", "tpsdrive.cli", *argv], capture_output=True, text=True)
         assert done.returncode == 0 and "usage: tpsdrive" in done.stdout
+
+
+def test_train_sft_variant_applies_the_variants_ego_status_and_overrides(tiny_root, tmp_path, monkeypatch):
+    """`train sft --variant K` trains what `demo` trains for K: its ego status and its stage2.variant_model keys."""
+    import tpsdrive.training.stage2_sft as sft
+
+    seen = {}
+    monkeypatch.setattr(sft, "train_sft", lambda cfg, *a, **k: seen.setdefault("model", cfg.stage2.model))
+    override = "stage2.variant_model={tps_drive: {motion_inputs: true, motion_source: can_bus}}"
+    base = ["train", "sft", "--config", "configs/tiny.yaml", "--tokenizer", str(tmp_path), "--dataroot", tiny_root,
+            "--out", str(tmp_path / "s2"), *TINY, "--set", override]
+    assert main([*base, "--variant", "tps_drive"]) == 0
+    assert (seen["model"].motion_source, seen["model"].num_motion, seen["model"].prompt.ego_status) == ("can_bus", 5, False)
+    seen.clear()
+    assert main([*base, "--variant", "tps_drive_ego"]) == 0
+    assert (seen["model"].motion_inputs, seen["model"].prompt.ego_status) == (False, True)

@@ -157,6 +157,10 @@ def _cmd_train(args) -> int:
 
         if not dataroot:
             raise ConfigError("no dataset: pass --dataroot DIR or set data.dataroot in the config")
+        if args.variant:  # the demo's variant: its ego status and its stage2.variant_model overrides
+            from .training.pipeline import variant_config
+
+            cfg = variant_config(cfg, args.variant)
         train_sft(cfg, make_reader(cfg, dataroot, cfg.data.train_split), args.tokenizer, out, resume=not args.restart,
                   detector_dir=args.detector, head_dir=args.head)
         print(f"wrote {out}/{MODEL_DIR}")
@@ -514,6 +518,11 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_argument("--tokenizer", required=True, help="Stage-1 output dir (phase residual), or its tokenizer/ dir")
     ts.add_argument("--detector", default=None, help="Stage-0 detector dir that inference reads (run_config.json)")
     ts.add_argument("--head", default=None, help="head fine-tuned on decoded features, for the forecast boxes")
+    from .constants import STAGE2_VARIANTS
+
+    ts.add_argument("--variant", choices=STAGE2_VARIANTS, default=None,
+                    help="train this variant of the demo (tps_drive: no ego status; tps_drive_ego: TPS-Drive*), with "
+                         "its stage2.variant_model overrides; default: stage2.model as configured")
     tg = tsub.add_parser("grpo", help="Stage 3: reward-driven refinement (GRPO) of a Stage-2 model")
     tg.add_argument("--sft", required=True, help="the `train sft` output dir to refine (its model and run_config)")
     for q in (tall, tb, td, tt, th, ts, tg):

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import configio
+from .constants import STAGE2_VARIANTS  # re-exported: the one definition is in constants.py (the CLI reads it)
 from .data.bev import BEVGridConfig, ego_motion_channels
 from .data.bev_camera import CameraBEVConfig
 from .data.configuration import BEVConfig, DataConfig  # re-exported: sections of TPSDriveConfig
@@ -63,8 +64,6 @@ class Stage1Config:
         default = 1.0 if field_name == "rec_channel_weights" else 0.0
         return tuple(float(next((w for p, w in rules.items() if fnmatch.fnmatchcase(n, p)), default)) for n in names)
 
-
-STAGE2_VARIANTS = ("tps_drive", "tps_drive_ego")
 
 
 @dataclass(frozen=True)

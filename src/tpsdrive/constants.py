@@ -78,3 +78,6 @@ LIGHT_STATES_FORMAT = "tpsdrive.traffic_light_states/1"
 
 # The four real nuScenes map locations (NuScenesMap accepts only these).
 NUSCENES_LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
+
+# The demo's two Stage-2 variants (config.Stage2Config.variants): TPS-Drive (no ego status) and TPS-Drive*
+STAGE2_VARIANTS = ("tps_drive", "tps_drive_ego")
