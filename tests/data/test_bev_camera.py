@@ -116,7 +116,7 @@ def test_training_lowers_the_loss_on_a_fixed_batch(frames, cfg):
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
     assert losses[-1] < 0.8 * losses[0], losses
 
 
