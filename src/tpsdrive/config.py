@@ -110,14 +110,13 @@ class Stage2Config(TrainConfig):
         if unknown or not all(isinstance(v, dict) for v in self.variant_model.values()):
             raise ValueError(f"stage2.variant_model: expected {{variant: {{model key: value}}}} with variants in "
                              f"{list(STAGE2_VARIANTS)}, got {self.variant_model!r}")
-        for variant in self.variant_model:
-            model = self.variant_model_config(variant)  # a bad key or value fails here, naming the variant
+        # a bad key or value of a variant fails in variant_model_config, naming the variant
+        models = {"stage2.model": self.model,
+                  **{f"stage2.variant_model.{v}": self.variant_model_config(v) for v in self.variant_model}}
+        for where, model in models.items():
             if model.planner.prior == "condition" and self.planner_fit is None:
-                raise ValueError(f"stage2.variant_model.{variant}: planner.prior='condition' needs stage2.planner_fit")
-        if self.model.planner.prior == "condition" and self.planner_fit is None:
-            raise ValueError("stage2.model.planner.prior='condition' is fitted on the planner fit's cached conditions: "
-                             "set stage2.planner_fit (training/planner_fit.py)")
-
+                raise ValueError(f"{where}: planner.prior='condition' is fitted on the planner fit's cached conditions "
+                                 "and needs stage2.planner_fit: set stage2.planner_fit (training/planner_fit.py)")
 
     def variant_model_config(self, variant: str) -> WorldModelConfig:
         """`model` with `variant_model[variant]` applied (the motion count and the planner's derived fields reset,
