@@ -14,6 +14,8 @@ variant's planner is sampled on those same conditions. A variant is a JSON objec
   decoded again, where the learn preset fits on 512);
 - "warm": true (default) starts from the run's SFT-phase planner weights (those that match),
   false from the fresh initialisation;
+- "scales": residual scales s (PlannerConfig.residual_scale) whose plans are also scored, from the same fit
+  (one row "scaled" each; the denoiser learns the full residual, s only shrinks it at sampling);
 - "cache_dir": a directory that keeps the variant's decoded conditions (read from there when it
   holds them, else from the run's cache; e.g. all training keyframes with "max_conditions": 0).
 The planner's normaliser and prior are fitted on the run's training samples (`sft_cache`) and the
@@ -135,6 +137,7 @@ def main() -> None:
         planner_kw = {k: fit_kw.pop(k) for k in list(fit_kw) if k in base.__dataclass_fields__}
         warm = fit_kw.pop("warm", True)
         cache_dir = fit_kw.pop("cache_dir", None)  # a directory that keeps this variant's conditions for reuse
+        scales = fit_kw.pop("scales", [])
         torch.manual_seed(0)
         model.planner = DiffusionPlanner(dataclasses.replace(base, **planner_kw))
         if warm:  # the weights whose shapes still match (a new prior's have none in the SFT checkpoint)
@@ -167,6 +170,12 @@ def main() -> None:
                                                                cond, mask, kw.get("segments")))}
             row["prior_alone"] = score(prior)
         print(json.dumps(row), flush=True)
+        fitted = model.planner.config
+        for s in scales:  # the same fit, its residual shrunk at sampling
+            model.planner.config = dataclasses.replace(fitted, residual_scale=float(s))
+            print(json.dumps({"row": "scaled", **variant, "residual_scale": s, **score(planner_plans(model.planner))}),
+                  flush=True)
+        model.planner.config = fitted
 
 
 if __name__ == "__main__":

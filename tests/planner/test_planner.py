@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import time
+import dataclasses
 from dataclasses import dataclass
 
 import pytest
@@ -694,3 +695,39 @@ def test_condition_prior_is_a_ridge_of_the_pooled_scene_states_fitted_once_and_d
         fitted_planner().fit_condition_prior(cond, mask, seg, command, poses)
     with pytest.raises(ConfigError, match="set stage2.planner_fit"):
         load_config("configs/demo.yaml", ["stage2.model.planner.prior=condition", "stage2.planner_fit=null"])
+
+
+def test_condition_prior_reads_the_world_mean_with_its_pool_and_the_residual_scale_shrinks_the_correction():
+    """prior_pool="scene_action_world": the speed held only by the world states reaches the prior (the default pool
+    cannot see it); residual_scale s: sample = prior + s x the denoised residual (0 = the prior alone)."""
+    g = torch.Generator().manual_seed(1)
+    n = 60
+    speed, command = 4 + 8 * torch.rand(n, generator=g), torch.randint(0, 3, (n,), generator=g)
+    poses = braking_arcs(speed, command)
+    cond, mask, seg = layout_inputs(b=n, seed=5)
+    cond[:, :16, 0] = speed[:, None] + 0.01 * torch.randn(n, 16, generator=g)  # only the world states hold it
+    errs = {}
+    for pool in ("scene_action", "scene_action_world"):
+        planner = DiffusionPlanner(tiny_config(grid=GRID, num_commands=3, prior="condition", prior_pool=pool))
+        planner.fit_normalizer(poses, command=command)
+        planner.fit_condition_prior(cond, mask, seg, command, poses)
+        errs[pool] = float(mean_l2(planner.prior(None, torch.device("cpu"), command, cond, mask, seg), poses).mean())
+    assert planner.prior_condition.weight.shape[0] == 2 * COND_DIM + 3 + 1
+    assert errs["scene_action_world"] < 0.05 < 0.5 < errs["scene_action"], errs
+    prior = planner.prior(None, torch.device("cpu"), command, cond, mask, seg)
+    noise = torch.randn(n, T, 4, generator=g)
+    plans = {}
+    for s in (0.0, 0.5, 1.0):
+        planner.config = dataclasses.replace(planner.config, residual_scale=s)
+        plans[s] = planner.sample(cond, mask, noise=noise, command=command, segments=seg)
+    torch.testing.assert_close(plans[0.0], prior)
+    assert float((plans[1.0] - prior)[..., :2].abs().max()) > 1e-3  # an untrained denoiser's residual is not zero
+    torch.testing.assert_close(plans[0.5][..., :2], (prior[..., :2] + plans[1.0][..., :2]) / 2)
+    with pytest.raises(ValueError, match="pass segments"):
+        planner.prior(None, torch.device("cpu"), command, cond, mask, None)
+    with pytest.raises(ValueError, match="needs grid"):
+        tiny_config(prior="condition", prior_pool="scene_action_world")
+    with pytest.raises(ValueError, match="prior_pool='world' must be one of"):
+        tiny_config(prior_pool="world")
+    with pytest.raises(ValueError, match=r"residual_scale=1.5 must be a number in \[0, 1\]"):
+        tiny_config(residual_scale=1.5)

@@ -17,6 +17,7 @@ from .smoothing import POLICY_SMOOTHINGS
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
 PREDICTION_TYPES = ("epsilon", "sample")
 PRIORS = ("none", "cv_yaw_rate", "ego_mlp", "condition")
+PRIOR_POOLS = ("scene_action", "scene_action_world")
 POLICY_NOISES = ("zeros", "per_sample")
 TIMESTEP_SPACINGS = ("leading", "trailing", "linspace")
 
@@ -100,10 +101,18 @@ class PlannerConfig:
         heading), fitted full-batch on the training trajectories by `fit_normalizer` and frozen,
         so the planner starts from that baseline's plan and learns what f_t adds.
         "condition" (any variant; no ego status): the prior is a linear map of the mean of f_t's scene
-        and action states and the command (`planner.prior.ConditionPrior`), fitted by ridge regression
+        and action states (see `prior_pool`) and the command (`planner.prior.ConditionPrior`), fitted by ridge regression
         on the planner fit's cached training conditions (so it needs `stage2.planner_fit`) and frozen;
         the normaliser is refitted on the residuals then. Zero until that fit: the SFT phase denoises
         the poses themselves.
+    prior_pool: what the "condition" prior reads: "scene_action" (the mean of f_t's scene and action states),
+        or "scene_action_world" (that mean and, concatenated, the mean of the world states: the forecast map's
+        summary; needs `grid`, whose segments tell the world states apart). Measured on the learn preset's
+        world 0 (CAN-bus model, the prior alone, cubic projection, synthetic_val): EPDMS 71.6 -> 75.8, L2
+        0.51 -> 0.50 m (README, *Does it learn?*).
+    residual_scale: s in [0, 1], with a prior: `sample` returns prior + s * (the denoised residual), so
+        s = 1 (default) is the planner as trained, s = 0 the prior alone, between them a shrunk correction.
+        Training and the fit are unchanged (the denoiser always learns the full residual).
     prior_hidden: width of the "ego_mlp" prior's two hidden layers (the baseline's: 64).
     prior_fit_steps: full-batch Adam steps of the "ego_mlp" prior's fit (the baseline's: 500).
     policy_noise: the initial noise tau^K of the DETERMINISTIC policy (`TPSDrive.plan` without a
@@ -147,6 +156,8 @@ class PlannerConfig:
     grid: tuple[int, int] = (0, 0)
     world_pool: int = 1
     prior: str = "none"
+    prior_pool: str = "scene_action"
+    residual_scale: float = 1.0
     prior_hidden: int = 64
     prior_fit_steps: int = 500
     policy_noise: str = "zeros"
@@ -196,6 +207,13 @@ class PlannerConfig:
                              f"{POLICY_SMOOTHINGS}")
         if self.prior not in PRIORS:
             raise ValueError(f"PlannerConfig: prior={self.prior!r} must be one of {PRIORS}")
+        if self.prior_pool not in PRIOR_POOLS:
+            raise ValueError(f"PlannerConfig: prior_pool={self.prior_pool!r} must be one of {PRIOR_POOLS}")
+        if self.prior_pool == "scene_action_world" and self.grid == (0, 0):
+            raise ValueError("PlannerConfig: prior_pool='scene_action_world' needs grid=(H', W') to tell the world "
+                             "states apart; got grid=(0, 0)")
+        if isinstance(self.residual_scale, bool) or not 0.0 <= self.residual_scale <= 1.0:
+            raise ValueError(f"PlannerConfig: residual_scale={self.residual_scale!r} must be a number in [0, 1]")
 
     def scheduler_kwargs(self) -> dict:
         """Settings shared by the DDPM (training, stochastic sampling) and DDIM schedulers."""

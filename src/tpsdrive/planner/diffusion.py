@@ -185,7 +185,9 @@ class DiffusionPlanner(PreTrained, nn.Module):
                 self.prior_mlp = EgoPriorMLP(self.config.ego_dim, self.config.num_commands, self.config.horizon,
                                              self.config.prior_hidden).requires_grad_(False)
         if self.config.prior == "condition":  # fitted on the planner fit's cached conditions (fit_condition_prior)
-            self.prior_condition = ConditionPrior(self.config.cond_dim, self.config.num_commands, self.config.horizon)
+            pools = 2 if self.config.prior_pool == "scene_action_world" else 1
+            self.prior_condition = ConditionPrior(pools * self.config.cond_dim, self.config.num_commands,
+                                                  self.config.horizon)
         kwargs = self.config.scheduler_kwargs()
         # add_noise reads only the fixed schedule tables, so `sample(scheduler="ddpm")` may
         # set_timesteps on this same instance.
@@ -228,8 +230,7 @@ class DiffusionPlanner(PreTrained, nn.Module):
         if self.config.prior == "condition":
             if cond is None or cond_mask is None:
                 raise ValueError("prior='condition' reads the condition: pass cond (B, S, D) and cond_mask (B, S)")
-            pooled = pool_condition(cond.to(device), self.condition_pool(cond_mask, segments))
-            return self.prior_condition(pooled, command)
+            return self.prior_condition(self.condition_features(cond.to(device), cond_mask, segments), command)
         if self.config.prior == "none" or not self.config.ego_dim:
             return None
         if self.config.prior == "cv_yaw_rate":
@@ -238,13 +239,20 @@ class DiffusionPlanner(PreTrained, nn.Module):
         return self.prior_mlp((ego - self.ego_mean) / self.ego_std,
                               None if command is None else torch.as_tensor(command).to(device)).float()
 
-    def condition_pool(self, cond_mask: torch.Tensor, segments: torch.Tensor | None) -> torch.Tensor:
-        """(B, S) bool: the states the "condition" prior averages -- the real scene and action states (the world
-        states too when the planner has no cell layout, i.e. no segments)."""
+    def condition_features(self, cond: torch.Tensor, cond_mask: torch.Tensor, segments: torch.Tensor | None) -> torch.Tensor:
+        """(B, S, D) f_t, (B, S) mask, (B, S) segments or None -> (B, D) or (B, 2D) float32: what the "condition"
+        prior reads (`prior_pool`): the mean of the real scene and action states (of every real state when the
+        planner has no cell layout, i.e. no segments), [, the mean of the world states]."""
         keep = cond_mask.bool()
-        if segments is not None:
-            keep = keep & (segments.to(keep.device) != SEGMENT_WORLD)
-        return keep
+        if segments is None:
+            if self.config.prior_pool == "scene_action_world":
+                raise ValueError("prior_pool='scene_action_world' reads the world states: pass segments (B, S)")
+            return pool_condition(cond, keep)
+        world = segments.to(keep.device) == SEGMENT_WORLD
+        pooled = [pool_condition(cond, keep & ~world)]
+        if self.config.prior_pool == "scene_action_world":
+            pooled.append(pool_condition(cond, keep & world))
+        return torch.cat(pooled, -1)
 
     @torch.no_grad()
     def fit_condition_prior(self, cond: torch.Tensor, cond_mask: torch.Tensor, segments: torch.Tensor | None,
@@ -257,9 +265,9 @@ class DiffusionPlanner(PreTrained, nn.Module):
             raise ValueError(f"fit_condition_prior: this planner's prior is {self.config.prior!r}, not 'condition'")
         self._check_trajectory(trajectories, "trajectories", batch=cond.shape[0])
         command = self._check_command(command, cond.shape[0])
-        pooled = torch.cat([pool_condition(cond[i:i + chunk], self.condition_pool(
-            cond_mask[i:i + chunk], None if segments is None else segments[i:i + chunk]))
-            for i in range(0, cond.shape[0], chunk)])  # (M, D)
+        pooled = torch.cat([self.condition_features(cond[i:i + chunk], cond_mask[i:i + chunk],
+                                                    None if segments is None else segments[i:i + chunk])
+                            for i in range(0, cond.shape[0], chunk)])  # (M, D) or (M, 2D)
         record = self.prior_condition.fit(pooled, command, trajectories.float(), valid)
         prior = self.prior_condition(pooled, command)
         self.normalizer.fit(poses_to_features(to_residual(trajectories.float(), prior)))
@@ -465,7 +473,9 @@ class DiffusionPlanner(PreTrained, nn.Module):
             self.denoiser.train(was_training)
         poses = features_to_poses(self.normalizer.unnormalize(x))  # (B, T, 3): the trajectory, or its residual
         prior = self.prior(ego, device, command, cond, cond_mask, segments)
-        return poses if prior is None else from_residual(poses, prior)
+        if prior is None:
+            return poses
+        return from_residual(self.config.residual_scale * poses, prior)  # s = 1: the planner as trained
 
     # --- checkpoints -----------------------------------------------------------------------------
     # (PreTrained: <dir>/model.safetensors holds the weights and the normaliser statistics, <dir>/config.json)

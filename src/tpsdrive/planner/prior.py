@@ -143,8 +143,9 @@ class ConditionPrior(nn.Module):
         phi = [(pool(f_t) - mu) / sigma, one_hot(command), 1]        (B, D + C + 1)
         prior = phi W, reshaped (B, T, 3)                               ego frame at t, m / rad
 
-    pool(f_t) is the mean of the scene and action states (`DiffusionPlanner.condition_pool`: the world
-    states, a map each, are left out). Why a linear readout: on the learn preset's world 0 (the CAN-bus
+    pool(f_t) is the mean of the scene and action states (`DiffusionPlanner.condition_features`), or with
+    `prior_pool="scene_action_world"` that mean and the mean of the world states side by side (D = 2 x
+    cond_dim). Why a linear readout: on the learn preset's world 0 (the CAN-bus
     model, 512 decoded training conditions, the last fifth held out) a ridge from this pool predicted the
     0.5 / 1 / 1.5 s waypoints to 0.10 / 0.27 / 0.54 m, where the diffusion planner trained on the same
     conditions planned val to 0.26 / 0.56 / 0.94 m (constant velocity 0.12 / 0.49 / 1.06): the denoiser,
