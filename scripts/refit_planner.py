@@ -48,7 +48,7 @@ from tpsdrive.planner import DiffusionPlanner
 from tpsdrive.planner.smoothing import SMOOTHING_DEGREES, polynomial_projection
 from tpsdrive.training.configuration import PlannerFitConfig
 from tpsdrive.training.planner_fit import fit_planner
-from tpsdrive.vlm.inference import TPSDrive, reader_of_run, run_config_of
+from tpsdrive.vlm.inference import TPSDrive, policy_headings, reader_of_run, run_config_of
 from tpsdrive.vlm.motion_inputs import with_motion_source
 
 
@@ -109,13 +109,14 @@ def main() -> None:
     score = Scorer(val_reader)
 
     def planner_plans(planner) -> dict:
-        """The plans TPSDrive.plan would return with `planner` (its policy_smoothing applied)."""
+        """The plans TPSDrive.plan would return with `planner` (its policy_smoothing and policy_heading applied)."""
         smoothing = planner.config.policy_smoothing
         out = {}
         for (cond, mask, kw), toks in zip(calls, tokens):
             traj = planner.sample(cond, mask, **kw)
             if smoothing != "none":
                 traj = polynomial_projection(traj, KEYFRAME_DT_S, SMOOTHING_DEGREES[smoothing])
+            traj = policy_headings(traj, planner.config.policy_heading)
             out.update({t: p.numpy() for t, p in zip(toks, traj)})
         return out
 

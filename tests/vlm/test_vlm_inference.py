@@ -128,6 +128,25 @@ def test_policy_smoothing_projects_the_sampled_plan(planner, items, monkeypatch)
         dataclasses.replace(cfg, policy_smoothing="spline")
 
 
+def test_policy_heading_waypoints_recomputes_the_headings_from_the_planned_course(planner, items, monkeypatch):
+    """policy_heading "waypoints": the same positions, headings from consecutive waypoints (the baselines' rule)."""
+    import dataclasses
+
+    from tpsdrive.eval.planning import heading_from_waypoints
+
+    samples = [s for s, _ in items]
+    assert planner.model.planner.config.policy_heading == "planned"
+    raw = np.stack([o.trajectory for o in planner.plan(samples)])
+    cfg = dataclasses.replace(planner.model.planner.config, policy_heading="waypoints")
+    monkeypatch.setattr(planner.model.planner, "config", cfg)
+    wp = np.stack([o.trajectory for o in planner.plan(samples)])
+    np.testing.assert_allclose(wp[..., :2], raw[..., :2], atol=1e-6)
+    np.testing.assert_allclose(wp[..., 2], heading_from_waypoints(raw[..., :2]), atol=1e-6)
+    assert not np.allclose(wp[..., 2], raw[..., 2], atol=1e-3)  # a random planner's headings are not its course's
+    with pytest.raises(ValueError, match="policy_heading='course'"):
+        dataclasses.replace(cfg, policy_heading="course")
+
+
 def test_a_sample_without_bev_is_refused(planner, items):
     import dataclasses
 

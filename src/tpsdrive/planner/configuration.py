@@ -19,6 +19,7 @@ PREDICTION_TYPES = ("epsilon", "sample")
 PRIORS = ("none", "cv_yaw_rate", "ego_mlp", "condition")
 PRIOR_POOLS = ("scene_action", "scene_action_world")
 POLICY_NOISES = ("zeros", "per_sample")
+POLICY_HEADINGS = ("planned", "waypoints")
 TIMESTEP_SPACINGS = ("leading", "trailing", "linspace")
 
 
@@ -128,6 +129,10 @@ class PlannerConfig:
         heading as planned, by `planner.smoothing.polynomial_projection`: the waypoint wiggle of
         the sampled plan, not its course, is what failed EC (measured: planner/smoothing.py).
         Training, the planner fit and Stage 3's rollouts are unchanged.
+    policy_heading: the headings of every plan `TPSDrive.plan` returns: "planned" (the denoiser's / prior's own,
+        after `policy_smoothing`; the paper's form) or "waypoints" (recomputed from consecutive waypoints by
+        `eval.planning.heading_from_waypoints`, 0 below 1 m of displacement: how the baselines get theirs, so
+        the PDM footprint follows the course the plan drives). Training is unchanged.
     detach_condition: when True (the paper: the planner is trained "independently of the
         backbone"), `forward` detaches f_t so L_plan trains the planner only; False lets
         L_plan back-propagate into the VLM (end to end).
@@ -162,6 +167,7 @@ class PlannerConfig:
     prior_fit_steps: int = 500
     policy_noise: str = "zeros"
     policy_smoothing: str = "none"
+    policy_heading: str = "planned"
     detach_condition: bool = True
 
     def __post_init__(self) -> None:
@@ -205,6 +211,8 @@ class PlannerConfig:
         if self.policy_smoothing not in POLICY_SMOOTHINGS:
             raise ValueError(f"PlannerConfig: policy_smoothing={self.policy_smoothing!r} must be one of "
                              f"{POLICY_SMOOTHINGS}")
+        if self.policy_heading not in POLICY_HEADINGS:
+            raise ValueError(f"PlannerConfig: policy_heading={self.policy_heading!r} must be one of {POLICY_HEADINGS}")
         if self.prior not in PRIORS:
             raise ValueError(f"PlannerConfig: prior={self.prior!r} must be one of {PRIORS}")
         if self.prior_pool not in PRIOR_POOLS:

@@ -15,6 +15,7 @@ Per batch of samples (all in one pass, KV cache on):
                                                          to GLOBAL with the ego pose at t+dt where given
     planner.sample(f_t, DDIM, fixed initial noise)    -> trajectory (B, 8, 3) (x, y, heading), ego frame at t
     [polynomial_projection]                           -> the same, smoothed (planner config's policy_smoothing)
+    [policy_headings]                                 -> headings from the waypoints (its policy_heading)
 
 Detection head. `head_dir` names a head fine-tuned on decoded features (what the paper scores
 the forecast with); without it the frozen Stage-0 head is used. `PlanOutput.head` says which
@@ -50,6 +51,7 @@ import torch
 from ..constants import KEYFRAME_DT_S
 from ..data.scene.template import SceneStruct
 from ..eval.agent import Agent
+from ..eval.planning import heading_from_waypoints
 from ..fileio import read_json, unfinished_hint
 from ..frames import Pose
 from ..keys import ATTENTION_MASK, EGO_STATUS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
@@ -94,6 +96,15 @@ class PlanOutput:
     head: str
     trajectory: np.ndarray
     timings: dict[str, float] = field(default_factory=dict)
+
+
+def policy_headings(traj: torch.Tensor, mode: str) -> torch.Tensor:
+    """(B, T, 3) plans -> the same with the headings of `PlannerConfig.policy_heading`: as planned, or recomputed
+    from consecutive waypoints (`heading_from_waypoints`, the baselines' rule)."""
+    if mode == "planned":
+        return traj
+    heading = torch.from_numpy(heading_from_waypoints(traj[..., :2].detach().cpu().numpy())).to(traj)
+    return torch.cat([traj[..., :2], heading[..., None]], -1)
 
 
 def _resolve_model_dir(directory: str | Path) -> tuple[Path, dict]:
@@ -435,6 +446,7 @@ class TPSDrive(Agent):
         smoothing = self.model.planner.config.policy_smoothing
         if smoothing != "none":  # (B, 8, 3) projected onto polynomials in time (planner/smoothing.py)
             traj = polynomial_projection(traj, KEYFRAME_DT_S, SMOOTHING_DEGREES[smoothing])
+        traj = policy_headings(traj, self.model.planner.config.policy_heading)
         t_plan = clock()
         timings = {**{f"decode_{k}": v for k, v in out.timings.items()}, "encode": t_enc - t0,
                    "decode": t_dec - t_enc, "residual_heads": t_res - t_dec, "detect": t_det - t_res,
