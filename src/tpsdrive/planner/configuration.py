@@ -113,7 +113,8 @@ class PlannerConfig:
         0.51 -> 0.50 m (README, *Does it learn?*).
     residual_scale: s in [0, 1], with a prior: `sample` returns prior + s * (the denoised residual), so
         s = 1 (default) is the planner as trained, s = 0 the prior alone, between them a shrunk correction.
-        Training and the fit are unchanged (the denoiser always learns the full residual).
+        Training and the fit are unchanged (the denoiser always learns the full residual); Stage 3's rollouts
+        plan through `sample` too (with s = 0 their plans differ only through the decoded condition).
     prior_hidden: width of the "ego_mlp" prior's two hidden layers (the baseline's: 64).
     prior_fit_steps: full-batch Adam steps of the "ego_mlp" prior's fit (the baseline's: 500).
     policy_noise: the initial noise tau^K of the DETERMINISTIC policy (`TPSDrive.plan` without a
