@@ -41,7 +41,7 @@ from tpsdrive.data.sft_dataset import SFTDataset, SFTSamples
 from tpsdrive.eval.baseline_tables import baseline_agents
 from tpsdrive.eval.pdm.evaluate import PDMEvalConfig, references, score_scenes
 from tpsdrive.eval.pdm.export import export_scenes
-from tpsdrive.eval.planning import build_planning_npz, heading_from_waypoints
+from tpsdrive.eval.planning import build_planning_npz
 from tpsdrive.eval.planning import score as planning_score
 from tpsdrive.eval.score import gt_reader
 from tpsdrive.planner import DiffusionPlanner
@@ -91,8 +91,7 @@ class Scorer:
                 "epdms": round(r["epdms"], 4), "sub": {k: round(v, 3) for k, v in r["subscores"].items()}}
 
     def __call__(self, plans: dict) -> dict:
-        wp = {k: np.concatenate([v[:, :2], heading_from_waypoints(v[None, :, :2])[0][:, None]], -1)
-              for k, v in plans.items()}
+        wp = {k: policy_headings(torch.from_numpy(v)[None], "waypoints")[0].numpy() for k, v in plans.items()}
         return {"raw": self.one(plans), "wp_heading": self.one(wp)}
 
 

@@ -110,18 +110,25 @@ def test_policy_noise_zeros_starts_every_plan_from_the_same_noise(planner, items
         dataclasses.replace(cfg, policy_noise="gauss")
 
 
+def plans_before_and_after(planner, items, monkeypatch, **change):
+    """(B, 8, 3) plans of `items` with the planner config as it is, then with `change` applied; and that config."""
+    import dataclasses
+
+    samples = [s for s, _ in items]
+    before = np.stack([o.trajectory for o in planner.plan(samples)])
+    cfg = dataclasses.replace(planner.model.planner.config, **change)
+    monkeypatch.setattr(planner.model.planner, "config", cfg)
+    return before, np.stack([o.trajectory for o in planner.plan(samples)]), cfg
+
+
 def test_policy_smoothing_projects_the_sampled_plan(planner, items, monkeypatch):
     """policy_smoothing "cubic": the plan is the cubic projection of the plan as sampled ("none")."""
     import dataclasses
 
     from tpsdrive.planner.smoothing import polynomial_projection
 
-    samples = [s for s, _ in items]
     assert planner.model.planner.config.policy_smoothing == "none"
-    raw = np.stack([o.trajectory for o in planner.plan(samples)])
-    cfg = dataclasses.replace(planner.model.planner.config, policy_smoothing="cubic")
-    monkeypatch.setattr(planner.model.planner, "config", cfg)
-    smooth = np.stack([o.trajectory for o in planner.plan(samples)])
+    raw, smooth, cfg = plans_before_and_after(planner, items, monkeypatch, policy_smoothing="cubic")
     np.testing.assert_allclose(smooth, polynomial_projection(torch.from_numpy(raw), 0.5, 3).numpy(), atol=1e-5)
     assert not np.allclose(smooth, raw, atol=1e-3)  # a random planner's plan is not already cubic
     with pytest.raises(ValueError, match="policy_smoothing='spline'"):
@@ -134,12 +141,8 @@ def test_policy_heading_waypoints_recomputes_the_headings_from_the_planned_cours
 
     from tpsdrive.eval.planning import heading_from_waypoints
 
-    samples = [s for s, _ in items]
     assert planner.model.planner.config.policy_heading == "planned"
-    raw = np.stack([o.trajectory for o in planner.plan(samples)])
-    cfg = dataclasses.replace(planner.model.planner.config, policy_heading="waypoints")
-    monkeypatch.setattr(planner.model.planner, "config", cfg)
-    wp = np.stack([o.trajectory for o in planner.plan(samples)])
+    raw, wp, cfg = plans_before_and_after(planner, items, monkeypatch, policy_heading="waypoints")
     np.testing.assert_allclose(wp[..., :2], raw[..., :2], atol=1e-6)
     np.testing.assert_allclose(wp[..., 2], heading_from_waypoints(raw[..., :2]), atol=1e-6)
     assert not np.allclose(wp[..., 2], raw[..., 2], atol=1e-3)  # a random planner's headings are not its course's
