@@ -73,6 +73,20 @@ def record_conditions(tp: TPSDrive, reader, batch: int = 16) -> tuple[list, list
     return calls, tokens
 
 
+def planner_plans(planner, calls: list, tokens: list) -> dict:
+    """{token: (8, 3)}: the plans TPSDrive.plan would return with `planner` on the recorded calls (its
+    policy_smoothing and policy_heading applied)."""
+    smoothing = planner.config.policy_smoothing
+    out = {}
+    for (cond, mask, kw), toks in zip(calls, tokens):
+        traj = planner.sample(cond, mask, **kw)
+        if smoothing != "none":
+            traj = polynomial_projection(traj, KEYFRAME_DT_S, SMOOTHING_DEGREES[smoothing])
+        traj = policy_headings(traj, planner.config.policy_heading)
+        out.update({t: p.numpy() for t, p in zip(toks, traj)})
+    return out
+
+
 class Scorer:
     """ST-P3 L2 / CR and NAVSIM v2 EPDMS of plans {sample token: (8, 3) poses} on one val split."""
 
@@ -95,6 +109,49 @@ class Scorer:
         return {"raw": self.one(plans), "wp_heading": self.one(wp)}
 
 
+def refit(model, run: Path, samples: SFTSamples, variant: dict) -> dict:
+    """Replace `model.planner` by a planner with `variant`'s PlannerConfig fields, fitted as the run's
+    `stage2.planner_fit` with `variant`'s PlannerFitConfig fields (module docstring); -> the variant's
+    remaining keys ("scales")."""
+    run_fit = run_config_of(str(run / "model"))["planner_fit"]
+    sft = load_file(str(run / "checkpoint-last/model.safetensors"))
+    sft_planner = {k[len("planner."):]: v for k, v in sft.items() if k.startswith("planner.")}
+    base = model.planner.config
+    fit_kw = dict(variant)
+    planner_kw = {k: fit_kw.pop(k) for k in list(fit_kw) if k in base.__dataclass_fields__}
+    warm = fit_kw.pop("warm", True)
+    cache_dir = fit_kw.pop("cache_dir", None)  # a directory that keeps this variant's conditions for reuse
+    rest = {"scales": fit_kw.pop("scales", [])}
+    torch.manual_seed(0)
+    model.planner = DiffusionPlanner(dataclasses.replace(base, **planner_kw))
+    if warm:  # the weights whose shapes still match (a new prior's have none in the SFT checkpoint)
+        own = model.planner.state_dict()
+        model.planner.load_state_dict({k: v for k, v in sft_planner.items()
+                                       if k in own and own[k].shape == v.shape}, strict=False)
+    model.fit_planner_normalizer(torch.from_numpy(samples.trajectory), torch.from_numpy(samples.kinematics),
+                                 torch.from_numpy(samples.command), torch.from_numpy(samples.trajectory_valid))
+    cfg = PlannerFitConfig(**{**run_fit, "log_every": 1000, **fit_kw})
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in ("conditions.safetensors", "conditions.json"):
+            src = Path(cache_dir) / name if cache_dir and (Path(cache_dir) / name).is_file() else run / "planner_fit" / name
+            shutil.copy(src, Path(tmp) / name)
+        fit_planner(model, SFTDataset(samples, model.builder, None), cfg, tmp, progress=False, resume=False)
+        if cache_dir:
+            Path(cache_dir).mkdir(parents=True, exist_ok=True)
+            for name in ("conditions.safetensors", "conditions.json"):
+                shutil.copy(Path(tmp) / name, Path(cache_dir) / name)
+    model.planner.eval().requires_grad_(False)
+    return rest
+
+
+def training_samples(model, run: Path) -> SFTSamples:
+    """The run's cached training samples (`sft_cache`), with the model's motion values."""
+    samples = SFTSamples.load(next((run / "sft_cache").glob("*.safetensors")))
+    if model.config.motion_inputs:  # the model's motion values (the cache holds the planes)
+        samples = with_motion_source(samples, model.config.motion_source)
+    return samples
+
+
 def main() -> None:
     run, dataroot, variants = Path(sys.argv[1]), sys.argv[2], json.loads(sys.argv[3])
     tp = TPSDrive.from_pretrained(run / "model")
@@ -107,58 +164,19 @@ def main() -> None:
     calls, tokens = record_conditions(tp, val_reader)
     score = Scorer(val_reader)
 
-    def planner_plans(planner) -> dict:
-        """The plans TPSDrive.plan would return with `planner` (its policy_smoothing and policy_heading applied)."""
-        smoothing = planner.config.policy_smoothing
-        out = {}
-        for (cond, mask, kw), toks in zip(calls, tokens):
-            traj = planner.sample(cond, mask, **kw)
-            if smoothing != "none":
-                traj = polynomial_projection(traj, KEYFRAME_DT_S, SMOOTHING_DEGREES[smoothing])
-            traj = policy_headings(traj, planner.config.policy_heading)
-            out.update({t: p.numpy() for t, p in zip(toks, traj)})
-        return out
-
     gt_val = gt_reader(val_reader)
     items = [gt_val[i] for i in range(len(gt_val))]
     samples_val, targets_val = [s for s, _ in items], [t for _, t in items]
     for agent in baseline_agents(reader_of_run(rc, dataroot, "synthetic_train")):
         outs = agent.plan(samples_val, targets_val) if agent.requires_targets else agent.plan(samples_val)
         print(json.dumps({"row": agent.name, **score({o.token: o.trajectory for o in outs})}), flush=True)
-    print(json.dumps({"row": "as trained", **score(planner_plans(model.planner))}), flush=True)
-    sft = load_file(str(run / "checkpoint-last/model.safetensors"))
-    sft_planner = {k[len("planner."):]: v for k, v in sft.items() if k.startswith("planner.")}
-    samples = SFTSamples.load(next((run / "sft_cache").glob("*.safetensors")))
-    if model.config.motion_inputs:  # the model's motion values (the cache holds the planes)
-        samples = with_motion_source(samples, model.config.motion_source)
-    base = model.planner.config
+    print(json.dumps({"row": "as trained", **score(planner_plans(model.planner, calls, tokens))}), flush=True)
+    samples = training_samples(model, run)
     for variant in variants:
-        fit_kw = dict(variant)
-        planner_kw = {k: fit_kw.pop(k) for k in list(fit_kw) if k in base.__dataclass_fields__}
-        warm = fit_kw.pop("warm", True)
-        cache_dir = fit_kw.pop("cache_dir", None)  # a directory that keeps this variant's conditions for reuse
-        scales = fit_kw.pop("scales", [])
-        torch.manual_seed(0)
-        model.planner = DiffusionPlanner(dataclasses.replace(base, **planner_kw))
-        if warm:  # the weights whose shapes still match (a new prior's have none in the SFT checkpoint)
-            own = model.planner.state_dict()
-            model.planner.load_state_dict({k: v for k, v in sft_planner.items()
-                                           if k in own and own[k].shape == v.shape}, strict=False)
-        model.fit_planner_normalizer(torch.from_numpy(samples.trajectory), torch.from_numpy(samples.kinematics),
-                                     torch.from_numpy(samples.command), torch.from_numpy(samples.trajectory_valid))
-        cfg = PlannerFitConfig(**{**run_fit, "log_every": 1000, **fit_kw})
+        planner_kw = {k: v for k, v in variant.items() if k in model.planner.config.__dataclass_fields__}
         t0 = time.time()
-        with tempfile.TemporaryDirectory() as tmp:
-            for name in ("conditions.safetensors", "conditions.json"):
-                src = Path(cache_dir) / name if cache_dir and (Path(cache_dir) / name).is_file() else run / "planner_fit" / name
-                shutil.copy(src, Path(tmp) / name)
-            fit_planner(model, SFTDataset(samples, model.builder, None), cfg, tmp, progress=False, resume=False)
-            if cache_dir:
-                Path(cache_dir).mkdir(parents=True, exist_ok=True)
-                for name in ("conditions.safetensors", "conditions.json"):
-                    shutil.copy(Path(tmp) / name, Path(cache_dir) / name)
-        model.planner.eval().requires_grad_(False)
-        plans = planner_plans(model.planner)
+        scales = refit(model, run, samples, variant)["scales"]
+        plans = planner_plans(model.planner, calls, tokens)
         row = {"row": "refit", **variant, **score(plans), "fit_s": round(time.time() - t0)}
         if model.planner.config.policy_smoothing == "none":  # the same plans with the cubic projection
             tokens_all = sorted(plans)
@@ -173,7 +191,7 @@ def main() -> None:
         fitted = model.planner.config
         for s in scales:  # the same fit, its residual shrunk at sampling
             model.planner.config = dataclasses.replace(fitted, residual_scale=float(s))
-            print(json.dumps({"row": "scaled", **variant, "residual_scale": s, **score(planner_plans(model.planner))}),
+            print(json.dumps({"row": "scaled", **variant, "residual_scale": s, **score(planner_plans(model.planner, calls, tokens))}),
                   flush=True)
         model.planner.config = fitted
 

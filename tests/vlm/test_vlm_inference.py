@@ -150,6 +150,48 @@ def test_policy_heading_waypoints_recomputes_the_headings_from_the_planned_cours
         dataclasses.replace(cfg, policy_heading="course")
 
 
+def test_plan_check_keeps_a_passing_plan_and_moves_a_failing_one(planner, items, monkeypatch):
+    """plan_check "bev": a plan that passes the BEV check is returned unchanged, and none fails more checks than
+    before; a plan blocked by a static object at its last waypoint is replaced by a turned or slower version of
+    itself that misses it (planner/bev_check.py; the 0.1 pace always stops short of it)."""
+    import dataclasses
+
+    from tpsdrive.data.bev import CHANNEL_INDEX, xy_to_cell
+    from tpsdrive.planner.bev_check import perturbed, plan_violations
+
+    samples = [s for s, _ in items]
+    grid = planner._check_grid()
+    before = np.stack([o.trajectory for o in planner.plan(samples)])
+    blocked, which = [], []
+    for k, (s, b) in enumerate(zip(samples, before)):
+        bev = s.bev.copy()
+        if k % 2 == 0 and np.hypot(*b[-1, :2]) > 5.0:  # one static object cell where the plan ends
+            r, c = (int(np.floor(v + 0.5)) for v in xy_to_cell(b[-1, :2], grid))
+            bev[CHANNEL_INDEX["occ_barrier"], r, c] = 1
+            bev[[CHANNEL_INDEX["vx"], CHANNEL_INDEX["vy"]], r, c] = 0
+            which.append(k)
+        blocked.append(dataclasses.replace(s, bev=bev))
+    assert which, "no plan of the fixture is long enough to block: the test checks nothing"
+    yaw_rates, paces = (-0.2, 0.2), (0.1,)
+    cfg = dataclasses.replace(planner.model.planner.config, plan_check="bev", check_yaw_rates=yaw_rates,
+                              check_paces=paces)
+    monkeypatch.setattr(planner.model.planner, "config", cfg)
+    after = np.stack([o.trajectory for o in planner.plan(blocked)])
+    for k, (s, b, a) in enumerate(zip(blocked, before, after)):
+        off_b, col_b = (v[0] for v in plan_violations(b[None], s.bev, grid))
+        off_a, col_a = (v[0] for v in plan_violations(a[None], s.bev, grid))
+        assert off_a + col_a <= off_b + col_b
+        if not (off_b or col_b):
+            np.testing.assert_allclose(a, b, atol=1e-5)  # passes: unchanged
+        if k in which:
+            assert col_b and not col_a and off_a <= off_b
+            assert np.abs(perturbed(b, yaw_rates, paces) - a).max(axis=(1, 2)).min() < 1e-5  # turned or slowed
+    with pytest.raises(ValueError, match="check_paces=\\(1.5,\\)"):
+        dataclasses.replace(cfg, check_paces=(1.5,))
+    with pytest.raises(ValueError, match="plan_check='map'"):
+        dataclasses.replace(cfg, plan_check="map")
+
+
 def test_a_sample_without_bev_is_refused(planner, items):
     import dataclasses
 

@@ -20,6 +20,7 @@ PRIORS = ("none", "cv_yaw_rate", "ego_mlp", "condition")
 PRIOR_POOLS = ("scene_action", "scene_action_world")
 POLICY_NOISES = ("zeros", "per_sample")
 POLICY_HEADINGS = ("planned", "waypoints")
+PLAN_CHECKS = ("none", "bev")
 TIMESTEP_SPACINGS = ("leading", "trailing", "linspace")
 
 
@@ -134,6 +135,13 @@ class PlannerConfig:
         after `policy_smoothing`; the paper's form) or "waypoints" (recomputed from consecutive waypoints by
         `eval.planning.heading_from_waypoints`, 0 below 1 m of displacement: how the baselines get theirs, so
         the PDM footprint follows the course the plan drives). Training is unchanged.
+    plan_check: "none" (the paper: the plan is the planner's sample) or "bev": `TPSDrive.plan` checks candidates
+        against the BEV at t and keeps the one that fails fewest checks, nearest the preferred plan
+        (planner/bev_check.py; a raster BEV only). Training is unchanged.
+    check_scales: the residual scales of the check's other candidates (the preferred plan is the one at
+        `residual_scale`); each in [0, 1]. All come from one denoising run.
+    check_yaw_rates: extra constant yaw rates (rad/s) each candidate is also turned by (`bev_check.perturbed`).
+    check_paces: paces in (0, 1) each candidate is also driven at along its own path (slower).
     detach_condition: when True (the paper: the planner is trained "independently of the
         backbone"), `forward` detaches f_t so L_plan trains the planner only; False lets
         L_plan back-propagate into the VLM (end to end).
@@ -169,6 +177,10 @@ class PlannerConfig:
     policy_noise: str = "zeros"
     policy_smoothing: str = "none"
     policy_heading: str = "planned"
+    plan_check: str = "none"
+    check_scales: tuple[float, ...] = ()
+    check_yaw_rates: tuple[float, ...] = ()
+    check_paces: tuple[float, ...] = ()
     detach_condition: bool = True
 
     def __post_init__(self) -> None:
@@ -223,6 +235,16 @@ class PlannerConfig:
                              "states apart; got grid=(0, 0)")
         if isinstance(self.residual_scale, bool) or not 0.0 <= self.residual_scale <= 1.0:
             raise ValueError(f"PlannerConfig: residual_scale={self.residual_scale!r} must be a number in [0, 1]")
+        if self.plan_check not in PLAN_CHECKS:
+            raise ValueError(f"PlannerConfig: plan_check={self.plan_check!r} must be one of {PLAN_CHECKS}")
+        for name, ok, what in (("check_scales", lambda v: 0.0 <= v <= 1.0, "in [0, 1]"),
+                               ("check_yaw_rates", lambda v: abs(v) <= 1.0, "in [-1, 1] rad/s"),
+                               ("check_paces", lambda v: 0.0 < v < 1.0, "in (0, 1)")):
+            values = getattr(self, name)
+            if not isinstance(values, (list, tuple)) or not all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) and ok(v) for v in values):
+                raise ValueError(f"PlannerConfig: {name}={values!r} must be a list of numbers {what}")
+            object.__setattr__(self, name, tuple(float(v) for v in values))
 
     def scheduler_kwargs(self) -> dict:
         """Settings shared by the DDPM (training, stochastic sampling) and DDIM schedulers."""

@@ -42,6 +42,7 @@ planner only, as the paper trains it "independently of the backbone".
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
@@ -432,7 +433,19 @@ class DiffusionPlanner(PreTrained, nn.Module):
                generator: torch.Generator | None = None, noise: torch.Tensor | None = None,
                eta: float | None = None, scheduler: str = "ddim", ego: torch.Tensor | None = None,
                segments: torch.Tensor | None = None, command: torch.Tensor | None = None) -> torch.Tensor:
-        """Trajectories (B, T, 3) (x, y, heading), ego frame, denoised from tau^K = noise.
+        """Trajectories (B, T, 3) (x, y, heading), ego frame, denoised from tau^K = noise; with a prior,
+        prior + `config.residual_scale` x the denoised residual. Arguments: `sample_scales`."""
+        return self.sample_scales((self.config.residual_scale,), cond, cond_mask, num_inference_steps, generator,
+                                  noise, eta, scheduler, ego, segments, command)[0]
+
+    @torch.no_grad()
+    def sample_scales(self, scales: Sequence[float], cond: torch.Tensor, cond_mask: torch.Tensor,
+                      num_inference_steps: int | None = None, generator: torch.Generator | None = None,
+                      noise: torch.Tensor | None = None, eta: float | None = None, scheduler: str = "ddim",
+                      ego: torch.Tensor | None = None, segments: torch.Tensor | None = None,
+                      command: torch.Tensor | None = None) -> torch.Tensor:
+        """(K, B, T, 3): the plans prior + s x the denoised residual for each of K residual scales s, from ONE
+        denoising run (without a prior every s gives the denoised trajectory itself).
 
         cond: (B, S, cond_dim); cond_mask: (B, S) True = real position; ego: (B, ego_dim) with ego_dim;
         segments: (B, S) with a grid; command: (B,) with num_commands (see `forward`).
@@ -474,8 +487,8 @@ class DiffusionPlanner(PreTrained, nn.Module):
         poses = features_to_poses(self.normalizer.unnormalize(x))  # (B, T, 3): the trajectory, or its residual
         prior = self.prior(ego, device, command, cond, cond_mask, segments)
         if prior is None:
-            return poses
-        return from_residual(self.config.residual_scale * poses, prior)  # s = 1: the planner as trained
+            return poses.expand(len(scales), *poses.shape)
+        return torch.stack([from_residual(float(s) * poses, prior) for s in scales])  # s = 1: the planner as trained
 
     # --- checkpoints -----------------------------------------------------------------------------
     # (PreTrained: <dir>/model.safetensors holds the weights and the normaliser statistics, <dir>/config.json)

@@ -14,8 +14,12 @@ Per batch of samples (all in one pass, KV cache on):
     detection head .predict                           -> boxes in the ego frame at t+dt (+ scores),
                                                          to GLOBAL with the ego pose at t+dt where given
     planner.sample(f_t, DDIM, fixed initial noise)    -> trajectory (B, 8, 3) (x, y, heading), ego frame at t
+                                                         (with plan_check "bev": (S, B, 8, 3), one per residual
+                                                         scale, from one denoising run: `sample_scales`)
     [polynomial_projection]                           -> the same, smoothed (planner config's policy_smoothing)
     [policy_headings]                                 -> headings from the waypoints (its policy_heading)
+    [bev_check.choose on Sample.bev]                  -> (B, 8, 3): the candidate (or a turned / slower version)
+                                                         that fails fewest BEV checks, nearest the preferred plan
 
 Detection head. `head_dir` names a head fine-tuned on decoded features (what the paper scores
 the forecast with); without it the frozen Stage-0 head is used. `PlanOutput.head` says which
@@ -49,6 +53,7 @@ import numpy as np
 import torch
 
 from ..constants import KEYFRAME_DT_S
+from ..data.bev import CHANNELS, BEVGridConfig
 from ..data.scene.template import SceneStruct
 from ..eval.agent import Agent
 from ..eval.planning import heading_from_waypoints
@@ -56,6 +61,7 @@ from ..fileio import read_json, unfinished_hint
 from ..frames import Pose
 from ..keys import ATTENTION_MASK, EGO_STATUS, IMAGE_GRID_THW, INPUT_IDS, PIXEL_VALUES
 from ..perception.centerpoint import CenterPointHead
+from ..planner.bev_check import choose
 from ..planner.smoothing import SMOOTHING_DEGREES, polynomial_projection
 from ..pretrained import state_sha256
 from ..tokenizer.model import AgentCentricTokenizer
@@ -287,6 +293,28 @@ class TPSDrive(Agent):
                 raise ValueError(f"TPSDrive: the model reads {cfg.num_motion} ego-motion values (motion_inputs) but the "
                                  f"run's BEV has {len(self.motion_channels)} ego-motion planes (bev.history.ego_motion)")
 
+        if model.config.planner.plan_check == "bev":
+            self._check_grid()  # a BEV the check cannot read is refused here, not at the first plan
+
+    def _check_grid(self) -> BEVGridConfig:
+        """The BEV grid of `planner.plan_check: bev`, whose channels must begin with the raster's (bev_check)."""
+        from ..configio import build
+        from ..data.configuration import BEVConfig
+
+        bev = build(BEVConfig, self.run_config.get("bev", {}))
+        if tuple(bev.channel_names[:len(CHANNELS)]) != CHANNELS:
+            raise ValueError(f"TPSDrive: planner.plan_check='bev' reads the raster BEV's channels {CHANNELS[:3]}...; "
+                             f"the run's BEV (bev.source={bev.source!r}) has {tuple(bev.channel_names[:3])}...")
+        return bev.grid
+
+    def _checked(self, candidates: torch.Tensor, samples: Sequence[Sample]) -> torch.Tensor:
+        """(S, B, T, 3) candidates, the preferred first -> (B, T, 3): `bev_check.choose` on each sample's BEV."""
+        cfg, grid = self.model.planner.config, self._check_grid()
+        headings = heading_from_waypoints if cfg.policy_heading == "waypoints" else None
+        plans = [choose(candidates[:, i].double().numpy(), s.bev, grid, cfg.check_yaw_rates, cfg.check_paces,
+                        headings)[0] for i, s in enumerate(samples)]
+        return torch.from_numpy(np.stack(plans)).to(candidates.dtype)
+
     @property
     def forecast_decoder(self) -> TPSDrive:
         return self
@@ -442,11 +470,16 @@ class TPSDrive(Agent):
                 raise ValueError("TPSDrive.plan: this planner reads the ego status; a sample has no kinematics")
             batch[EGO_STATUS] = torch.from_numpy(np.stack([s.kinematics.vector() for s in samples])).float()
         inputs = {k: (None if v is None else v.to(cond.device)) for k, v in self.model.planner_inputs(batch, mask).items()}
-        traj = self.model.planner.sample(cond, mask, generator=generator, noise=noise.to(cond.device), **inputs).cpu()
-        smoothing = self.model.planner.config.policy_smoothing
-        if smoothing != "none":  # (B, 8, 3) projected onto polynomials in time (planner/smoothing.py)
-            traj = polynomial_projection(traj, KEYFRAME_DT_S, SMOOTHING_DEGREES[smoothing])
-        traj = policy_headings(traj, self.model.planner.config.policy_heading)
+        pcfg = self.model.planner.config
+        checked = pcfg.plan_check == "bev"
+        scales = (pcfg.residual_scale, *pcfg.check_scales) if checked else (pcfg.residual_scale,)
+        traj = self.model.planner.sample_scales(scales, cond, mask, generator=generator, noise=noise.to(cond.device),
+                                                **inputs).cpu()  # (S, B, 8, 3), the preferred plan first
+        flat = traj.flatten(0, 1)
+        if pcfg.policy_smoothing != "none":  # projected onto polynomials in time (planner/smoothing.py)
+            flat = polynomial_projection(flat, KEYFRAME_DT_S, SMOOTHING_DEGREES[pcfg.policy_smoothing])
+        traj = policy_headings(flat, pcfg.policy_heading).view(traj.shape)
+        traj = self._checked(traj, samples) if checked else traj[0]
         t_plan = clock()
         timings = {**{f"decode_{k}": v for k, v in out.timings.items()}, "encode": t_enc - t0,
                    "decode": t_dec - t_enc, "residual_heads": t_res - t_dec, "detect": t_det - t_res,
