@@ -7,7 +7,8 @@ Per keyframe the candidates are the saved plans at the spec's residual scales an
 (planner/bev_check.py `perturbed`); the pick is the candidate of least check cost and, among those, the least mean
 displacement from the plan at the preferred scale (`choose`; "waypoint_headings": true gives the perturbed plans
 headings from their waypoints, as policy_heading "waypoints" does). One JSON line per spec (refit_planner's Scorer,
-"raw").
+"raw"). "baseline": "cv" checks constant velocity's plan instead (the same check, perturbations and pick: how much
+of a gain is the check's).
 """
 import json
 import sys
@@ -18,7 +19,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from refit_planner import Scorer  # noqa: E402
 
+from tpsdrive.eval.baselines import ConstantVelocityAgent  # noqa: E402
 from tpsdrive.eval.planning import heading_from_waypoints  # noqa: E402
+from tpsdrive.eval.score import gt_reader  # noqa: E402
 from tpsdrive.planner.bev_check import choose  # noqa: E402
 from tpsdrive.vlm.inference import reader_of_run, run_config_of  # noqa: E402
 
@@ -35,6 +38,8 @@ def main() -> None:
         bevs[sample.token] = sample.bev[:22].astype(np.float16)  # the current frame's raster channels (CHANNELS)
     score = Scorer(val)
     grid = val.bev_source.grid
+    gt_val = gt_reader(val)
+    cv = {o.token: o.trajectory for o in ConstantVelocityAgent().plan([gt_val[i][0] for i in range(len(gt_val))])}
     for spec in specs:
         pref = scales.index(float(spec["preferred"]))
         use = [scales.index(float(s)) for s in spec.get("scales", [spec["preferred"]])]
@@ -42,8 +47,10 @@ def main() -> None:
         chosen, moved = {}, 0
         for n, tok in enumerate(tokens):
             order = [pref] + [i for i in use if i != pref]  # the preferred plan first
-            plan, was_moved = choose(z["plans"][order, n], bevs[tok], grid, tuple(spec.get("yaw_rates", ())),
-                                     tuple(spec.get("paces", ())), headings)
+            base = cv[tok][None] if spec.get("baseline") == "cv" else z["plans"][order, n]
+            plan, was_moved = choose(base, bevs[tok], grid, tuple(spec.get("yaw_rates", ())),
+                                     tuple(spec.get("paces", ())), headings,
+                                     collision_horizon_s=spec.get("collision_horizon_s"))
             chosen[tok], moved = plan, moved + was_moved
         print(json.dumps({"row": "perturbed", **spec, "moved": moved / len(tokens), **score(chosen)}), flush=True)
 

@@ -56,20 +56,23 @@ from tpsdrive.vlm.motion_inputs import with_motion_source
 def record_conditions(tp: TPSDrive, reader, batch: int = 16) -> tuple[list, list]:
     """Plan every val keyframe once; -> ([(cond, mask, kwargs) per planner call], [tokens per call])."""
     calls, tokens = [], []
-    original = tp.model.planner.sample
+    original = tp.model.planner.sample_scales  # what TPSDrive.plan calls
 
-    def capture(cond, mask, **kw):
+    def capture(scales, cond, mask, **kw):
         calls.append((cond.clone(), mask.clone(), {k: v.clone() if torch.is_tensor(v) else v for k, v in kw.items()}))
-        return original(cond, mask, **kw)
+        return original(scales, cond, mask, **kw)
 
-    tp.model.planner.sample = capture
+    tp.model.planner.sample_scales = capture
     try:
         for b in range(0, len(reader), batch):
             items = [reader[i] for i in range(b, min(len(reader), b + batch))]
             tp.plan([s for s, _ in items], future_poses=[t.future_ego_pose for _, t in items])
             tokens.append([s.token for s, _ in items])
     finally:
-        del tp.model.planner.sample
+        del tp.model.planner.sample_scales
+    if len(calls) != len(tokens):
+        raise SystemExit(f"recorded {len(calls)} planner calls for {len(tokens)} batches: TPSDrive.plan no longer "
+                         "plans through planner.sample_scales")
     return calls, tokens
 
 

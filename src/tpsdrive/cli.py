@@ -362,6 +362,19 @@ def _write_plans(path: Path, plans: dict) -> None:
     print(f"wrote {len(plans)} plans to {path}")
 
 
+def _key_values(items: list[str], flag: str) -> dict:
+    """["KEY=VALUE", ...] -> {KEY: the YAML value}."""
+    import yaml
+
+    out = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"{flag} {item!r}: expected KEY=VALUE")
+        out[key] = yaml.safe_load(raw)
+    return out
+
+
 def _cmd_eval_model(args) -> int:
     import tempfile
 
@@ -387,6 +400,8 @@ def _cmd_eval_model(args) -> int:
         reader = reader_of_run(run_config, args.dataroot, args.split, version=args.version)
     planner = TPSDrive.from_pretrained(args.checkpoint, tokenizer_dir=args.tokenizer, detector_dir=args.detector,
                                        head_dir=args.head)
+    if args.planner:
+        planner.set_planner_policy(_key_values(args.planner, "--planner"))
     with tempfile.TemporaryDirectory(prefix="tpsdrive_eval_") as work:  # the devkit's files; OUT.json is the result
         plans: dict = {}
         row = score(planner, reader, work, max_samples=args.max_samples, workers=args.workers, plans=plans,
@@ -642,6 +657,9 @@ def build_parser() -> argparse.ArgumentParser:
     mo.add_argument("--tokenizer", default=None, help="default: the tokenizer the checkpoint's run_config names")
     mo.add_argument("--detector", default=None, help="Stage-0 detector dir (default: run_config, else ../stage0)")
     mo.add_argument("--head", default=None, help="head fine-tuned on decoded features (default: run_config's head_dir)")
+    mo.add_argument("--planner", action="append", default=[], metavar="KEY=VALUE",
+                    help="an inference-time planner setting for this evaluation (e.g. plan_check=bev, residual_scale=0, "
+                         "'check_yaw_rates=[-0.1,0.1]'; TPSDrive.set_planner_policy)")
     mo.set_defaults(func=_cmd_eval_model)
 
     cl = evsub.add_parser("closed-loop", help="drive the built-in world's scenes with a planner (reactive traffic "

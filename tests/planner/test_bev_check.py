@@ -114,3 +114,10 @@ def test_perturbations_turn_and_slow_the_plan():
     assert (turned[:, 1] > 0).all()  # to the left
     assert np.allclose(slow[:, 0], 2.5 * TIMES) and np.allclose(slow[:, 1:], 0)  # the same path at half the pace
     assert perturbed(plan).shape == (0, 8, 3)
+
+
+def test_a_collision_horizon_ignores_what_happens_after_it():
+    bev = road()
+    add_car(bev, 15.0, 0.0)  # the 5 m/s plan's box reaches it after ~2.1 s
+    assert plan_violations(straight(5)[None], bev, GRID, collision_horizon_s=3.0)[1][0]
+    assert not plan_violations(straight(5)[None], bev, GRID, collision_horizon_s=1.5)[1][0]

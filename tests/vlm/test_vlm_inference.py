@@ -188,8 +188,28 @@ def test_plan_check_keeps_a_passing_plan_and_moves_a_failing_one(planner, items,
             assert np.abs(perturbed(b, yaw_rates, paces) - a).max(axis=(1, 2)).min() < 1e-5  # turned or slowed
     with pytest.raises(ValueError, match="check_paces=\\(1.5,\\)"):
         dataclasses.replace(cfg, check_paces=(1.5,))
+    with pytest.raises(ValueError, match="check_collision_horizon_s=0"):
+        dataclasses.replace(cfg, check_collision_horizon_s=0)
     with pytest.raises(ValueError, match="plan_check='map'"):
         dataclasses.replace(cfg, plan_check="map")
+
+
+def test_set_planner_policy_changes_inference_settings_only(planner, monkeypatch):
+    """`eval model --planner KEY=VALUE`: inference-time planner settings are typed and checked; others refused."""
+    from tpsdrive.cli import _key_values
+    from tpsdrive.errors import ConfigError
+
+    monkeypatch.setattr(planner.model.planner, "config", planner.model.planner.config)  # restored after the test
+    planner.set_planner_policy(_key_values(["plan_check=bev", "check_yaw_rates=[-0.1, 0.1]", "residual_scale=0"],
+                                           "--planner"))
+    cfg = planner.model.planner.config
+    assert (cfg.plan_check, cfg.check_yaw_rates, cfg.residual_scale) == ("bev", (-0.1, 0.1), 0.0)
+    with pytest.raises(ConfigError, match="'d_model' is not an inference-time setting"):
+        planner.set_planner_policy({"d_model": 8})
+    with pytest.raises(ConfigError, match="check_paces"):
+        planner.set_planner_policy({"check_paces": "fast"})
+    with pytest.raises(ConfigError, match="expected KEY=VALUE"):
+        _key_values(["plan_check"], "--planner")
 
 
 def test_a_sample_without_bev_is_refused(planner, items):

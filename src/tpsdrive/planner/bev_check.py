@@ -71,9 +71,12 @@ def agent_cells(bev: np.ndarray, grid: BEVGridConfig) -> tuple[np.ndarray, np.nd
     return np.stack([x, y], -1), vel.astype(np.float64) * VELOCITY_SCALE_MPS
 
 
-def plan_violations(plans: np.ndarray, bev: np.ndarray, grid: BEVGridConfig,
-                    substeps: int = 5) -> tuple[np.ndarray, np.ndarray]:
-    """(K, T, 3) candidate plans of one sample, its (C, H, W) BEV at t -> (off_road (K,), collides (K,)) bool."""
+def plan_violations(plans: np.ndarray, bev: np.ndarray, grid: BEVGridConfig, substeps: int = 5,
+                    collision_horizon_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(K, T, 3) candidate plans of one sample, its (C, H, W) BEV at t -> (off_road (K,), collides (K,)) bool.
+
+    collision_horizon_s: test collisions up to this time only (None: the whole plan); the agents' constant
+    velocity is a guess that grows worse with time, the road does not move."""
     if bev.ndim != 3 or bev.shape[1:] != (grid.height, grid.width) or bev.shape[0] < len(CHANNEL_INDEX):
         raise ValueError(f"plan_violations: BEV of shape {bev.shape} is not (>= {len(CHANNEL_INDEX)}, "
                          f"{grid.height}, {grid.width}) on this grid")
@@ -92,8 +95,9 @@ def plan_violations(plans: np.ndarray, bev: np.ndarray, grid: BEVGridConfig,
         start = ego_footprint(np.zeros(1), np.zeros(1), np.zeros(1))[0]  # (4, 2) the ego box at t
         keep = ~_inside(centres, start) & (centres[:, 0] >= start[:, 0].min())  # not under it, not behind it
         centres, vel = centres[keep], vel[keep]
-        moved = centres[None] + times[:, None, None] * vel[None]  # (P, N, 2)
-        collides = _inside(moved[None], corners).any(axis=(-1, -2))  # (K, P, N) -> (K,)
+        within = times <= (np.inf if collision_horizon_s is None else collision_horizon_s + 1e-9)
+        moved = centres[None] + times[within, None, None] * vel[None]  # (P', N, 2)
+        collides = _inside(moved[None], corners[:, within]).any(axis=(-1, -2))  # (K, P', N) -> (K,)
     return off_road, collides
 
 
@@ -122,7 +126,7 @@ def perturbed(plan: np.ndarray, yaw_rates: tuple[float, ...] = (), paces: tuple[
 
 def choose(candidates: np.ndarray, bev: np.ndarray, grid: BEVGridConfig, yaw_rates: tuple[float, ...] = (),
            paces: tuple[float, ...] = (), headings: Callable[[np.ndarray], np.ndarray] | None = None,
-           substeps: int = 5) -> tuple[np.ndarray, bool]:
+           substeps: int = 5, collision_horizon_s: float | None = None) -> tuple[np.ndarray, bool]:
     """The checked plan of one sample: (S, T, 3) candidates, the preferred plan first -> ((T, 3), moved).
 
     Every candidate and its `perturbed` versions are checked (`plan_violations`); the pick is the one of least
@@ -134,7 +138,7 @@ def choose(candidates: np.ndarray, bev: np.ndarray, grid: BEVGridConfig, yaw_rat
     if headings is not None:
         extra = [np.concatenate([e[..., :2], headings(e[..., :2])[..., None]], -1) for e in extra]
     plans = np.concatenate([np.asarray(candidates, dtype=np.float64), *extra])  # (K, T, 3)
-    off_road, collides = plan_violations(plans, bev, grid, substeps)
+    off_road, collides = plan_violations(plans, bev, grid, substeps, collision_horizon_s)
     dist = np.linalg.norm(plans[:, :, :2] - plans[:1, :, :2], axis=-1).mean(-1)  # (K,)
     best = int(np.lexsort((dist, off_road.astype(int) + collides.astype(int)))[0])
     return plans[best], bool(dist[best] > 0)

@@ -142,6 +142,8 @@ class PlannerConfig:
         `residual_scale`); each in [0, 1]. All come from one denoising run.
     check_yaw_rates: extra constant yaw rates (rad/s) each candidate is also turned by (`bev_check.perturbed`).
     check_paces: paces in (0, 1) each candidate is also driven at along its own path (slower).
+    check_collision_horizon_s: the check tests collisions up to this time (s; > 0; 4 = the whole plan): the
+        agents' constant velocity is a guess that grows worse with time; the road check always spans the plan.
     detach_condition: when True (the paper: the planner is trained "independently of the
         backbone"), `forward` detaches f_t so L_plan trains the planner only; False lets
         L_plan back-propagate into the VLM (end to end).
@@ -181,6 +183,7 @@ class PlannerConfig:
     check_scales: tuple[float, ...] = ()
     check_yaw_rates: tuple[float, ...] = ()
     check_paces: tuple[float, ...] = ()
+    check_collision_horizon_s: float = 4.0
     detach_condition: bool = True
 
     def __post_init__(self) -> None:
@@ -245,6 +248,10 @@ class PlannerConfig:
                     isinstance(v, (int, float)) and not isinstance(v, bool) and ok(v) for v in values):
                 raise ValueError(f"PlannerConfig: {name}={values!r} must be a list of numbers {what}")
             object.__setattr__(self, name, tuple(float(v) for v in values))
+        if isinstance(self.check_collision_horizon_s, bool) or not (
+                isinstance(self.check_collision_horizon_s, (int, float)) and self.check_collision_horizon_s > 0):
+            raise ValueError(f"PlannerConfig: check_collision_horizon_s={self.check_collision_horizon_s!r} must be a "
+                             "number > 0 (seconds)")
 
     def scheduler_kwargs(self) -> dict:
         """Settings shared by the DDPM (training, stochastic sampling) and DDIM schedulers."""

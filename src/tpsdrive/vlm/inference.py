@@ -69,6 +69,9 @@ from ..types import Boxes, Sample, Targets
 from .decoding import DecodingConfig
 from .model import META_NAME, TPSDriveModel
 
+# The planner settings that act at inference only (planner/configuration.py): what `set_planner_policy` may change
+POLICY_FIELDS = ("residual_scale", "policy_noise", "policy_smoothing", "policy_heading", "plan_check", "check_scales",
+                 "check_yaw_rates", "check_paces", "check_collision_horizon_s")
 RUN_CONFIG = "run_config.json"  # = training.stage2_sft.RUN_CONFIG (not imported: keeps inference free of training)
 MODEL_DIR = "model"
 HEAD_FINETUNED, HEAD_FROZEN = "finetuned", "frozen_stage0"
@@ -296,6 +299,22 @@ class TPSDrive(Agent):
         if model.config.planner.plan_check == "bev":
             self._check_grid()  # a BEV the check cannot read is refused here, not at the first plan
 
+    def set_planner_policy(self, overrides: dict) -> None:
+        """Change the planner's inference-time settings (`POLICY_FIELDS`: how a trained planner's sample becomes
+        the plan) for every later `plan`, e.g. {"plan_check": "bev", "check_yaw_rates": [-0.1, 0.1]}; values are
+        checked as a config's are (a bad key or value names itself)."""
+        from ..configio import build, to_dict
+        from ..errors import ConfigError
+
+        bad = sorted(set(overrides) - set(POLICY_FIELDS))
+        if bad:
+            raise ConfigError(f"planner setting {bad[0]!r} is not an inference-time setting; expected one of "
+                              f"{', '.join(POLICY_FIELDS)}")
+        cfg = build(type(self.model.planner.config), {**to_dict(self.model.planner.config), **overrides}, "planner")
+        self.model.planner.config = cfg
+        if cfg.plan_check == "bev":
+            self._check_grid()
+
     def _check_grid(self) -> BEVGridConfig:
         """The BEV grid of `planner.plan_check: bev`, whose channels must begin with the raster's (bev_check)."""
         from ..configio import build
@@ -312,7 +331,7 @@ class TPSDrive(Agent):
         cfg, grid = self.model.planner.config, self._check_grid()
         headings = heading_from_waypoints if cfg.policy_heading == "waypoints" else None
         plans = [choose(candidates[:, i].double().numpy(), s.bev, grid, cfg.check_yaw_rates, cfg.check_paces,
-                        headings)[0] for i, s in enumerate(samples)]
+                        headings, collision_horizon_s=cfg.check_collision_horizon_s)[0] for i, s in enumerate(samples)]
         return torch.from_numpy(np.stack(plans)).to(candidates.dtype)
 
     @property
