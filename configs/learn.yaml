@@ -62,6 +62,17 @@ stage2:
                                      # Qwen3.5's 3:1 hybrid (configs/paper.yaml)
     planner:
       prediction_type: sample
+  variant_model:           # TPS-Drive without ego status (issue 13; README, "The BEV plan check"): chosen by a rule
+    tps_drive:             # written down before a held-out world 4 was run, on worlds 0-3 (/work/notes/session18_prereg.md)
+      motion_inputs: true  # BEVFormer's CAN-bus content (ego speed, acceleration, yaw rate at t) as unquantised
+      motion_source: can_bus   # VLM inputs: the temporal BEV's ego-motion planes lagged over the first 2 s
+      planner:
+        prior: condition   # a ridge readout of the planner's condition (scene + action states) as the prior
+        residual_scale: 0.0        # the plan is the prior: the denoiser's residual cost L2 and EPDMS on worlds 0-2
+        policy_heading: waypoints  # headings from the waypoints, as the baselines get theirs
+        plan_check: bev            # the candidate (the prior, turned by each yaw rate) that stays on the BEV's road
+        check_yaw_rates: [-0.2, -0.1, -0.05, 0.05, 0.1, 0.2]   # and clear of its agents in the first second,
+        check_collision_horizon_s: 1.0                         # nearest the prior (planner/bev_check.py)
   planner_fit:             # the demo's planner schedule on 512 decoded conditions (100 epochs)
     steps: 800
     batch_size: 64
